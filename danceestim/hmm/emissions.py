@@ -1,0 +1,122 @@
+"""Full-covariance Gaussian-mixture emission log-densities (paper eqs. 10-11).
+
+For speed the per-model work is done once (:func:`prepare`): the inverse Cholesky factors
+``U = L^{-1}`` and the whitened means ``U (mu - c)``. Scoring a frame against all ``N x M``
+components is then one matmul ``[T, D] x [D, N*M*D]`` followed by a squared norm,
+``log N(x; mu, Sigma) = -1/2 |U (x - c) - U (mu - c)|^2 - sum log diag L - D/2 log 2 pi``.
+``c`` is the model's mean of component means; centring on it keeps float32 exact for data far
+from the origin (the quadratic-feature form ``[1, x, vech(x x^T)]`` has the same matmul shape
+but loses ~|x|^2 / sigma^2 ulps to cancellation, e.g. data offset by +1000).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+from danceestim.hmm.params import HMMParams
+
+__all__ = ["Prepared", "prepare", "component_log_probs", "state_log_probs"]
+
+
+class Prepared(NamedTuple):
+    """Per-model quantities precomputed once for scoring (unbatched)."""
+
+    log_init: jax.Array  # [N]
+    band: jax.Array  # [N, J+1]: band[i, d] = log a_{i, i+d} (-inf past the end)
+    log_weights: jax.Array  # [N, M]
+    center: jax.Array  # [D]
+    inv_chol: jax.Array  # [N, M, D, D]
+    white_means: jax.Array  # [N, M, D]
+    log_norm: jax.Array  # [N, M]: log c_im - sum log diag L - D/2 log 2 pi
+
+
+def log_trans_band(log_trans: jax.Array, max_jump: int) -> jax.Array:
+    """Diagonals of a ``[N, N]`` log transition matrix: ``[N, max_jump + 1]``."""
+    n = log_trans.shape[-1]
+    i = jnp.arange(n)[:, None]
+    j = i + jnp.arange(max_jump + 1)[None, :]
+    vals = jnp.take_along_axis(log_trans, jnp.minimum(j, n - 1), axis=-1)
+    return jnp.where(j < n, vals, -jnp.inf)
+
+
+def band_to_dense(band: jax.Array, fill=-jnp.inf) -> jax.Array:
+    """Inverse of :func:`log_trans_band` for one model: ``[N, J+1] -> [N, N]``."""
+    n, width = band.shape
+    i = jnp.arange(n)[:, None]
+    d = jnp.arange(n)[None, :] - i
+    inside = (d >= 0) & (d < width)
+    vals = jnp.take_along_axis(band, jnp.clip(d, 0, width - 1), axis=-1)
+    return jnp.where(inside, vals, fill)
+
+
+def prepare(params: HMMParams) -> Prepared:
+    """Precompute the scoring quantities of one (unbatched) model."""
+    n, m, d = params.means.shape
+    dtype = params.means.dtype
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), params.chol.shape)
+    inv_chol = solve_triangular(params.chol, eye, lower=True)
+    center = jnp.mean(params.means, axis=(0, 1))
+    white_means = jnp.einsum("nmij,nmj->nmi", inv_chol, params.means - center)
+    log_diag = jnp.log(jnp.diagonal(params.chol, axis1=-2, axis2=-1))
+    log_norm = params.log_weights - jnp.sum(log_diag, -1) - 0.5 * d * jnp.log(2 * jnp.pi).astype(dtype)
+    return Prepared(
+        log_init=params.log_init,
+        band=log_trans_band(params.log_trans, params.max_jump),
+        log_weights=params.log_weights,
+        center=center,
+        inv_chol=inv_chol,
+        white_means=white_means,
+        log_norm=log_norm,
+    )
+
+
+_UNROLL_MAX_D = 8  # up to this D the whitening is unrolled into fused elementwise code
+
+
+def lse_leading(x: jax.Array) -> jax.Array:
+    """``logsumexp`` over the leading axis as elementwise ops (fast for a short axis).
+
+    Slices of a short leading axis are combined elementwise, which XLA fuses and vectorises
+    over the long trailing axes; a reduction over a short *last* axis does not vectorise.
+    All ``-inf`` gives ``-inf`` (double-where: no NaN).
+    """
+    m = jnp.max(x, axis=0)
+    finite = jnp.isfinite(m)
+    ms = jnp.where(finite, m, 0.0)
+    total = jnp.sum(jnp.exp(x - ms), axis=0)
+    return jnp.where(finite, ms + jnp.log(jnp.where(finite, total, 1.0)), m)
+
+
+def _whitened_sq_norm(prep: Prepared, xc: jax.Array) -> jax.Array:
+    """``|U (x - c) - U (mu - c)|^2`` for every frame and component, ``[M, T, N]``."""
+    d = xc.shape[-1]
+    u = jnp.moveaxis(prep.inv_chol, (0, 1), (-2, -1))  # [E, D, N, M]
+    wm = jnp.moveaxis(prep.white_means, -1, 0)  # [E, N, M]
+    if d > _UNROLL_MAX_D:
+        z = jnp.einsum("td,ednm->etnm", xc, u) - wm[:, None]
+        return jnp.moveaxis(jnp.sum(z * z, axis=0), -1, 0)
+    acc = jnp.zeros((), xc.dtype)
+    for e in range(d):  # static, tiny: D(D+1)/2 fused multiply-adds (U is lower-triangular)
+        z = -wm[e][None]
+        for k in range(e + 1):
+            z = z + u[e, k][None] * xc[:, k][:, None, None]
+        acc = acc + z * z
+    return jnp.moveaxis(acc, -1, 0)  # [M, T, N]
+
+
+def component_log_probs(prep: Prepared, obs: jax.Array) -> jax.Array:
+    """``log c_im + log N(o_t; mu_im, Sigma_im)`` for every component, ``[M, T, N]``.
+
+    The mixture axis leads so that :func:`lse_leading` can reduce it cheaply.
+    """
+    xc = obs - prep.center
+    return jnp.moveaxis(prep.log_norm, -1, 0)[:, None, :] - 0.5 * _whitened_sq_norm(prep, xc)
+
+
+def state_log_probs(prep: Prepared, obs: jax.Array) -> jax.Array:
+    """``log b_i(o_t)`` (paper eq. 10), ``[T, N]``."""
+    return lse_leading(component_log_probs(prep, obs))

@@ -1,0 +1,140 @@
+"""Maximum-likelihood fitting by gradient (optax), as an alternative to Baum-Welch.
+
+Unconstrained parameterisation of the same model class:
+
+* initial and transition probabilities: masked softmax over logits, the mask being the
+  starting model's support (so the band, and ``pi = (1, 0, ...)``, stay exactly zero);
+* mixture weights: softmax over logits;
+* covariances: ``Sigma = L L^T + floor * diag(s^2)`` with ``L`` lower-triangular, diagonal
+  ``exp(raw)``; ``s`` is the per-channel scale of the training data, as for Baum-Welch.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax import lax
+
+from danceestim.hmm import _checks
+from danceestim.hmm._batch import broadcast_apply
+from danceestim.hmm.inference import _filter_one
+from danceestim.hmm.learning import DEFAULT_COV_FLOOR, channel_scale
+from danceestim.hmm.params import EVENT_DIMS, HMMParams
+
+__all__ = ["fit_gradient"]
+
+
+class _Raw(NamedTuple):
+    init_logits: jax.Array
+    trans_logits: jax.Array
+    weight_logits: jax.Array
+    means: jax.Array
+    chol_raw: jax.Array
+
+
+def _to_raw(params: HMMParams, scale, cov_floor) -> _Raw:
+    d = params.n_features
+    cov = params.chol @ jnp.swapaxes(params.chol, -1, -2)
+    # Remove the floor part so the round trip starts from the same covariance when possible.
+    rest = cov - cov_floor * jnp.diag(scale**2)
+    ok = jnp.all(jnp.linalg.eigvalsh(rest) > 0, axis=-1)
+    chol = jnp.where(ok[..., None, None], jnp.linalg.cholesky(jnp.where(ok[..., None, None], rest, cov)), params.chol)
+    diag = jnp.diagonal(chol, axis1=-2, axis2=-1)
+    raw = jnp.tril(chol, -1) + jnp.einsum("...i,ij->...ij", jnp.log(diag), jnp.eye(d, dtype=chol.dtype))
+    fin = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)  # noqa: E731
+    return _Raw(fin(params.log_init), fin(params.log_trans), fin(params.log_weights), params.means, raw)
+
+
+def _from_raw(raw: _Raw, template: HMMParams, scale, cov_floor) -> HMMParams:
+    init_mask = jnp.isfinite(template.log_init)
+    trans_mask = jnp.isfinite(template.log_trans)
+    log_init = jax.nn.log_softmax(jnp.where(init_mask, raw.init_logits, -jnp.inf))
+    log_trans = jax.nn.log_softmax(jnp.where(trans_mask, raw.trans_logits, -jnp.inf), axis=-1)
+    log_w = jax.nn.log_softmax(raw.weight_logits, axis=-1)
+    d = raw.means.shape[-1]
+    eye = jnp.eye(d, dtype=raw.means.dtype)
+    lower = jnp.tril(raw.chol_raw, -1) + jnp.exp(jnp.diagonal(raw.chol_raw, axis1=-2, axis2=-1))[..., None] * eye
+    cov = lower @ jnp.swapaxes(lower, -1, -2) + cov_floor * jnp.diag(scale**2)
+    return template.replace(
+        log_init=jnp.where(init_mask, log_init, -jnp.inf),
+        log_trans=jnp.where(trans_mask, log_trans, -jnp.inf),
+        log_weights=log_w,
+        means=raw.means,
+        chol=jnp.linalg.cholesky(cov),
+    )
+
+
+def _fit_one(params: HMMParams, obs, lengths, n_steps: int, learning_rate, cov_floor):
+    dtype = params.means.dtype
+    obs = obs.astype(dtype)
+    v, t_max, _ = obs.shape
+    lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), (v,))
+    mask = jnp.arange(t_max)[None, :] < lengths[:, None]
+    obs = jnp.where(mask[..., None], obs, 0.0)
+    scale = channel_scale(obs, mask)
+    n_frames = jnp.sum(mask).astype(dtype)
+    raw = _to_raw(params, scale, cov_floor)
+    opt = optax.adam(learning_rate)
+
+    def total_ll(r):
+        p = _from_raw(r, params, scale, cov_floor)
+        ll = jax.vmap(lambda o, l: _filter_one(p, o, l)[0])(obs, lengths)
+        return jnp.sum(ll)
+
+    loss = lambda r: -total_ll(r) / n_frames  # noqa: E731
+
+    def step(carry, _):
+        r, state = carry
+        val, g = jax.value_and_grad(loss)(r)
+        updates, state = opt.update(g, state, r)
+        return (optax.apply_updates(r, updates), state), -val * n_frames
+
+    (raw, _), trace = lax.scan(step, (raw, opt.init(raw)), None, length=n_steps)
+    return _from_raw(raw, params, scale, cov_floor), trace
+
+
+@partial(jax.jit, static_argnames=("n_steps",))
+def _fit_gradient_jit(params, obs, lengths, n_steps, learning_rate, cov_floor):
+    t_max = obs.shape[-2]
+    fn = lambda p, o, l: _fit_one(p, o, t_max if l is None else l, n_steps, learning_rate, cov_floor)  # noqa: E731
+    lens = None if lengths is None else jnp.asarray(lengths, jnp.int32)
+    return broadcast_apply(fn, [params, obs, lens], [params.replace(**EVENT_DIMS), 3, 1])
+
+
+def fit_gradient(
+    params: HMMParams,
+    obs,
+    lengths=None,
+    *,
+    n_steps: int = 500,
+    learning_rate: float = 0.03,
+    cov_floor: float = DEFAULT_COV_FLOOR,
+) -> tuple[HMMParams, jax.Array]:
+    """Maximise the training log-likelihood by Adam (optax), batched like :func:`baum_welch`.
+
+    Args:
+        params: starting model(s); their zero pattern (band, ``pi``) is kept exactly.
+        obs: ``[*S, V, T, D]`` training sequences; ``lengths`` optional ``[*S, V]``.
+        n_steps: optimiser steps (static).
+        learning_rate: Adam step size.
+        cov_floor: every covariance is ``L L^T + cov_floor * diag(s^2)``.
+
+    Returns:
+        ``(params, loglik [..., n_steps])``: final model(s) and the total log-likelihood before
+        each step.
+    """
+    if int(n_steps) != n_steps or n_steps < 1:
+        raise ValueError(f"n_steps must be a positive integer, got {n_steps}")
+    if not learning_rate > 0:
+        raise ValueError(f"learning_rate must be positive, got {learning_rate}")
+    if not cov_floor > 0:
+        raise ValueError(f"cov_floor must be positive, got {cov_floor}")
+    _checks.check_params(params)
+    _checks.check_obs(obs, params.n_features, min_rank=3)
+    _checks.check_lengths(lengths, tuple(obs.shape))
+    _checks.check_obs_finite(obs, lengths)
+    return _fit_gradient_jit(params, jnp.asarray(obs), lengths, int(n_steps), learning_rate, cov_floor)

@@ -1,0 +1,185 @@
+"""Baum-Welch (EM) for left-to-right GMM-HMMs over a training set of V sequences.
+
+The M-step is exact (two-pass: covariances are accumulated around the *new* means, never
+``E[x x^T] - mu mu^T``, so float32 survives data offset by +1000) under one constraint: every
+covariance's eigenvalues are at least ``cov_floor`` times the training data's per-channel
+variance. Clipping the eigenvalues of the weighted sample covariance at that bound is the exact
+maximiser of the Gaussian likelihood under the constraint, so EM stays an EM and the
+log-likelihood never decreases even when the floor is active (V = 15 sequences in D = 6 with
+M = 3 give about 5 frames a component: singular without the floor).
+
+Degenerate cases keep finite, sensible parameters: a component with no responsibility keeps
+its mean and covariance (its weight goes to zero, as EM says), a state never visited keeps all
+of its parameters and its transition row; transitions outside the band are never touched, so
+they stay exactly zero.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from danceestim.hmm import _checks
+from danceestim.hmm._batch import broadcast_apply
+from danceestim.hmm.emissions import band_to_dense, log_trans_band
+from danceestim.hmm.inference import _posteriors_band
+from danceestim.hmm.params import EVENT_DIMS, HMMParams
+
+__all__ = ["baum_welch", "DEFAULT_COV_FLOOR", "floor_covariance", "channel_scale"]
+
+DEFAULT_COV_FLOOR = 1e-3
+"""Eigenvalue floor of every covariance, relative to the training data's per-channel variance."""
+
+
+def _safe_log(x):
+    return jnp.where(x > 0, jnp.log(jnp.where(x > 0, x, 1.0)), -jnp.inf)
+
+
+def channel_scale(obs, mask):
+    """Per-channel standard deviation of the valid frames of ``obs`` ``[V, T, D]`` (>0)."""
+    w = mask.astype(obs.dtype)[..., None]
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    mean = jnp.sum(w * obs, axis=(0, 1)) / n
+    var = jnp.sum(w * (obs - mean) ** 2, axis=(0, 1)) / n
+    tiny = jnp.finfo(obs.dtype).tiny
+    # A constant channel has no scale of its own: fall back to the others', or to 1.
+    pos = var > 0
+    fallback = jnp.where(jnp.any(pos), jnp.max(jnp.where(pos, var, 0.0)), 1.0)
+    var = jnp.where(pos, var, fallback)
+    return jnp.sqrt(jnp.maximum(var, tiny))
+
+
+def floor_covariance(cov, scale, cov_floor):
+    """Project a symmetric ``[..., D, D]`` covariance onto ``{Sigma >= floor * diag(scale^2)}``.
+
+    Works in channel-whitened coordinates (``Sigma / (s s^T)``), where the constraint is an
+    eigenvalue lower bound: clip the eigenvalues, transform back.
+    """
+    outer = scale[:, None] * scale[None, :]
+    c = cov / outer
+    c = 0.5 * (c + jnp.swapaxes(c, -1, -2))
+    evals, evecs = jnp.linalg.eigh(c)
+    evals = jnp.maximum(evals, cov_floor)
+    c = jnp.einsum("...ij,...j,...kj->...ik", evecs, evals, evecs)
+    c = 0.5 * (c + jnp.swapaxes(c, -1, -2))
+    return c * outer
+
+
+def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_floor) -> HMMParams:
+    """Exact constrained M-step from the summed sufficient statistics of V sequences."""
+    dtype = params.means.dtype
+    eps = jnp.finfo(dtype).eps
+    v = obs.shape[0]
+    # Initial distribution: mean posterior of the first frame.
+    log_init = _safe_log(jnp.sum(gamma[:, 0], axis=0) / v)
+    log_init = jnp.where(jnp.isfinite(params.log_init), log_init, -jnp.inf)
+    # Transitions on the band; rows with no mass keep their old values.
+    band_old = log_trans_band(params.log_trans, params.max_jump)
+    tot = jnp.sum(counts, axis=0)  # [N, J+1]
+    row = jnp.sum(tot, axis=-1, keepdims=True)
+    band_new = _safe_log(tot / jnp.where(row > 0, row, 1.0))
+    band_new = jnp.where(jnp.isfinite(band_old), band_new, -jnp.inf)
+    band = jnp.where(row > 0, band_new, band_old)
+    log_trans = band_to_dense(band)
+    # Mixture weights.
+    nk = jnp.sum(mixture, axis=(0, 1))  # [N, M]
+    occ = jnp.sum(nk, axis=-1, keepdims=True)  # [N, 1]
+    visited = occ > eps * v
+    log_weights = jnp.where(visited, _safe_log(nk / jnp.where(visited, occ, 1.0)), params.log_weights)
+    # Means (first pass) and covariances around the new means (second pass).
+    alive = nk > eps * v  # [N, M]
+    denom = jnp.where(alive, nk, 1.0)[..., None]
+    sx = jnp.einsum("vtnm,vtd->nmd", mixture, obs)
+    means = jnp.where(alive[..., None], sx / denom, params.means)
+    diff = obs[:, :, None, None, :] - means  # [V, T, N, M, D]
+    diff = jnp.where(mask[:, :, None, None, None], diff, 0.0)
+    sxx = jnp.einsum("vtnm,vtnmi,vtnmj->nmij", mixture, diff, diff)
+    cov_old = params.chol @ jnp.swapaxes(params.chol, -1, -2)
+    cov = jnp.where(alive[..., None, None], sxx / denom[..., None], cov_old)
+    cov = floor_covariance(cov, scale, cov_floor)
+    chol = jnp.linalg.cholesky(cov)
+    # Cholesky of a matrix floored at cov_floor * s^2 cannot fail in exact arithmetic; guard
+    # round-off by falling back to the previous factor rather than emitting NaN.
+    ok = jnp.all(jnp.isfinite(chol), axis=(-1, -2))
+    chol = jnp.where(ok[..., None, None], chol, params.chol)
+    return params.replace(log_init=log_init, log_trans=log_trans, log_weights=log_weights, means=means, chol=chol)
+
+
+def _em_one(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
+    """EM on one model with one training set ``obs [V, T, D]``; returns (params, loglik [n_iter])."""
+    dtype = params.means.dtype
+    obs = obs.astype(dtype)
+    v, t_max, _ = obs.shape
+    lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), (v,))
+    mask = jnp.arange(t_max)[None, :] < lengths[:, None]
+    obs = jnp.where(mask[..., None], obs, 0.0)
+    scale = channel_scale(obs, mask)
+    estep = jax.vmap(_posteriors_band, in_axes=(None, 0, 0))
+    cov_floor = jnp.asarray(cov_floor, dtype)
+    tol = jnp.asarray(-jnp.inf if tol is None else tol, dtype)
+
+    def body(carry, _):
+        p, prev_ll, done = carry
+        ll, gamma, mixture, counts = estep(p, obs, lengths)
+        total = jnp.sum(ll)
+        new = _m_step(p, obs, mask, gamma, mixture, counts, scale, cov_floor)
+        converged = done | (total - prev_ll < tol)
+        keep = lambda a, b: jnp.where(converged, a, b)  # noqa: E731
+        p_next = jax.tree.map(keep, p, new)
+        total = jnp.where(done, prev_ll, total)
+        return (p_next, total, converged), total
+
+    init = (params, jnp.asarray(-jnp.inf, dtype), jnp.asarray(False))
+    (params, _, _), trace = lax.scan(body, init, None, length=n_iter)
+    return params, trace
+
+
+@partial(jax.jit, static_argnames=("n_iter",))
+def _baum_welch_jit(params, obs, lengths, n_iter, tol, cov_floor):
+    t_max = obs.shape[-2]
+    fn = lambda p, o, l: _em_one(p, o, t_max if l is None else l, n_iter, tol, cov_floor)  # noqa: E731
+    lens = None if lengths is None else jnp.asarray(lengths, jnp.int32)
+    return broadcast_apply(fn, [params, obs, lens], [params.replace(**EVENT_DIMS), 3, 1])
+
+
+def baum_welch(
+    params: HMMParams,
+    obs,
+    lengths=None,
+    *,
+    n_iter: int,
+    tol: float | None = None,
+    cov_floor: float = DEFAULT_COV_FLOOR,
+) -> tuple[HMMParams, jax.Array]:
+    """Re-estimate all parameters by Baum-Welch from V training sequences.
+
+    Args:
+        params: starting model(s), batch shape ``P``.
+        obs: ``[*S, V, T, D]``: for each batch entry a training set of V sequences.
+        lengths: optional ``[*S, V]`` true lengths (sequences padded to ``T``).
+        n_iter: number of EM iterations (static: one compile per value).
+        tol: stop a model once an iteration improves its total log-likelihood by less than
+            ``tol`` (absolute, like hmmlearn); its parameters and log-likelihood then stay put.
+        cov_floor: eigenvalue floor of each covariance, relative to the per-channel variance of
+            that model's training data.
+
+    Returns:
+        ``(params, loglik)``: the re-estimated parameters (batch ``broadcast(P, S)``) and
+        ``[*broadcast(P, S), n_iter]`` total log-likelihood of the training set under the
+        parameters *entering* each iteration (non-decreasing).
+    """
+    if int(n_iter) != n_iter or n_iter < 1:
+        raise ValueError(f"n_iter must be a positive integer, got {n_iter}")
+    if not (cov_floor > 0 and jnp.isfinite(cov_floor)):
+        raise ValueError(f"cov_floor must be a positive finite number, got {cov_floor}")
+    if tol is not None and not (tol >= 0):
+        raise ValueError(f"tol must be >= 0 or None, got {tol}")
+    _checks.check_params(params)
+    _checks.check_obs(obs, params.n_features, min_rank=3)
+    _checks.check_lengths(lengths, tuple(obs.shape))
+    _checks.check_obs_finite(obs, lengths)
+    obs = jnp.asarray(obs)
+    return _baum_welch_jit(params, obs, lengths, int(n_iter), tol, cov_floor)

@@ -1,0 +1,137 @@
+"""Parameters of a continuous left-to-right HMM with full-covariance GMM emissions.
+
+Layout (per model; any number of leading batch axes ``P`` in front of every leaf):
+
+* ``log_init``    ``[N]``         log initial state probabilities (paper eq. 8)
+* ``log_trans``   ``[N, N]``      log transition probabilities, ``-inf`` outside the band (eq. 9)
+* ``log_weights`` ``[N, M]``      log mixture weights ``c_im`` (eq. 11)
+* ``means``       ``[N, M, D]``   component means ``mu_im``
+* ``chol``        ``[N, M, D, D]`` lower Cholesky factors of the covariances ``Sigma_im``
+
+``max_jump`` (how far a transition may jump forward; the paper's 2) is static metadata: it is
+part of the model class and the shapes the inference kernels compile for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from danceestim.hmm import _checks
+
+__all__ = ["HMMParams", "from_probs", "to_probs", "band_mask", "batch_shape", "event_dims"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class HMMParams:
+    """A (batch of) left-to-right GMM-HMM(s). All probabilities are stored in log space."""
+
+    log_init: jax.Array
+    log_trans: jax.Array
+    log_weights: jax.Array
+    means: jax.Array
+    chol: jax.Array
+    max_jump: int = dataclasses.field(default=2, metadata=dict(static=True))
+
+    @property
+    def n_states(self) -> int:
+        return self.means.shape[-3]
+
+    @property
+    def n_mix(self) -> int:
+        return self.means.shape[-2]
+
+    @property
+    def n_features(self) -> int:
+        return self.means.shape[-1]
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(self.means.shape[:-3])
+
+    @property
+    def dtype(self):
+        return self.means.dtype
+
+    def replace(self, **kw) -> "HMMParams":
+        return dataclasses.replace(self, **kw)
+
+    def __getitem__(self, idx) -> "HMMParams":
+        """Index the batch axes (``params[3]``, ``params[:, 0]``)."""
+        return jax.tree.map(lambda x: x[idx], self)
+
+
+# Event rank of each leaf, used to find and broadcast the batch axes.
+EVENT_DIMS = {"log_init": 1, "log_trans": 2, "log_weights": 2, "means": 3, "chol": 4}
+
+
+def event_dims(params: HMMParams) -> HMMParams:
+    """A pytree like ``params`` whose leaves are the event ranks of its leaves."""
+    return params.replace(**EVENT_DIMS)
+
+
+def batch_shape(params: HMMParams) -> tuple[int, ...]:
+    return params.batch_shape
+
+
+def band_mask(n_states: int, max_jump: int) -> np.ndarray:
+    """Boolean ``[N, N]`` mask of allowed transitions ``i -> j``, ``i <= j <= i + max_jump``."""
+    i = np.arange(n_states)[:, None]
+    j = np.arange(n_states)[None, :]
+    return (j >= i) & (j <= i + max_jump)
+
+
+def _log(p, dtype):
+    p = jnp.asarray(p, dtype)
+    return jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), -jnp.inf)
+
+
+def from_probs(pi, A, weights, means, covs, max_jump: int = 2, *, dtype=None) -> HMMParams:
+    """Build parameters from plain probability arrays (hmmlearn's layout).
+
+    Args:
+        pi: ``[*P, N]`` initial probabilities.
+        A: ``[*P, N, N]`` transition matrix, rows sum to one, zero outside the band.
+        weights: ``[*P, N, M]`` mixture weights, rows sum to one.
+        means: ``[*P, N, M, D]``.
+        covs: ``[*P, N, M, D, D]`` symmetric positive-definite covariances.
+        max_jump: the left-to-right band width (paper eq. 9: 2).
+        dtype: floating dtype of the result (default: float32, or float64 under x64 if the
+            inputs are float64).
+
+    Raises:
+        ValueError: on wrong shapes, non-finite values, rows that do not sum to one, a
+            transition outside the band or a covariance that is not positive definite.
+    """
+    arrs = [np.asarray(x) for x in (pi, A, weights, means, covs)]
+    if dtype is None:
+        dtype = jnp.result_type(*[a.dtype if np.issubdtype(a.dtype, np.floating) else np.float32 for a in arrs])
+        dtype = jax.dtypes.canonicalize_dtype(dtype)
+    pi, A, weights, means, covs = arrs
+    _checks.check_prob_arrays(pi, A, weights, means, covs, max_jump)
+    chol = np.linalg.cholesky(covs.astype(np.float64))
+    return HMMParams(
+        log_init=_log(pi, dtype),
+        log_trans=_log(A, dtype),
+        log_weights=_log(weights, dtype),
+        means=jnp.asarray(means, dtype),
+        chol=jnp.asarray(chol, dtype),
+        max_jump=int(max_jump),
+    )
+
+
+def to_probs(params: HMMParams) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Inverse of :func:`from_probs`: ``(pi, A, weights, means, covs)`` as probabilities."""
+    covs = params.chol @ jnp.swapaxes(params.chol, -1, -2)
+    return (
+        jnp.exp(params.log_init),
+        jnp.exp(params.log_trans),
+        jnp.exp(params.log_weights),
+        params.means,
+        covs,
+    )
