@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import optax
 from jax import lax
 
-from danceestim.hmm import _checks
+from danceestim.hmm.inference import _validate
 from danceestim.hmm._batch import broadcast_apply
 from danceestim.hmm.inference import _filter_one
 from danceestim.hmm.learning import DEFAULT_COV_FLOOR, channel_scale
@@ -133,8 +133,5 @@ def fit_gradient(
         raise ValueError(f"learning_rate must be positive, got {learning_rate}")
     if not cov_floor > 0:
         raise ValueError(f"cov_floor must be positive, got {cov_floor}")
-    _checks.check_params(params)
-    _checks.check_obs(obs, params.n_features, min_rank=3)
-    _checks.check_lengths(lengths, tuple(obs.shape))
-    _checks.check_obs_finite(obs, lengths)
+    _validate(params, obs, lengths, seq_rank=3)
     return _fit_gradient_jit(params, jnp.asarray(obs), lengths, int(n_steps), learning_rate, cov_floor)

@@ -16,11 +16,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jax.scipy.special import logsumexp
 
 from danceestim.hmm import _checks
-from danceestim.hmm._batch import broadcast_apply
+from danceestim.hmm._batch import broadcast_apply, broadcast_shape
 from danceestim.hmm.emissions import Prepared, band_to_dense, component_log_probs, lse_leading, prepare
 from danceestim.hmm.params import EVENT_DIMS, HMMParams
 
@@ -190,11 +191,12 @@ def _posteriors_one(params: HMMParams, obs, length) -> Posteriors:
 # --------------------------------------------------------------------------- public API
 
 
-def _validate(params: HMMParams, obs, lengths) -> None:
+def _validate(params: HMMParams, obs, lengths, seq_rank: int = 2) -> None:
     _checks.check_params(params)
-    _checks.check_obs(obs, params.n_features)
-    _checks.check_lengths(lengths, tuple(obs.shape))
+    _checks.check_obs(obs, params.n_features, min_rank=seq_rank)
+    _checks.check_lengths(lengths, tuple(np.shape(obs)))
     _checks.check_obs_finite(obs, lengths)
+    broadcast_shape(params.batch_shape, tuple(np.shape(obs))[: np.ndim(obs) - seq_rank])
 
 
 def _as_array(x):

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from danceestim.hmm import _checks
+from danceestim.hmm.inference import _validate
 from danceestim.hmm._batch import broadcast_apply
 from danceestim.hmm.emissions import band_to_dense, log_trans_band
 from danceestim.hmm.inference import _posteriors_band
@@ -38,18 +38,28 @@ def _safe_log(x):
     return jnp.where(x > 0, jnp.log(jnp.where(x > 0, x, 1.0)), -jnp.inf)
 
 
+RESOLUTION_ULPS = 1e4
+"""A channel's scale is never taken below this many float ulps of its magnitude."""
+
+
 def channel_scale(obs, mask):
-    """Per-channel standard deviation of the valid frames of ``obs`` ``[V, T, D]`` (>0)."""
+    """Per-channel scale (> 0) of the valid frames of ``obs`` ``[V, T, D]``.
+
+    The standard deviation, but at least ``RESOLUTION_ULPS`` ulps of the channel's mean
+    magnitude: a channel that varies less than that (a near-constant sensor axis) is below
+    what the float type resolves, and a floor scaled to its spread would let EM fit
+    round-off. A channel that is exactly constant falls back to the largest other scale.
+    """
     w = mask.astype(obs.dtype)[..., None]
     n = jnp.maximum(jnp.sum(w), 1.0)
     mean = jnp.sum(w * obs, axis=(0, 1)) / n
     var = jnp.sum(w * (obs - mean) ** 2, axis=(0, 1)) / n
-    tiny = jnp.finfo(obs.dtype).tiny
-    # A constant channel has no scale of its own: fall back to the others', or to 1.
+    eps = jnp.finfo(obs.dtype).eps
+    var = jnp.maximum(var, (RESOLUTION_ULPS * eps * jnp.abs(mean)) ** 2)
     pos = var > 0
     fallback = jnp.where(jnp.any(pos), jnp.max(jnp.where(pos, var, 0.0)), 1.0)
     var = jnp.where(pos, var, fallback)
-    return jnp.sqrt(jnp.maximum(var, tiny))
+    return jnp.sqrt(var)
 
 
 def floor_covariance(cov, scale, cov_floor):
@@ -80,7 +90,7 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
     band_old = log_trans_band(params.log_trans, params.max_jump)
     tot = jnp.sum(counts, axis=0)  # [N, J+1]
     row = jnp.sum(tot, axis=-1, keepdims=True)
-    band_new = _safe_log(tot / jnp.where(row > 0, row, 1.0))
+    band_new = _safe_log(tot) - jnp.log(jnp.where(row > 0, row, 1.0))  # a lone entry: exactly 0
     band_new = jnp.where(jnp.isfinite(band_old), band_new, -jnp.inf)
     band = jnp.where(row > 0, band_new, band_old)
     log_trans = band_to_dense(band)
@@ -88,7 +98,7 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
     nk = jnp.sum(mixture, axis=(0, 1))  # [N, M]
     occ = jnp.sum(nk, axis=-1, keepdims=True)  # [N, 1]
     visited = occ > eps * v
-    log_weights = jnp.where(visited, _safe_log(nk / jnp.where(visited, occ, 1.0)), params.log_weights)
+    log_weights = jnp.where(visited, _safe_log(nk) - jnp.log(jnp.where(visited, occ, 1.0)), params.log_weights)
     # Means (first pass) and covariances around the new means (second pass).
     alive = nk > eps * v  # [N, M]
     denom = jnp.where(alive, nk, 1.0)[..., None]
@@ -177,9 +187,6 @@ def baum_welch(
         raise ValueError(f"cov_floor must be a positive finite number, got {cov_floor}")
     if tol is not None and not (tol >= 0):
         raise ValueError(f"tol must be >= 0 or None, got {tol}")
-    _checks.check_params(params)
-    _checks.check_obs(obs, params.n_features, min_rank=3)
-    _checks.check_lengths(lengths, tuple(obs.shape))
-    _checks.check_obs_finite(obs, lengths)
+    _validate(params, obs, lengths, seq_rank=3)
     obs = jnp.asarray(obs)
     return _baum_welch_jit(params, obs, lengths, int(n_iter), tol, cov_floor)

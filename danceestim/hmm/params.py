@@ -110,8 +110,8 @@ def from_probs(pi, A, weights, means, covs, max_jump: int = 2, *, dtype=None) ->
     """
     arrs = [np.asarray(x) for x in (pi, A, weights, means, covs)]
     if dtype is None:
-        dtype = jnp.result_type(*[a.dtype if np.issubdtype(a.dtype, np.floating) else np.float32 for a in arrs])
-        dtype = jax.dtypes.canonicalize_dtype(dtype)
+        dtype = np.result_type(*[a.dtype if np.issubdtype(a.dtype, np.floating) else np.float32 for a in arrs])
+        dtype = jax.dtypes.canonicalize_dtype(dtype)  # float32 unless x64 is enabled
     pi, A, weights, means, covs = arrs
     _checks.check_prob_arrays(pi, A, weights, means, covs, max_jump)
     chol = np.linalg.cholesky(covs.astype(np.float64))

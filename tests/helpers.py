@@ -1,0 +1,54 @@
+"""Tolerances (one place) and naive references shared by the tests."""
+
+import itertools
+
+import numpy as np
+from scipy.stats import multivariate_normal
+
+# float32 engine vs float64 references.
+LL_RTOL = 1e-5  # log-likelihoods, relative (the issue's bound)
+POST_ATOL = 1e-4  # posteriors (probabilities), absolute
+PARAM_ATOL = 2e-4  # re-estimated parameters after one EM step, float32 sums over ~100 frames
+X64_ATOL = 1e-9  # the engine under jax_enable_x64 vs the float64 reference
+
+
+def random_model(rng, n, m, d, max_jump=2, spread=2.0):
+    """Random left-to-right GMM-HMM as probability arrays (hmmlearn layout, float64)."""
+    pi = np.zeros(n)
+    pi[0] = 1.0
+    a = np.zeros((n, n))
+    for i in range(n):
+        js = np.arange(i, min(n, i + max_jump + 1))
+        a[i, js] = rng.dirichlet(np.ones(len(js)))
+    w = rng.dirichlet(np.ones(m), size=n)
+    mu = rng.normal(scale=spread, size=(n, m, d))
+    q = rng.normal(size=(n, m, d, d))
+    cov = q @ np.swapaxes(q, -1, -2) / d + 0.5 * np.eye(d)
+    return pi, a, w, mu, cov
+
+
+def emission_probs(w, mu, cov, x):
+    """b_i(o_t) [T, N] and per-component w*N [T, N, M], float64."""
+    n, m, _ = mu.shape
+    comp = np.zeros((len(x), n, m))
+    for i in range(n):
+        for k in range(m):
+            comp[:, i, k] = w[i, k] * multivariate_normal(mu[i, k], cov[i, k]).pdf(x)
+    return comp.sum(-1), comp
+
+
+def brute_force(pi, a, w, mu, cov, x):
+    """Enumerate all N**T state paths: (log P(O), gamma [T, N], final posterior [N])."""
+    b, _ = emission_probs(w, mu, cov, x)
+    n = len(pi)
+    t_max = len(x)
+    total = 0.0
+    gamma = np.zeros((t_max, n))
+    for path in itertools.product(range(n), repeat=t_max):
+        p = pi[path[0]] * b[0, path[0]]
+        for t in range(1, t_max):
+            p *= a[path[t - 1], path[t]] * b[t, path[t]]
+        total += p
+        for t, s in enumerate(path):
+            gamma[t, s] += p
+    return np.log(total), gamma / total, gamma[-1] / total

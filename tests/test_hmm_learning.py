@@ -1,0 +1,277 @@
+"""Baum-Welch, initialisation and gradient fitting against references."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hmmlearn.hmm import GMMHMM
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from danceestim import hmm
+from danceestim.hmm import init as hinit
+from danceestim.hmm import learning
+from helpers import PARAM_ATOL, X64_ATOL, emission_probs, random_model
+
+TINY_FLOOR = 1e-7  # a floor that never binds on the well-conditioned data below
+
+
+def _reference_em_step(pi, a, w, mu, cov, xs):
+    """One exact EM step in float64 numpy (forward-backward by dense recursions)."""
+    n, m, d = mu.shape
+    acc_pi = np.zeros(n)
+    acc_xi = np.zeros((n, n))
+    acc_g = np.zeros((n, m))
+    acc_x = np.zeros((n, m, d))
+    resp_all = []
+    for x in xs:
+        b, comp = emission_probs(w, mu, cov, x)
+        t_max = len(x)
+        alpha = np.zeros((t_max, n))
+        beta = np.ones((t_max, n))
+        alpha[0] = pi * b[0]
+        for t in range(1, t_max):
+            alpha[t] = (alpha[t - 1] @ a) * b[t]
+        for t in range(t_max - 2, -1, -1):
+            beta[t] = a @ (b[t + 1] * beta[t + 1])
+        lik = alpha[-1].sum()
+        gamma = alpha * beta / lik
+        acc_pi += gamma[0]
+        for t in range(t_max - 1):
+            acc_xi += alpha[t][:, None] * a * (b[t + 1] * beta[t + 1])[None] / lik
+        r = gamma[..., None] * comp / b[..., None]
+        resp_all.append(r)
+        acc_g += r.sum(0)
+        acc_x += np.einsum("tnm,td->nmd", r, x)
+    new_mu = acc_x / acc_g[..., None]
+    acc_c = np.zeros((n, m, d, d))
+    for x, r in zip(xs, resp_all):
+        diff = x[:, None, None, :] - new_mu[None]
+        acc_c += np.einsum("tnm,tnmi,tnmj->nmij", r, diff, diff)
+    return (
+        acc_pi / len(xs),
+        acc_xi / acc_xi.sum(1, keepdims=True),
+        acc_g / acc_g.sum(1, keepdims=True),
+        new_mu,
+        acc_c / acc_g[..., None, None],
+    )
+
+
+def _data(rng, v=20, t=6, d=2, n=3):
+    base = np.linspace(-3, 3, t)[:, None] * np.ones(d)
+    return base[None] + rng.normal(size=(v, t, d))
+
+
+def test_one_em_step_matches_reference_and_hmmlearn(rng):
+    n, m, d = 3, 2, 2
+    model = random_model(rng, n, m, d, spread=1.0)
+    xs = _data(rng)
+    ref = _reference_em_step(*model, xs)
+    params = hmm.from_probs(*model)
+    new, ll = hmm.baum_welch(params, xs, n_iter=1, cov_floor=TINY_FLOOR)
+    got = hmm.to_probs(new)
+    for name, r, g in zip(["pi", "A", "weights", "means", "covs"], ref, got):
+        np.testing.assert_allclose(g, r, atol=PARAM_ATOL, err_msg=name)
+    # hmmlearn with its priors neutralised: pi, A, weights and means are the exact M-step.
+    # (Its covariance update is centred on the previous means, so it is not compared.)
+    hl = GMMHMM(
+        n_components=n, n_mix=m, covariance_type="full", init_params="", params="stmcw", n_iter=1,
+        covars_prior=np.zeros((n, m, d, d)), covars_weight=np.full((n, m), -(d + 2.0)), tol=-np.inf,
+    )
+    hl.startprob_, hl.transmat_, hl.weights_, hl.means_, hl.covars_ = model
+    hl.fit(xs.reshape(-1, d), lengths=[xs.shape[1]] * xs.shape[0])
+    for name, r, g in zip(["pi", "A", "weights", "means"], [hl.startprob_, hl.transmat_, hl.weights_, hl.means_], got):
+        np.testing.assert_allclose(g, r, atol=PARAM_ATOL, err_msg=f"hmmlearn {name}")
+
+
+def test_em_step_float64(rng):
+    model = random_model(rng, 3, 2, 2, spread=1.0)
+    xs = _data(rng)
+    ref = _reference_em_step(*model, xs)
+    with jax.enable_x64(True):
+        params = hmm.from_probs(*model, dtype=jnp.float64)
+        new, _ = hmm.baum_welch(params, xs, n_iter=1, cov_floor=TINY_FLOOR)
+        got = hmm.to_probs(new)
+        assert new.means.dtype == jnp.float64
+        for r, g in zip(ref, got):
+            np.testing.assert_allclose(g, r, atol=X64_ATOL)
+
+
+def _check_em_invariants(params0, new, ll, n):
+    ll = np.asarray(ll)
+    # Monotone up to float32 round-off of a sum of ~V*T log-densities.
+    slack = 1e-5 * np.abs(ll).max(-1, keepdims=True) + 1e-3
+    assert np.all(np.diff(ll, axis=-1) >= -slack), np.diff(ll, axis=-1).min()
+    pi, a, w, mu, cov = [np.asarray(z) for z in hmm.to_probs(new)]
+    for arr in (pi, a, w, mu, cov):
+        assert np.all(np.isfinite(arr))
+    assert np.all(a[..., ~hmm.band_mask(n, params0.max_jump)] == 0)
+    np.testing.assert_allclose(a.sum(-1), 1.0, atol=1e-5)
+    assert np.all(np.linalg.eigvalsh(cov.astype(np.float64)) > 0)
+    assert np.all(np.isfinite(np.asarray(new.chol)))
+
+
+def test_paper_case_trains_all_models_at_once(rng):
+    k, v, t, d, m = 12, 15, 10, 6, 3
+    obs = rng.normal(size=(k, v, t, d)) + np.linspace(0, 5, t)[:, None] + rng.normal(size=(k, 1, 1, d))
+    p0 = hmm.init_paper(obs, m)
+    assert p0.batch_shape == (k,) and p0.n_states == t
+    new, ll = hmm.baum_welch(p0, obs, n_iter=15)
+    assert ll.shape == (k, 15)
+    _check_em_invariants(p0, new, ll, t)
+    # With N = T nothing leaves the final state: its row is an exact self-loop.
+    np.testing.assert_array_equal(np.asarray(hmm.to_probs(new)[1])[:, -1, -1], 1.0)
+
+
+def test_offset_data_trains(rng):
+    obs = rng.normal(size=(15, 8, 3)) + np.linspace(0, 4, 8)[:, None]
+    p0 = hmm.init_paper(obs, 3)
+    ref, ll_ref = hmm.baum_welch(p0, obs, n_iter=10)
+    p_off = hmm.init_paper(obs + 1000.0, 3)
+    new, ll = hmm.baum_welch(p_off, obs + 1000.0, n_iter=10)
+    _check_em_invariants(p_off, new, ll, 8)
+    np.testing.assert_allclose(np.asarray(new.means) - 1000.0, ref.means, atol=2e-2)
+    np.testing.assert_allclose(ll, ll_ref, rtol=1e-3)
+
+
+def test_v_equal_m_and_empty_components(rng):
+    obs = rng.normal(size=(3, 5, 2))
+    p0 = hmm.init_paper(obs, 3)  # one sample per cluster: covariances entirely floored
+    new, ll = hmm.baum_welch(p0, obs, n_iter=10)
+    _check_em_invariants(p0, new, ll, 5)
+    # A component far from every frame gets no responsibility but stays finite.
+    far = p0.replace(means=p0.means.at[:, 2].set(1e4))
+    new, ll = hmm.baum_welch(far, obs, n_iter=5)
+    _check_em_invariants(far, new, ll, 5)
+    np.testing.assert_allclose(new.means[:, 2], 1e4)
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    v=st.integers(2, 6),
+    m=st.integers(1, 2),
+    near_constant=st.booleans(),
+    duplicate=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_em_property_sweep(v, m, near_constant, duplicate, seed):
+    rng = np.random.default_rng(seed)
+    t, d = 5, 3
+    obs = rng.normal(size=(max(v, m), t, d)) + np.arange(t)[:, None]
+    if near_constant:
+        obs[..., 1] = 3.0 + 1e-6 * rng.normal(size=obs.shape[:-1])
+    if duplicate:
+        obs[1:] = obs[0]
+    p0 = hmm.init_paper(obs, m)
+    new, ll = hmm.baum_welch(p0, obs, n_iter=6)
+    _check_em_invariants(p0, new, ll, t)
+    assert np.all(np.isfinite(np.asarray(hmm.log_likelihood(new, obs))))
+
+
+def _exhaustive_cost(x, m):
+    v = len(x)
+    sizes = [len(c) for c in np.array_split(np.arange(v), m)]
+    base = np.repeat(np.arange(m), sizes)
+    best = np.inf
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    for perm in set(itertools.permutations(base)):
+        lab = np.array(perm)
+        best = min(best, 0.5 * d[lab[:, None] == lab[None]].sum())
+    return best
+
+
+def test_equal_size_clustering_near_optimal(rng):
+    ratios = []
+    for trial in range(12):
+        v, m = [(6, 2), (7, 2), (8, 2), (9, 3), (8, 3)][trial % 5]
+        x = rng.normal(size=(v, 2)) + (rng.integers(0, 3, v)[:, None] * 3.0)
+        lab = np.asarray(hmm.equal_size_clusters(jnp.asarray(x, jnp.float32), m))
+        counts = np.bincount(lab, minlength=m)
+        assert counts.max() - counts.min() <= 1
+        got = float(hinit.cluster_cost(jnp.asarray(x), jnp.asarray(lab), m))
+        ratios.append(got / _exhaustive_cost(x, m))
+    ratios = np.array(ratios)
+    assert ratios.min() >= 1 - 1e-5  # can never beat the optimum
+    assert ratios.max() <= 1.02, ratios
+    assert np.mean(ratios <= 1 + 1e-5) >= 0.75, ratios
+
+
+def test_init_paper_fig8_layout(rng):
+    """Fig. 8: D=2, M=3, V=15: three well-separated groups are recovered at every segment."""
+    centers = np.array([[0, 0], [10, 0], [0, 10]], float)
+    obs = np.stack([centers[np.repeat(np.arange(3), 5)] + 0.1 * rng.normal(size=(15, 2)) for _ in range(4)], 1)
+    p = hmm.init_paper(obs, 3)
+    pi, a, w, mu, cov = [np.asarray(z) for z in hmm.to_probs(p)]
+    np.testing.assert_allclose(pi, np.eye(4)[0])
+    np.testing.assert_allclose(w, 1 / 3, rtol=1e-6)
+    for t in range(4):
+        found = sorted(map(tuple, np.round(mu[t])))
+        assert found == sorted(map(tuple, centers))
+    assert np.all(a[~hmm.band_mask(4, 2)] == 0)
+
+
+def test_init_left_to_right_ragged(rng):
+    obs = rng.normal(size=(2, 10, 12, 3)) + np.linspace(0, 6, 12)[:, None]
+    lengths = rng.integers(6, 13, size=(2, 10))
+    p = hmm.init_left_to_right(obs, lengths, 4, 2, jax.random.key(0))
+    assert p.batch_shape == (2,) and p.n_states == 4
+    new, ll = hmm.baum_welch(p, obs, lengths, n_iter=8)
+    _check_em_invariants(p, new, ll, 4)
+    with pytest.raises(ValueError, match="at least N=8 frames"):
+        hmm.init_left_to_right(obs, lengths, 8, 2, jax.random.key(0))
+
+
+def test_gradient_fit_reaches_baum_welch(rng):
+    obs = rng.normal(size=(15, 6, 2)) + np.linspace(0, 4, 6)[:, None]
+    p0 = hmm.init_paper(obs, 2)
+    bw, ll_bw = hmm.baum_welch(p0, obs, n_iter=50)
+    gd, ll_gd = hmm.fit_gradient(p0, obs, n_steps=600, learning_rate=0.03)
+    final_bw = float(hmm.log_likelihood(bw, obs).sum())
+    final_gd = float(hmm.log_likelihood(gd, obs).sum())
+    assert final_gd > float(ll_gd[0])  # it learned something
+    # Both are local optimisers of the same objective from the same start; allow 2 % of
+    # the starting gap for the slower first-order method.
+    gap = final_bw - float(ll_bw[0])
+    assert final_gd >= final_bw - 0.02 * abs(gap) - 1.0, (final_gd, final_bw)
+    assert np.all(np.asarray(hmm.to_probs(gd)[1])[~hmm.band_mask(6, 2)] == 0)
+
+
+def test_baum_welch_no_recompile(rng):
+    obs = rng.normal(size=(4, 6, 5, 2))
+    p0 = hmm.init_paper(obs, 2)
+    hmm.baum_welch(p0, obs, n_iter=3)
+    before = learning._baum_welch_jit._cache_size()
+    p1 = hmm.init_paper(obs + 1.0, 2)
+    hmm.baum_welch(p1, obs + 1.0, n_iter=3, cov_floor=0.01)
+    assert learning._baum_welch_jit._cache_size() == before
+
+
+def test_tol_freezes_converged_models(rng):
+    obs = rng.normal(size=(10, 5, 2))
+    p0 = hmm.init_paper(obs, 2)
+    _, ll = hmm.baum_welch(p0, obs, n_iter=40, tol=1e-2)
+    ll = np.asarray(ll)
+    assert ll[-1] == ll[-2]  # frozen once converged
+
+
+def test_learning_bad_inputs(rng):
+    obs = rng.normal(size=(4, 5, 2))
+    p0 = hmm.init_paper(obs, 2)
+    with pytest.raises(ValueError, match="at least M=5 training sequences"):
+        hmm.init_paper(obs, 5)
+    with pytest.raises(ValueError, match="n_mix"):
+        hmm.init_paper(obs, 0)
+    with pytest.raises(ValueError, match="rank"):
+        hmm.baum_welch(p0, obs[0], n_iter=2)
+    with pytest.raises(ValueError, match="n_iter"):
+        hmm.baum_welch(p0, obs, n_iter=0)
+    with pytest.raises(ValueError, match="cov_floor"):
+        hmm.baum_welch(p0, obs, n_iter=2, cov_floor=0.0)
+    bad = obs.copy()
+    bad[0, 0, 0] = np.inf
+    with pytest.raises(ValueError, match="NaN/inf"):
+        hmm.baum_welch(p0, bad, n_iter=2)
+    with pytest.raises(ValueError, match="NaN/inf"):
+        hmm.init_paper(bad, 2)
