@@ -1,0 +1,177 @@
+"""Paper-scale HMM workload: danceestim vs dynamax vs hmmlearn, in one process.
+
+Workload: fit 12 left-to-right GMM-HMMs (N = 10, M = 3, full covariance, D = 6, T = 10,
+V = 15, 20 EM iterations) and score 10,000 windows against all 12 models.
+
+Prints a table and writes JSON (``--out``, default ``results/bench_hmm.json``): compile and run
+times (medians over ``--repeats``), ratios to each peer, and GFLOP/s against a measured
+float32 matmul peak. Each peer gets its strongest honest setup: dynamax as
+``jax.jit(jax.vmap(fit_em))`` over the 12 models; hmmlearn fitted with ``lengths``; hmmlearn's
+scoring is timed on a subset of windows (one ``score`` call per window and model) and scaled.
+
+Run: ``python benchmarks/hmm.py [--repeats 5] [--hmmlearn-windows 200]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from danceestim import hmm
+from danceestim.hmm import inference, learning
+
+K, N, M, D, T, V, ITERS, W = 12, 10, 3, 6, 10, 15, 20, 10_000
+
+
+def _median_run(fn, repeats):
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def _compile(jitted, *args, **kw):
+    t0 = time.perf_counter()
+    compiled = jitted.lower(*args, **kw).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def matmul_peak(repeats):
+    a = jnp.ones((2048, 2048), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    t = _median_run(lambda: f(a), repeats)
+    return 2 * 2048**3 / t / 1e9
+
+
+def flops():
+    tri = D * (D + 1) + 2 * D  # whitening FMAs (lower-triangular) + squared norm
+    score = W * K * T * N * M * tri + W * K * T * N * 3 * 4
+    e_step = V * T * N * M * tri + V * T * N * 3 * 8
+    m_step = V * T * N * M * (2 * D * D + 2 * D)
+    fit = K * ITERS * (e_step + m_step)
+    return fit, score
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--hmmlearn-windows", type=int, default=200)
+    ap.add_argument("--skip-hmmlearn", action="store_true")
+    ap.add_argument("--out", default="results/bench_hmm.json")
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    curve = 5 * np.sin(np.linspace(0, np.pi, T)[None, None, :, None] + rng.uniform(0, 6, (K, 1, 1, D)))
+    train = (curve + rng.normal(size=(K, V, T, D))).astype(np.float32)
+    windows = (curve[rng.integers(0, K, W), 0] + rng.normal(size=(W, T, D))).astype(np.float32)
+    p0 = hmm.init_paper(train, M)
+    start = [np.asarray(z, np.float64) for z in hmm.to_probs(p0)]
+    res = {"workload": dict(K=K, N=N, M=M, D=D, T=T, V=V, iters=ITERS, windows=W),
+           "machine": dict(platform=platform.platform(), jax=jax.__version__, devices=str(jax.devices()))}
+    rows = []
+
+    # ---------------------------------------------------------------- danceestim
+    trj = jnp.asarray(train)
+    fit_c, fit_compile = _compile(learning._baum_welch_jit, p0, trj, None, ITERS, None, learning.DEFAULT_COV_FLOOR)
+    fit_run = _median_run(lambda: fit_c(p0, trj, None, None, learning.DEFAULT_COV_FLOOR), args.repeats)
+    fitted, _ = fit_c(p0, trj, None, None, learning.DEFAULT_COV_FLOOR)
+    wj = jnp.asarray(windows)[:, None]
+    sc_c, sc_compile = _compile(inference._final_log_post_jit, fitted, wj, None)
+    sc_run = _median_run(lambda: sc_c(fitted, wj, None), args.repeats)
+    res["danceestim"] = dict(fit_compile_s=fit_compile, fit_run_s=fit_run, score_compile_s=sc_compile, score_run_s=sc_run)
+    rows.append(("danceestim", fit_compile, fit_run, sc_compile, sc_run))
+
+    # ---------------------------------------------------------------- dynamax
+    try:
+        from dynamax.hidden_markov_model import GaussianMixtureHMM
+
+        model = GaussianMixtureHMM(N, M, D)
+        plist = []
+        props = None
+        for k in range(K):
+            p, props = model.initialize(
+                initial_probs=jnp.asarray(start[0][k], jnp.float32),
+                transition_matrix=jnp.asarray(start[1][k], jnp.float32),
+                emission_weights=jnp.asarray(start[2][k], jnp.float32),
+                emission_means=jnp.asarray(start[3][k], jnp.float32),
+                emission_covariances=jnp.asarray(start[4][k], jnp.float32),
+            )
+            plist.append(p)
+        pstack = jax.tree.map(lambda *x: jnp.stack(x), *plist)
+        dfit = jax.jit(jax.vmap(lambda p, e: model.fit_em(p, props, e, num_iters=ITERS, verbose=False)))
+        dfit_c, d_compile = _compile(dfit, pstack, trj)
+        d_run = _median_run(lambda: dfit_c(pstack, trj), args.repeats)
+        dparams, _ = dfit_c(pstack, trj)
+        dscore = jax.jit(jax.vmap(lambda e: jax.vmap(lambda p: model.marginal_log_prob(p, e))(dparams)))
+        wj2 = jnp.asarray(windows)
+        ds_c, ds_compile = _compile(dscore, wj2)
+        ds_run = _median_run(lambda: ds_c(wj2), args.repeats)
+        res["dynamax"] = dict(fit_compile_s=d_compile, fit_run_s=d_run, score_compile_s=ds_compile, score_run_s=ds_run)
+        rows.append(("dynamax (jit(vmap))", d_compile, d_run, ds_compile, ds_run))
+    except Exception as exc:  # a peer failing must not hide our numbers
+        res["dynamax"] = {"error": repr(exc)}
+
+    # ---------------------------------------------------------------- hmmlearn
+    if not args.skip_hmmlearn:
+        from hmmlearn.hmm import GMMHMM
+
+        warnings.filterwarnings("ignore")
+        models = []
+        t0 = time.perf_counter()
+        for k in range(K):
+            g = GMMHMM(N, M, covariance_type="full", init_params="", params="stmcw", n_iter=ITERS, tol=-np.inf)
+            g.startprob_, g.transmat_, g.weights_, g.means_, g.covars_ = (z[k] for z in start)
+            g.fit(train[k].reshape(-1, D).astype(np.float64), lengths=[T] * V)
+            models.append(g)
+        h_fit = time.perf_counter() - t0
+        # hmmlearn's own fit leaves singular covariances (about 5 frames a component) and an
+        # all-zero final transition row, and then refuses to score; so its scoring is timed
+        # on our fitted parameters, which are valid for it.
+        ours = [np.asarray(z, np.float64) for z in hmm.to_probs(fitted)]
+        for k, g in enumerate(models):
+            g.startprob_, g.transmat_, g.weights_, g.means_, g.covars_ = (z[k] for z in ours)
+        nw = args.hmmlearn_windows
+        t0 = time.perf_counter()
+        for w in windows[:nw].astype(np.float64):
+            for g in models:
+                g.score(w)
+        h_score = (time.perf_counter() - t0) * W / nw
+        res["hmmlearn"] = dict(fit_run_s=h_fit, score_run_s=h_score, score_note=f"timed on {nw} windows, scaled to {W}")
+        rows.append(("hmmlearn", 0.0, h_fit, 0.0, h_score))
+
+    fit_f, score_f = flops()
+    peak = matmul_peak(args.repeats)
+    res["roofline"] = dict(fit_gflop=fit_f / 1e9, score_gflop=score_f / 1e9, matmul_peak_gflops=peak,
+                           fit_gflops=fit_f / fit_run / 1e9, score_gflops=score_f / sc_run / 1e9)
+    for name in ("dynamax", "hmmlearn"):
+        if name in res and "fit_run_s" in res[name]:
+            res[f"ratio_vs_{name}"] = dict(fit=res[name]["fit_run_s"] / fit_run, score=res[name]["score_run_s"] / sc_run)
+
+    print(f"{'engine':22s} {'fit compile s':>13s} {'fit run s':>10s} {'score compile s':>15s} {'score run s':>11s}")
+    for r in rows:
+        print(f"{r[0]:22s} {r[1]:13.3f} {r[2]:10.4f} {r[3]:15.3f} {r[4]:11.4f}")
+    for name in ("dynamax", "hmmlearn"):
+        if f"ratio_vs_{name}" in res:
+            rr = res[f"ratio_vs_{name}"]
+            print(f"speed-up vs {name}: fit {rr['fit']:.1f}x, score {rr['score']:.1f}x")
+    rf = res["roofline"]
+    print(f"roofline: fit {rf['fit_gflop']:.3f} GFLOP at {rf['fit_gflops']:.1f} GFLOP/s, score {rf['score_gflop']:.2f} GFLOP "
+          f"at {rf['score_gflops']:.1f} GFLOP/s; float32 matmul peak {peak:.0f} GFLOP/s")
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""What users run: the paper's experiment, sweeps, figures (see ``experiments.cli``)."""
