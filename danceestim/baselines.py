@@ -1,0 +1,194 @@
+"""The paper's comparison methods, on the instantaneous force/moment at the transition.
+
+* :class:`ThresholdRules` (after Kosuge et al., IROS 2003): production rules on force/moment
+  thresholds. For every previous step and each of its candidates, one rule "channel d lies in
+  [lo, hi]" learned from the training data: the interval is the candidate's central
+  ``coverage`` quantile range on the channel that best excludes the other candidates' training
+  samples, widened halfway to the nearest sample of another candidate (the class boundary).
+  STOP when no rule fires or several fire.
+* :class:`NeuralNetwork` (after Hirata et al., ROBIO 2005): an MLP (optax, Adam) from the
+  standardised instantaneous F/T vector plus the previous step (one-hot) to the next step,
+  softmax masked to the candidates; validation split, early stopping (best validation epoch),
+  a small search over width and learning rate on the training split only; the kappa STOP rule
+  on the output probabilities.
+
+Both share :class:`~danceestim.estimator.StepEstimator`'s ``fit(dataset)`` / ``predict(dataset)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from danceestim.data import Dataset, Transitions
+from danceestim.estimator import check_kappa, decide
+from danceestim.features import extract_instant
+from danceestim.knowledge import Step, candidate_table, successors
+
+__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig"]
+
+
+class ThresholdRules:
+    name = "rules"
+
+    def __init__(self, *, t_instant: float = 0.02, coverage: float = 0.9):
+        if not 0 < coverage <= 1:
+            raise ValueError(f"coverage must lie in (0, 1], got {coverage}")
+        self.t_instant, self.coverage = t_instant, coverage
+        self.rules: dict[int, list[tuple[int, float, float]]] | None = None
+
+    def fit(self, dataset: Dataset) -> "ThresholdRules":
+        table = dataset.transitions()
+        x = extract_instant(dataset, table, t_instant=self.t_instant)
+        q = (1 - self.coverage) / 2
+        self.rules = {}
+        for s in Step:
+            rules = []
+            for n in successors(s):
+                own = x[(table.prev == s) & (table.next == n)]
+                other = x[(table.prev == s) & (table.next != n)]
+                if len(own) == 0:
+                    raise ValueError(f"no training samples for {s.name}->{n.name}")
+                a, b = np.quantile(own, q, axis=0), np.quantile(own, 1 - q, axis=0)
+                if len(other):
+                    excl = np.mean((other < a) | (other > b), axis=0)
+                    spread = x[table.prev == s].std(0) + 1e-9
+                    below = np.where(other < a, other, -np.inf).max(0)
+                    above = np.where(other > b, other, np.inf).min(0)
+                    gap = np.minimum(a - below, above - b) / spread  # margin to the nearest other
+                    d = int(np.lexsort((-np.minimum(gap, 1e6), -excl))[0])  # most exclusive, then widest
+                    # thresholds halfway to the nearest other candidate's samples
+                    lo = (a[d] + below[d]) / 2 if np.isfinite(below[d]) else -np.inf
+                    hi = (b[d] + above[d]) / 2 if np.isfinite(above[d]) else np.inf
+                else:
+                    d, lo, hi = 0, -np.inf, np.inf
+                rules.append((d, float(lo), float(hi)))
+            self.rules[int(s)] = rules
+        return self
+
+    def predict(self, dataset: Dataset, table: Transitions | None = None) -> np.ndarray:
+        if self.rules is None:
+            raise ValueError("ThresholdRules is not fitted: call fit() first")
+        table = dataset.transitions() if table is None else table
+        x = extract_instant(dataset, table, t_instant=self.t_instant)
+        out = np.full(len(table), -1, np.int32)
+        for i, (p, xi) in enumerate(zip(table.prev, x)):
+            fired = [n for n, (d, lo, hi) in zip(successors(int(p)), self.rules[int(p)]) if lo <= xi[d] <= hi]
+            if len(fired) == 1:
+                out[i] = int(fired[0])
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class NNConfig:
+    widths: tuple[int, ...] = (16, 64)
+    learning_rates: tuple[float, ...] = (1e-3, 1e-2)
+    epochs: int = 400
+    val_fraction: float = 0.25
+    kappa: float = 1.5
+    t_instant: float = 0.02
+    seed: int = 0
+
+
+def _mlp_init(key, n_in, width, n_out):
+    k1, k2 = jax.random.split(key)
+    return {
+        "w1": jax.random.normal(k1, (n_in, width)) * jnp.sqrt(2.0 / n_in), "b1": jnp.zeros(width),
+        "w2": jax.random.normal(k2, (width, width)) * jnp.sqrt(2.0 / width), "b2": jnp.zeros(width),
+        "w3": jnp.zeros((width, n_out)), "b3": jnp.zeros(n_out),
+    }
+
+
+def _mlp(p, x):
+    h = jax.nn.relu(x @ p["w1"] + p["b1"])
+    h = jax.nn.relu(h @ p["w2"] + p["b2"])
+    return h @ p["w3"] + p["b3"]
+
+
+def _masked_logp(p, x, mask):
+    return jax.nn.log_softmax(jnp.where(mask, _mlp(p, x), -1e9), axis=-1)
+
+
+@partial(jax.jit, static_argnames=("epochs", "width"))
+def _train(key, x, y, mask, xv, yv, maskv, lr, epochs, width):
+    p = _mlp_init(key, x.shape[1], width, mask.shape[1])
+    opt = optax.adam(lr)
+
+    def loss(p, x, y, m):
+        return -jnp.mean(jnp.take_along_axis(_masked_logp(p, x, m), y[:, None], 1))
+
+    def step(carry, _):
+        p, s, best, best_loss = carry
+        g = jax.grad(loss)(p, x, y, mask)
+        u, s = opt.update(g, s, p)
+        p = optax.apply_updates(p, u)
+        vl = loss(p, xv, yv, maskv)
+        better = vl < best_loss
+        best = jax.tree.map(lambda a, b: jnp.where(better, a, b), p, best)
+        return (p, s, best, jnp.minimum(vl, best_loss)), vl
+
+    (_, _, best, best_loss), _ = jax.lax.scan(step, (p, opt.init(p), p, jnp.inf), None, length=epochs)
+    return best, best_loss
+
+
+class NeuralNetwork:
+    name = "nn"
+
+    def __init__(self, config: NNConfig | None = None, **overrides):
+        self.config = dataclasses.replace(config or NNConfig(), **overrides)
+        check_kappa(self.config.kappa)
+        self.params = None
+
+    def _inputs(self, dataset, table):
+        x = extract_instant(dataset, table, t_instant=self.config.t_instant)
+        return np.concatenate([x, np.eye(len(Step), dtype=np.float32)[table.prev]], 1)
+
+    def fit(self, dataset: Dataset) -> "NeuralNetwork":
+        c = self.config
+        table = dataset.transitions()
+        x = self._inputs(dataset, table)
+        self.mean, self.std = x.mean(0), x.std(0) + 1e-6
+        self.mean[-len(Step):], self.std[-len(Step):] = 0.0, 1.0  # one-hot stays as is
+        xs = (x - self.mean) / self.std
+        _, next_step, valid = candidate_table()
+        mask = np.zeros((len(table), len(Step)), bool)
+        rows = np.arange(len(table))[:, None]
+        for k in range(next_step.shape[1]):  # allowed successors only (padding columns skipped)
+            mask[rows[:, 0], next_step[table.prev, k]] |= valid[table.prev, k]
+        rng = np.random.default_rng(c.seed)
+        perm = rng.permutation(len(table))
+        n_val = max(1, int(round(c.val_fraction * len(table))))
+        va, tr = perm[:n_val], perm[n_val:]
+        best = None
+        key = jax.random.key(c.seed)
+        for width in c.widths:
+            for lr in c.learning_rates:
+                key, sub = jax.random.split(key)
+                p, vl = _train(sub, xs[tr], table.next[tr], mask[tr], xs[va], table.next[va], mask[va], lr, c.epochs, width)
+                if best is None or float(vl) < best[0]:
+                    best = (float(vl), p, width, lr)
+        self.val_loss, self.params, self.width, self.learning_rate = best
+        return self
+
+    def log_probs(self, dataset: Dataset, table: Transitions | None = None) -> np.ndarray:
+        if self.params is None:
+            raise ValueError("NeuralNetwork is not fitted: call fit() first")
+        table = dataset.transitions() if table is None else table
+        xs = (self._inputs(dataset, table) - self.mean) / self.std
+        _, next_step, valid = candidate_table()
+        lp = np.asarray(_mlp(self.params, jnp.asarray(xs)))  # [B, 5] logits
+        cand = next_step[table.prev]
+        out = np.where(valid[table.prev], np.take_along_axis(lp, cand, 1), -np.inf)
+        top = out.max(1, keepdims=True)
+        return out - top - np.log(np.sum(np.exp(out - top), 1, keepdims=True))  # log softmax over candidates
+
+    def predict(self, dataset: Dataset, table: Transitions | None = None, *, kappa=None) -> np.ndarray:
+        table = dataset.transitions() if table is None else table
+        kap = check_kappa(self.config.kappa if kappa is None else kappa)
+        lp = jnp.asarray(self.log_probs(dataset, table), jnp.float32)
+        return np.asarray(decide(lp, jnp.asarray(table.prev), jnp.float32(np.log(kap))))

@@ -1,0 +1,176 @@
+"""Step Estimator, baselines and metrics on synthetic windows (no mujoco)."""
+
+import numpy as np
+import pytest
+
+from danceestim import PAPER_SEQUENCES, STOP, WALTZ, Step, hmm, transition_index
+from danceestim.baselines import NeuralNetwork, ThresholdRules
+from danceestim.data import Dataset
+from danceestim.estimator import EstimatorConfig, StepEstimator, decide, evaluate
+from danceestim.features import extract_windows
+from danceestim.metrics import confusion, outcomes, summarize
+
+RATE = 100.0
+STEP_SAMPLES = 150
+
+
+def synthetic_dataset(rng, n_trials=6, noise=1.0, n_subjects=1):
+    """Dances of the paper sequences; before each boundary a transition-specific ramp."""
+    amps = np.random.default_rng(123).normal(scale=15.0, size=(len(WALTZ), 6))
+    seqs = list(PAPER_SEQUENCES.values())
+    dances = [(s, sub, tr) for sub in range(n_subjects) for s in seqs for tr in range(n_trials)]
+    k_max = max(len(s) for s in seqs)
+    s_max = (k_max + 1) * STEP_SAMPLES
+    forces = np.zeros((len(dances), s_max, 6), np.float32)
+    steps = -np.ones((len(dances), k_max), np.int32)
+    bounds = -np.ones((len(dances), k_max + 1), np.int32)
+    ramp = np.clip((np.arange(STEP_SAMPLES) - 60) / 90.0, 0, 1)
+    for r, (seq, sub, tr) in enumerate(dances):
+        steps[r, : len(seq)] = [int(s) for s in seq]
+        bounds[r, : len(seq) + 1] = np.arange(len(seq) + 1) * STEP_SAMPLES
+        for k in range(len(seq) - 1):
+            j = transition_index(seq[k], seq[k + 1])
+            a = amps[j] * (1 + 0.05 * rng.normal())
+            forces[r, k * STEP_SAMPLES:(k + 1) * STEP_SAMPLES] += ramp[:, None] * a
+        forces[r] += noise * rng.normal(size=forces[r].shape)
+    n_samples = np.array([(len(s) + 0) * STEP_SAMPLES for s, _, _ in dances], np.int32)
+    return Dataset(
+        forces=forces, n_samples=n_samples, steps=steps, boundaries=bounds,
+        subject=np.array([d[1] for d in dances], np.int32), trial=np.array([d[2] for d in dances], np.int32),
+        rate_hz=RATE, subject_names=tuple(f"S{i}" for i in range(n_subjects)), seed=0,
+    )
+
+
+def test_evaluator_known_answers():
+    lk = np.log(2.0)
+    valid = np.array([[True, True, True]])
+    # ratio exactly kappa -> STOP (the rule is strict ">")
+    assert int(evaluate(np.array([[np.log(2.0), 0.0, -5.0]]), valid, lk)[0]) == -1
+    assert int(evaluate(np.array([[np.log(2.01), 0.0, -5.0]]), valid, lk)[0]) == 0
+    # ties -> STOP, even at kappa = 1
+    assert int(evaluate(np.array([[1.0, 1.0, 0.0]]), valid, 0.0)[0]) == -1
+    # a single valid candidate is decided by the rules alone
+    assert int(evaluate(np.array([[-50.0, 9.0, 9.0]]), np.array([[True, False, False]]), lk)[0]) == 0
+    # everything impossible -> STOP, never NaN
+    assert int(evaluate(np.full((1, 3), -np.inf), valid, lk)[0]) == -1
+    # one impossible runner-up -> decided
+    assert int(evaluate(np.array([[-np.inf, -3.0, -np.inf]]), valid, lk)[0]) == 1
+    # decide maps candidate order to steps: after CCL the candidates are NT, ST, CCR
+    out = decide(np.array([[0.0, 5.0, 0.0]]), np.array([int(Step.CCL)]), lk)
+    assert int(out[0]) == int(Step.ST)
+
+
+def test_feature_extractor_against_loop(rng):
+    forces = rng.normal(size=(3, 500, 6)).astype(np.float32)
+    rollout = np.array([0, 2, 1, 2])
+    boundary = np.array([200, 480, 333, 100])
+    got = extract_windows(forces, np.array([500, 500, 500]), rollout, boundary,
+                          t_effective=0.37, n_segments=7, rate_hz=RATE, offset=0.02)
+    for b, (r, e) in enumerate(zip(rollout, boundary)):
+        end = e + 2
+        start = end - 37
+        edges = np.round(np.linspace(0, 37, 8)).astype(int)
+        for t in range(7):
+            seg = forces[r, start + edges[t]: start + edges[t + 1]]
+            np.testing.assert_allclose(got[b, t], seg.mean(0), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="does not fit"):
+        extract_windows(forces, np.array([500] * 3), np.array([0]), np.array([10]), t_effective=0.37, n_segments=7, rate_hz=RATE)
+    with pytest.raises(ValueError, match="window too short"):
+        extract_windows(forces, np.array([500] * 3), np.array([0]), np.array([400]), t_effective=0.03, n_segments=7, rate_hz=RATE)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    rng = np.random.default_rng(1)
+    train = synthetic_dataset(rng, n_trials=8)
+    test = synthetic_dataset(rng, n_trials=4)
+    est = StepEstimator(EstimatorConfig(n_segments=6, n_mix=2, t_effective=0.6, kappa=1.5, n_last=2)).fit(train)
+    return est, train, test
+
+
+def test_reference_probability_matches_direct(trained):
+    est, _, test = trained
+    table = test.transitions()
+    w = est.windows(test, table)
+    lp = est.reference_log_probs(table.prev, w)
+    for b in range(0, len(table), 7):
+        for k, nxt in enumerate(__import__("danceestim").successors(int(table.prev[b]))):
+            p = est.params[transition_index(int(table.prev[b]), nxt)]
+            ll = float(hmm.log_likelihood(p, w[b]))
+            post = np.asarray(hmm.final_state_posterior(p, w[b]), np.float64)
+            direct = ll + np.log(post[-2:].sum())
+            np.testing.assert_allclose(lp[b, k], direct, rtol=1e-5, atol=1e-4)
+    # many L at once equals one at a time
+    many = est.reference_log_probs(table.prev, w, n_last=[1, 2, 3])
+    np.testing.assert_allclose(many[1], lp, rtol=1e-6)
+
+
+def test_end_to_end_all_methods_succeed(trained):
+    est, train, test = trained
+    table = test.transitions()
+    methods = [est, ThresholdRules().fit(train), NeuralNetwork(epochs=200).fit(train)]
+    for m in methods:
+        s = summarize(m.predict(test), table)
+        assert s["transitions"] == len(table) == 4 * (8 + 4)
+        assert s["success"] + s["stop"] + s["mistake"] == s["transitions"]
+        assert s["rate_method1"] >= 90.0, (m.name, s)
+    w = est.windows(test, table)
+    kappas = [1.0, 2.0, 1e30]
+    grid = est.estimate(table.prev, w, kappa=kappas, n_last=[1, 2])
+    assert grid.shape == (2, 3, len(table))
+    for i, l_ in enumerate([1, 2]):
+        for j, k in enumerate(kappas):
+            np.testing.assert_array_equal(grid[i, j], est.estimate(table.prev, w, kappa=k, n_last=l_))
+    stops = (grid == int(STOP)).sum(-1)
+    assert np.all(np.diff(stops, axis=1) >= 0)  # a larger kappa never stops less
+
+
+def test_per_subject_fit_and_save_load(tmp_path):
+    rng = np.random.default_rng(2)
+    data = synthetic_dataset(rng, n_trials=5, n_subjects=2)
+    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5).fit(data, by_subject=True)
+    assert est.params.batch_shape == (2, 12)
+    table = data.transitions()
+    dec = est.predict(data)
+    est.save(tmp_path / "est.npz")
+    back = StepEstimator.load(tmp_path / "est.npz")
+    np.testing.assert_array_equal(back.predict(data), dec)
+    assert back.config == est.config
+    with pytest.raises(ValueError, match="pass subject"):
+        est.estimate(table.prev, est.windows(data, table))
+    with pytest.raises(ValueError, match="no models for subject"):
+        est.estimate(table.prev, est.windows(data, table), subject=7)
+
+
+def test_metrics_and_bad_inputs(trained):
+    est, _, test = trained
+    table = test.transitions()
+    truth = table.next
+    dec = truth.copy()
+    dec[0] = -1
+    first_seq = table.rollout == table.rollout[0]
+    s = summarize(dec, table)
+    assert s["stop"] == 1 and s["success"] == len(truth) - 1
+    assert s["successful_sequences"] == s["sequences"] - 1
+    assert confusion(dec, truth).sum() == len(truth) and confusion(dec, truth)[truth[0], -1] == 1
+    assert list(outcomes([1, -1, 2], [1, 1, 1])) == [0, 1, 2]
+    assert first_seq.sum() >= 4
+    w = est.windows(test, table)
+    with pytest.raises(ValueError, match="kappa must be >= 1"):
+        est.estimate(table.prev, w, kappa=0.5)
+    with pytest.raises(ValueError, match="L must be an integer"):
+        est.estimate(table.prev, w, n_last=99)
+    with pytest.raises(ValueError, match="windows must have shape"):
+        est.estimate(table.prev, w[:, :3])
+    bad = w.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        est.estimate(table.prev, bad)
+    with pytest.raises(ValueError, match="unknown previous step"):
+        est.estimate(np.full(len(w), 9), w)
+    with pytest.raises(ValueError, match="unknown step"):
+        est.estimate(["FOX"] * len(w), w)
+    with pytest.raises(ValueError, match="not fitted"):
+        StepEstimator().estimate(table.prev, w)
+    with pytest.raises(ValueError, match="kappa must be >= 1"):
+        StepEstimator(kappa=0.9)
