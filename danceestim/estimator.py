@@ -48,6 +48,9 @@ class EstimatorConfig:
     cov_floor: float = 1e-2
     n_iter: int = 20
     seed: int = 0  # only for init_left_to_right when N != T
+    discriminative_steps: int = 0  # > 0: MMI-style fine-tuning after Baum-Welch (beyond the paper)
+    discriminative_lr: float = 1e-2
+    discriminative_gen_weight: float = 1.0
 
     def validate(self) -> "EstimatorConfig":
         if self.n_segments < 1 or self.n_mix < 1 or self.n_iter < 1:
@@ -197,6 +200,15 @@ class StepEstimator:
             p0 = hmm.init_left_to_right(train, None, c.n_states, c.n_mix, jax.random.key(c.seed), cov_floor=c.cov_floor)
         params, ll = hmm.baum_welch(p0, train, n_iter=c.n_iter, cov_floor=c.cov_floor)
         self.params, self.train_loglik = params, np.asarray(ll)
+        self.discriminative_loss = None
+        if c.discriminative_steps > 0:
+            from danceestim.discriminative import fine_tune
+
+            self.params, loss = fine_tune(
+                params, train, n_last=c.n_last, n_steps=c.discriminative_steps, learning_rate=c.discriminative_lr,
+                cov_floor=c.cov_floor, gen_weight=c.discriminative_gen_weight,
+            )
+            self.discriminative_loss = np.asarray(loss)
         return self
 
     # ------------------------------------------------------------------ scoring

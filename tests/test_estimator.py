@@ -174,3 +174,15 @@ def test_metrics_and_bad_inputs(trained):
         StepEstimator().estimate(table.prev, w)
     with pytest.raises(ValueError, match="kappa must be >= 1"):
         StepEstimator(kappa=0.9)
+
+
+def test_discriminative_fine_tuning_improves_its_objective():
+    rng = np.random.default_rng(3)
+    train = synthetic_dataset(rng, n_trials=6, noise=6.0)  # overlapping leads
+    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, discriminative_steps=60).fit(train)
+    loss = est.discriminative_loss
+    assert loss.shape == (60,) and np.all(np.isfinite(loss))
+    assert loss[-1] < loss[0]
+    a = np.asarray(hmm.to_probs(est.params)[1])
+    assert np.all(a[:, ~hmm.band_mask(5, 2)] == 0)
+    assert np.all(np.isfinite(est.reference_log_probs(train.transitions().prev, est.windows(train, train.transitions()))[:, :2]))

@@ -39,10 +39,17 @@ class _Raw(NamedTuple):
 def _to_raw(params: HMMParams, scale, cov_floor) -> _Raw:
     d = params.n_features
     cov = params.chol @ jnp.swapaxes(params.chol, -1, -2)
-    # Remove the floor part so the round trip starts from the same covariance when possible.
-    rest = cov - cov_floor * jnp.diag(scale**2)
-    ok = jnp.all(jnp.linalg.eigvalsh(rest) > 0, axis=-1)
-    chol = jnp.where(ok[..., None, None], jnp.linalg.cholesky(jnp.where(ok[..., None, None], rest, cov)), params.chol)
+    floor = cov_floor * jnp.diag(scale**2)
+    # Remove the floor part so the round trip starts from the same covariance. A covariance
+    # sitting on the floor (an eigenvalue clipped by Baum-Welch) leaves a singular remainder:
+    # there, remove only half of it (a slightly wider start, but finite).
+    exact = jnp.linalg.cholesky(cov - floor)
+    half = jnp.linalg.cholesky(cov - 0.5 * floor)
+    tiny = jnp.finfo(cov.dtype).tiny ** 0.5
+    ok = jnp.all(jnp.isfinite(exact), axis=(-1, -2)) & jnp.all(jnp.diagonal(exact, axis1=-2, axis2=-1) > tiny, axis=-1)
+    chol = jnp.where(ok[..., None, None], exact, half)
+    ok_half = jnp.all(jnp.isfinite(chol), axis=(-1, -2)) & jnp.all(jnp.diagonal(chol, axis1=-2, axis2=-1) > tiny, axis=-1)
+    chol = jnp.where(ok_half[..., None, None], chol, params.chol)
     diag = jnp.diagonal(chol, axis1=-2, axis2=-1)
     raw = jnp.tril(chol, -1) + jnp.einsum("...i,ij->...ij", jnp.log(diag), jnp.eye(d, dtype=chol.dtype))
     fin = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)  # noqa: E731
