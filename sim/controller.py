@@ -1,0 +1,67 @@
+"""The dance-hold coupling and the robot's Motion Generator (CAST), for one world.
+
+Written against an array module ``xp`` (``jax.numpy`` in the MJX scan, ``numpy`` in the native
+loop) so both backends run the same equations.
+
+* ``coupling_wrench``: the leader's hands as a planar spring-damper between their rest pose
+  (``human.hand_target``) and the robot's hold point; the wrench is applied to the upper body
+  through ``xfrc_applied`` (force at the centre of mass plus ``r x F`` for the hold point).
+* ``motion_generator``: the robot follows its own step trajectory (feed-forward reference
+  velocity) with admittance to the measured force/moment: ``v = v_ref + R(yaw) f_h / c``,
+  ``omega = omega_ref + tau_h / c_rot``, where ``f_h = -f_sensor`` is the push the sensor
+  attributes to the partner (MuJoCo's force sensor reports the wrench the base exerts on the
+  upper body, opposite to an external push in steady state).
+"""
+
+from __future__ import annotations
+
+HOLD_OFFSET = 0.20  # m in front of the base centre (site "hold" in the MJCF)
+ROT_STIFFNESS_ARM = 0.04  # m^2: rotational arm stiffness = K * (0.2 m)^2 (hands 0.2 m off-centre)
+ADMITTANCE_LIN = 300.0  # N s/m: 30 N of lead gives 0.1 m/s of yielding
+ADMITTANCE_ROT = 40.0  # N m s/rad
+
+
+def hold_point(xp, pose):
+    """World position ``[2]`` of the hold point of a base pose ``(x, y, yaw)``."""
+    return xp.stack([pose[0] + HOLD_OFFSET * xp.cos(pose[2]), pose[1] + HOLD_OFFSET * xp.sin(pose[2])])
+
+
+def coupling_wrench(xp, hand_pose, hand_vel, base_pose, base_vel, stiffness, damping, upper_com):
+    """``xfrc_applied`` row ``[6]`` (force, torque at the upper body's centre of mass).
+
+    Args:
+        hand_pose, hand_vel: ``[3]`` rest pose/velocity the hands ask for (a follower pose).
+        base_pose, base_vel: ``[3]`` robot base ``qpos`` / ``qvel`` (x, y, yaw).
+        stiffness, damping: arm spring (N/m) and damper (N s/m).
+        upper_com: ``[3]`` world position of the upper body's centre of mass (``xipos``).
+    """
+    p_h = hold_point(xp, hand_pose)
+    p_r = hold_point(xp, base_pose)
+    # hold-point velocities: v + omega x r
+    r_h = p_h - hand_pose[:2]
+    r_r = p_r - base_pose[:2]
+    v_h = hand_vel[:2] + hand_vel[2] * xp.stack([-r_h[1], r_h[0]])
+    v_r = base_vel[:2] + base_vel[2] * xp.stack([-r_r[1], r_r[0]])
+    f = stiffness * (p_h - p_r) + damping * (v_h - v_r)
+    rot_k = stiffness * ROT_STIFFNESS_ARM
+    rot_c = damping * ROT_STIFFNESS_ARM
+    tau_z = rot_k * (hand_pose[2] - base_pose[2]) + rot_c * (hand_vel[2] - base_vel[2])
+    hold_z = HOLD_HEIGHT
+    r = xp.stack([p_r[0] - upper_com[0], p_r[1] - upper_com[1], hold_z - upper_com[2]])
+    force = xp.stack([f[0], f[1], 0.0 * f[0]])
+    torque = xp.cross(r, force) + xp.stack([0.0 * tau_z, 0.0 * tau_z, tau_z])
+    return xp.concatenate([force, torque])
+
+
+HOLD_HEIGHT = 1.40  # m: hold site height above the floor (MJCF: 0.15 + 0.45 + 0.80)
+
+
+def motion_generator(xp, ref_vel, sensor, base_pose):
+    """Velocity command ``[3]`` (world x, y, yaw rate) from the reference and the F/T reading."""
+    c, s = xp.cos(base_pose[2]), xp.sin(base_pose[2])
+    fx, fy = -sensor[0], -sensor[1]  # partner's push in the sensor (= base) frame
+    tau = -sensor[5]
+    vx = ref_vel[0] + (c * fx - s * fy) / ADMITTANCE_LIN
+    vy = ref_vel[1] + (s * fx + c * fy) / ADMITTANCE_LIN
+    wz = ref_vel[2] + tau / ADMITTANCE_ROT
+    return xp.stack([vx, vy, wz])

@@ -1,0 +1,238 @@
+"""Synthetic human leaders: subjects, their trial-to-trial variation, and their hand motion.
+
+A leader holds the robot's upper body in dance frame; his hands are a spring-damper (see
+``controller.coupling_wrench``) whose rest pose is where the follower should be, taken from the
+Knowledge trajectories, *plus the lead*: some ``lead_time`` before each step boundary the
+leader starts pushing (and, for turns, twisting) towards the next step. The push is
+``lead_gain`` newtons in the direction the next step starts moving, blended with a generic
+forward push by ``1 - distinctness`` (a vague lead), rotated by a per-trial direction error,
+scaled by a per-trial amplitude factor and shifted by a per-trial timing jitter. The whole
+hand trajectory also runs ``lag`` seconds ahead of (or behind) the music, drawn per trial.
+
+Parameter choices (physical reasoning, not tuned to any estimation method):
+
+* arm stiffness 1500 N/m and damping 120 N s/m: measured human arm endpoint stiffness in
+  relaxed posture is a few hundred to ~2000 N/m;
+* lead forces 10-40 N: ballroom leads are gentle; the paper's novice Fy at CCR transitions was
+  30-60 N *including* the robot's inertia, which this model adds through the physics;
+* experienced leaders (A, B) start leading ~0.3 s (about half a beat at 90 bpm) before the
+  boundary, with 10-15 % amplitude and 0.1-0.15 rad direction variation and 20-30 ms jitter;
+  the novice C leads later and weaker, with 40 % amplitude and 0.5 rad direction variation,
+  100 ms jitter and a less distinct lead (distinctness 0.5), so his instantaneous force at
+  the boundary overlaps between transitions while the time course over the window differs;
+* tempo 90 bpm (a slow waltz, 2 s a measure), trial std 1-4 bpm; sensor noise 0.5-1 N.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from danceestim.knowledge import (
+    STEP_GEOMETRY,
+    Step,
+    compose,
+    follower_pose,
+    measure_duration,
+    sequence_start_poses,
+    step_pose,
+)
+
+__all__ = ["Subject", "SUBJECTS", "sample_subjects", "TrialParams", "draw_trial", "hand_target", "reference_pose"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Subject:
+    """Parameters of a synthetic leader (units: s, N, rad, bpm)."""
+
+    name: str
+    lead_time: float = 0.30
+    lead_gain: float = 30.0
+    twist_gain: float = 6.0  # N m of yaw lead for turning steps
+    distinctness: float = 1.0
+    amp_std: float = 0.10
+    dir_std: float = 0.10
+    jitter_std: float = 0.02
+    lag_mean: float = 0.0
+    lag_std: float = 0.02
+    tempo_bpm: float = 90.0
+    tempo_std: float = 1.0
+    sensor_noise: float = 0.5
+    stiffness: float = 1500.0
+    damping: float = 120.0
+
+    def check(self) -> "Subject":
+        for f in dataclasses.fields(self):
+            if f.name == "name":
+                continue
+            v = getattr(self, f.name)
+            if not np.isfinite(v):
+                raise ValueError(f"subject {self.name}: {f.name} is not finite ({v})")
+            if f.name != "lag_mean" and v < 0:
+                raise ValueError(f"subject {self.name}: {f.name} must be >= 0, got {v}")
+        if not 0 <= self.distinctness <= 1:
+            raise ValueError(f"subject {self.name}: distinctness must lie in [0, 1]")
+        if self.lead_time <= 0 or self.tempo_bpm <= 0 or self.stiffness <= 0:
+            raise ValueError(f"subject {self.name}: lead_time, tempo_bpm and stiffness must be positive")
+        return self
+
+    def as_array(self) -> np.ndarray:
+        return np.array([getattr(self, f) for f in _FIELDS], np.float32)
+
+
+_FIELDS = [f.name for f in dataclasses.fields(Subject) if f.name != "name"]
+
+SUBJECTS: dict[str, Subject] = {
+    "A": Subject("A", lead_time=0.32, lead_gain=32.0, twist_gain=7.0, distinctness=1.0, amp_std=0.10,
+                 dir_std=0.10, jitter_std=0.02, lag_std=0.02, tempo_std=1.0, sensor_noise=0.5),
+    "B": Subject("B", lead_time=0.28, lead_gain=28.0, twist_gain=6.0, distinctness=0.9, amp_std=0.15,
+                 dir_std=0.15, jitter_std=0.03, lag_std=0.03, tempo_std=2.0, sensor_noise=0.5),
+    "C": Subject("C", lead_time=0.22, lead_gain=18.0, twist_gain=4.0, distinctness=0.5, amp_std=0.40,
+                 dir_std=0.50, jitter_std=0.10, lag_mean=0.05, lag_std=0.08, tempo_std=4.0, sensor_noise=1.0),
+}
+
+
+def sample_subjects(key, n: int, *, skill=None) -> list[Subject]:
+    """A population of ``n`` leaders; ``skill`` in [0, 1] (0 = novice like C, 1 = expert like A).
+
+    ``skill`` may be a scalar, an ``[n]`` array, or None (uniform in [0, 1]). Each subject gets
+    its own random variation around the skill-interpolated parameters (explicit ``key``).
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n}")
+    k_skill, k_var = jax.random.split(key)
+    if skill is None:
+        skill = np.asarray(jax.random.uniform(k_skill, (n,)))
+    skill = np.broadcast_to(np.asarray(skill, np.float64), (n,))
+    if np.any(~np.isfinite(skill)) or np.any((skill < 0) | (skill > 1)):
+        raise ValueError("skill must lie in [0, 1]")
+    lo, hi = SUBJECTS["C"], SUBJECTS["A"]
+    jitter = np.asarray(jax.random.normal(k_var, (n, len(_FIELDS))))
+    out = []
+    for i in range(n):
+        vals = {}
+        for j, f in enumerate(_FIELDS):
+            a, b = getattr(lo, f), getattr(hi, f)
+            v = a + skill[i] * (b - a)
+            if f not in ("stiffness", "damping", "tempo_bpm"):
+                v *= float(np.exp(0.1 * jitter[i, j]))  # +-10 % individual variation
+            vals[f] = float(v)
+        vals["distinctness"] = min(1.0, vals["distinctness"])
+        out.append(Subject(f"P{i:03d}", **vals).check())
+    return out
+
+
+class TrialParams(NamedTuple):
+    """Per-world (one dance) parameters, all arrays; the step plan is padded to ``K``."""
+
+    steps: jax.Array  # [K] int32 (padding repeats the last step)
+    start_times: jax.Array  # [K + 1] s (padding repeats the end time)
+    start_poses: jax.Array  # [K + 1, 3] leader pose at each step start
+    n_steps: jax.Array  # int32
+    lag: jax.Array  # s
+    lead_time: jax.Array
+    lead_amp: jax.Array  # [K + 1] N, per boundary (index k = boundary into step k)
+    lead_dir: jax.Array  # [K + 1, 2] unit push direction in the leader's start frame of step k
+    twist: jax.Array  # [K + 1] N m
+    jitter: jax.Array  # [K + 1] s
+    stiffness: jax.Array
+    damping: jax.Array
+    sensor_noise: jax.Array
+
+
+def _initial_direction(step: Step) -> np.ndarray:
+    g = STEP_GEOMETRY[step]
+    p = np.asarray(step_pose(int(step), 0.05))[:2]
+    return p / np.linalg.norm(p) if np.linalg.norm(p) > 0 else np.array([1.0, 0.0])
+
+
+_INIT_DIR = np.stack([_initial_direction(s) for s in Step]).astype(np.float32)  # [5, 2]
+_TURN_SIGN = np.sign([STEP_GEOMETRY[s].turn for s in Step]).astype(np.float32)
+_GENERIC_DIR = np.array([1.0, 0.0], np.float32)  # a vague lead: "go" forward
+
+
+def draw_trial(key, subject: Subject, steps: Sequence[int], k_max: int) -> TrialParams:
+    """Draw one trial's variation (tempo, lag, per-boundary lead) with an explicit key."""
+    s = subject
+    n = len(steps)
+    k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
+    tempo = s.tempo_bpm + s.tempo_std * float(jax.random.normal(k_tempo))
+    tempo = max(tempo, 0.5 * s.tempo_bpm)
+    dur = measure_duration(tempo)
+    padded = list(steps) + [steps[-1]] * (k_max - n)
+    starts = np.minimum(np.arange(k_max + 1), n) * dur
+    poses = sequence_start_poses(steps)
+    poses = np.concatenate([poses, np.repeat(poses[-1:], k_max - n, 0)])
+    nxt = np.array(padded + [padded[-1]], np.int64)  # step entered at boundary k
+    base_dir = s.distinctness * _INIT_DIR[nxt] + (1 - s.distinctness) * _GENERIC_DIR
+    base_dir /= np.linalg.norm(base_dir, axis=-1, keepdims=True)
+    ang = s.dir_std * np.asarray(jax.random.normal(k_dir, (k_max + 1,)))
+    c, sn = np.cos(ang), np.sin(ang)
+    lead_dir = np.stack([c * base_dir[:, 0] - sn * base_dir[:, 1], sn * base_dir[:, 0] + c * base_dir[:, 1]], -1)
+    amp = np.maximum(0.0, 1.0 + s.amp_std * np.asarray(jax.random.normal(k_amp, (k_max + 1,))))
+    valid_b = (np.arange(k_max + 1) >= 1) & (np.arange(k_max + 1) < n)  # real boundaries only
+    lead_amp = np.where(valid_b, s.lead_gain * amp, 0.0)
+    twist = np.where(valid_b, s.twist_gain * amp * _TURN_SIGN[nxt] * s.distinctness, 0.0)
+    jitter = s.jitter_std * np.asarray(jax.random.normal(k_jit, (k_max + 1,)))
+    lag = s.lag_mean + s.lag_std * float(jax.random.normal(k_lag))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return TrialParams(
+        steps=jnp.asarray(padded, jnp.int32), start_times=f32(starts), start_poses=f32(poses),
+        n_steps=jnp.asarray(n, jnp.int32), lag=f32(lag), lead_time=f32(s.lead_time), lead_amp=f32(lead_amp),
+        lead_dir=f32(lead_dir), twist=f32(twist), jitter=f32(jitter), stiffness=f32(s.stiffness),
+        damping=f32(s.damping), sensor_noise=f32(s.sensor_noise),
+    )
+
+
+def leader_pose(tp: TrialParams, t):
+    """The leader's planned world pose at time ``t`` (scalar, traceable)."""
+    k = jnp.clip(jnp.searchsorted(tp.start_times, t, side="right") - 1, 0, tp.steps.shape[0] - 1)
+    dur = jnp.maximum(tp.start_times[k + 1] - tp.start_times[k], 1e-6)
+    phase = jnp.where(k < tp.n_steps, (t - tp.start_times[k]) / dur, 1.0)
+    local = step_pose(tp.steps[k], jnp.clip(phase, 0.0, 1.0))
+    return compose(tp.start_poses[k], local)
+
+
+def reference_pose(tp: TrialParams, t):
+    """Where the follower (robot base) should be at time ``t``: ``[3]``."""
+    return follower_pose(leader_pose(tp, t))
+
+
+def _smooth(x):
+    x = jnp.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def lead_wrench(tp: TrialParams, t):
+    """The leader's intentional push ``(fx, fy, tau_z)`` in the world frame at time ``t``."""
+    bt = tp.start_times + tp.jitter  # boundary times as this leader times them
+    rise = _smooth((t - (bt - tp.lead_time)) / tp.lead_time)  # ramps up before the boundary
+    fall = 1.0 - _smooth((t - bt) / 0.25)  # released over 0.25 s after it
+    prof = rise * fall * tp.lead_amp  # [K + 1]
+    yaw = tp.start_poses[:, 2]  # leader heading at each boundary
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    dx, dy = tp.lead_dir[:, 0], tp.lead_dir[:, 1]
+    fx = jnp.sum(prof * (c * dx - s * dy))
+    fy = jnp.sum(prof * (s * dx + c * dy))
+    tz = jnp.sum(rise * fall * tp.twist)
+    return jnp.stack([fx, fy, tz])
+
+
+def hand_target(tp: TrialParams, t):
+    """Rest pose and velocity of the leader's hands (as the follower pose they ask for).
+
+    Returns ``(pose [3], vel [3])``: the follower pose at ``t + lag`` offset by the lead push
+    divided by the arm stiffness (so the spring alone transmits the lead to the robot).
+    """
+    def pose_at(tt):
+        ref = reference_pose(tp, tt + tp.lag)
+        lw = lead_wrench(tp, tt)
+        rot_stiff = tp.stiffness * 0.04  # N m/rad: the same arms 0.2 m from the centre
+        return ref + jnp.stack([lw[0] / tp.stiffness, lw[1] / tp.stiffness, lw[2] / rot_stiff])
+
+    pose, vel = jax.jvp(pose_at, (t,), (jnp.ones_like(t),))
+    return pose, vel
