@@ -52,10 +52,9 @@ def _control(xp, hand_pose, hand_vel, ref_vel, qpos, qvel, sensor, stiffness, da
     return wrench, ctrl
 
 
-def _rollout_one(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: int):
+def _rollout_one(m, tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: int):
     from mujoco import mjx
 
-    m = mjx_model()
     upper = ids()["upper"]
     dt = m.opt.timestep
     d = mjx.make_data(m)
@@ -83,8 +82,9 @@ def _rollout_one(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: i
 
 
 @partial(jax.jit, static_argnames=("n_blocks", "decimate"))
-def _rollout_batch(tps, keys, n_blocks, decimate):
-    return jax.vmap(partial(_rollout_one, n_blocks=n_blocks, decimate=decimate))(tps, keys)
+def _rollout_batch(m, tps, keys, n_blocks, decimate):
+    """``m``: the MJX model, passed as data (made outside any trace), shared by all worlds."""
+    return jax.vmap(partial(_rollout_one, n_blocks=n_blocks, decimate=decimate), in_axes=(None, 0, 0))(m, tps, keys)
 
 
 def _rollout_native(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: int) -> np.ndarray:
@@ -202,7 +202,7 @@ def simulate(subjects, sequences, n_trials: int, *, key, backend: str = "mjx", d
             pad = idx + [idx[-1]] * (min(chunk_size, r) - len(idx))
             batch = jax.tree.map(lambda *x: jnp.stack(x), *[tps[i] for i in pad])
             keys = jnp.stack([noise_keys[i] for i in pad])
-            out = np.asarray(_rollout_batch(batch, keys, n_blocks, int(decimate)))
+            out = np.asarray(_rollout_batch(mjx_model(), batch, keys, n_blocks, int(decimate)))
             forces[idx] = out[: len(idx)]
         else:
             forces[idx[0]] = _rollout_native(tps[idx[0]], noise_keys[idx[0]], n_blocks=n_blocks, decimate=int(decimate))
