@@ -32,7 +32,7 @@ from danceestim.knowledge import check_sequence, follower_pose
 from sim import controller, human
 from sim.model import ids, mj_model, mjx_model
 
-__all__ = ["simulate", "World", "plan_worlds"]
+__all__ = ["simulate", "plan_worlds", "run_worlds"]
 
 TAIL_S = 0.5  # seconds simulated after the last step ends
 BUCKET_S = 2.0  # padded dance length is rounded up to a multiple of this (fewer compiles)
@@ -43,6 +43,9 @@ def _targets(tp: human.TrialParams, t):
     hand_pose, hand_vel = human.hand_target(tp, t)
     _, ref_vel = jax.jvp(lambda tt: human.reference_pose(tp, tt), (t,), (jnp.ones_like(t),))
     return hand_pose, hand_vel, ref_vel
+
+
+_targets_over_time = jax.jit(jax.vmap(_targets, in_axes=(None, 0)))
 
 
 def _control(xp, hand_pose, hand_vel, ref_vel, qpos, qvel, sensor, stiffness, damping):
@@ -87,6 +90,45 @@ def _rollout_batch(m, tps, keys, n_blocks, decimate):
     return jax.vmap(partial(_rollout_one, n_blocks=n_blocks, decimate=decimate), in_axes=(None, 0, 0))(m, tps, keys)
 
 
+LOCAL_BATCH = 128  # worlds per vmapped group inside a device (lax.map): keeps the state in cache
+
+
+def _sharded_runner(n_blocks: int, decimate: int):
+    """``shard_map`` over the host's devices (``--xla_force_host_platform_device_count``)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+    mesh = Mesh(np.array(jax.devices()), ("w",))
+    one = partial(_rollout_one, n_blocks=n_blocks, decimate=decimate)
+
+    def local(m, tps, keys):
+        return lax.map(lambda a: one(m, a[0], a[1]), (tps, keys), batch_size=LOCAL_BATCH)
+
+    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P("w"), P("w")), out_specs=P("w"), check_vma=False))
+    rep, part = NamedSharding(mesh, P()), NamedSharding(mesh, P("w"))
+    return lambda m, tps, keys: fn(jax.device_put(m, rep), jax.device_put(tps, part), jax.device_put(keys, part))
+
+
+_RUNNERS: dict = {}
+
+
+def run_worlds(tps, keys, n_blocks: int, decimate: int):
+    """F/T of a batch of worlds ``[W, n_blocks, 6]`` on every host device available.
+
+    With several CPU devices (set ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+    before JAX starts; the CLI does) the worlds are split over them with ``shard_map``;
+    otherwise one ``jit(vmap)``.
+    """
+    m = mjx_model()
+    n_dev = jax.local_device_count()
+    w = jax.tree.leaves(tps)[0].shape[0]
+    if n_dev > 1 and w % n_dev == 0:
+        key = (n_blocks, decimate, n_dev)
+        if key not in _RUNNERS:
+            _RUNNERS[key] = _sharded_runner(n_blocks, decimate)
+        return _RUNNERS[key](m, tps, keys)
+    return _rollout_batch(m, tps, keys, n_blocks, decimate)
+
+
 def _rollout_native(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: int) -> np.ndarray:
     """The same rollout on plain MuJoCo (float64), one ``mj_step`` at a time."""
     import mujoco
@@ -96,7 +138,7 @@ def _rollout_native(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
     upper = ids(model)["upper"]
     n = n_blocks * decimate
     ts = jnp.arange(n, dtype=jnp.float32) * model.opt.timestep
-    hp, hv, rv = (np.asarray(a, np.float64) for a in jax.jit(jax.vmap(lambda t: _targets(tp, t)))(ts))
+    hp, hv, rv = (np.asarray(a, np.float64) for a in _targets_over_time(tp, ts))
     data.qpos[:3] = np.asarray(follower_pose(tp.start_poses[0]), np.float64)
     mujoco.mj_forward(model, data)
     k, c = float(tp.stiffness), float(tp.damping)
@@ -110,10 +152,6 @@ def _rollout_native(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
     out = out.reshape(n_blocks, decimate, 6).mean(1)
     noise = np.asarray(jax.random.normal(noise_key, out.shape, jnp.float32)) * float(tp.sensor_noise) / np.sqrt(decimate)
     return out + noise
-
-
-class World(tuple):
-    """(subject index, sequence index, trial)."""
 
 
 def _resolve_subjects(subjects) -> list[human.Subject]:
@@ -199,10 +237,12 @@ def simulate(subjects, sequences, n_trials: int, *, key, backend: str = "mjx", d
     for ch in chunks:
         idx = list(ch)
         if backend == "mjx":
-            pad = idx + [idx[-1]] * (min(chunk_size, r) - len(idx))
+            width = min(chunk_size, r)
+            width += (-width) % jax.local_device_count()  # split evenly over host devices
+            pad = idx + [idx[-1]] * (width - len(idx))
             batch = jax.tree.map(lambda *x: jnp.stack(x), *[tps[i] for i in pad])
             keys = jnp.stack([noise_keys[i] for i in pad])
-            out = np.asarray(_rollout_batch(mjx_model(), batch, keys, n_blocks, int(decimate)))
+            out = np.asarray(run_worlds(batch, keys, n_blocks, int(decimate)))
             forces[idx] = out[: len(idx)]
         else:
             forces[idx[0]] = _rollout_native(tps[idx[0]], noise_keys[idx[0]], n_blocks=n_blocks, decimate=int(decimate))

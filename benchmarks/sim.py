@@ -1,0 +1,133 @@
+"""Rollout throughput of the dance model: MJX vs mujoco.rollout (2 threads) vs a native loop.
+
+Physics steps per second (compile timed separately, medians over repeats) at several batch
+sizes, in one process. MJX runs the full closed loop (leader, coupling, Motion Generator,
+F/T recording decimated 10x). ``mujoco.rollout`` gets the same model with open-loop controls
+and ``xfrc_applied`` (the closed loop cannot be expressed as an open-loop control sequence),
+on 2 threads; the native loop is ``mj_step`` plus the same controller in Python, 1 thread.
+
+Run: ``python benchmarks/sim.py [--batches 1 256 1024 4096] [--steps 1000]``; writes
+``results/bench_sim.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+# Two host devices (one per core) so the MJX rollout can shard_map over them; must be set
+# before JAX starts.
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count()}").strip()
+
+# This file is benchmarks/sim.py: keep its folder off the path so "import sim" is the package.
+sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from danceestim import PAPER_SEQUENCES
+from sim import rollout as ro
+from sim.model import ids, mj_model, mjx_model
+
+
+def _median(fn, repeats):
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def bench_mjx(batch, steps, repeats, decimate=10):
+    _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, jax.random.key(0))
+    tp = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tps[0])
+    ks = jax.random.split(keys[0], batch)
+    m = mjx_model()
+    n_blocks = steps // decimate
+    # single device, one jit(vmap) (compile timed by lower().compile())
+    t0 = time.perf_counter()
+    compiled = ro._rollout_batch.lower(m, tp, ks, n_blocks, decimate).compile()
+    compile_1 = time.perf_counter() - t0
+    run_1 = _median(lambda: compiled(m, tp, ks), repeats)
+    # all host devices (shard_map + lax.map groups), as sim.simulate runs it
+    t0 = time.perf_counter()
+    jax.block_until_ready(ro.run_worlds(tp, ks, n_blocks, decimate))
+    first = time.perf_counter() - t0
+    run_all = _median(lambda: ro.run_worlds(tp, ks, n_blocks, decimate), repeats)
+    return compile_1, run_1, max(first - run_all, 0.0), run_all
+
+
+def bench_rollout(batch, steps, repeats, nthread=2):
+    m = mj_model()
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    spec = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
+    size = mujoco.mj_stateSize(m, spec)
+    rng = np.random.default_rng(0)
+    control = rng.normal(scale=0.1, size=(batch, steps, size))
+    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.zeros((batch, mujoco.mj_stateSize(m, full)))
+    with mj_rollout.Rollout(nthread=nthread) as r:
+        r.rollout(m, datas, state0, control, control_spec=spec)  # warm-up
+        run = _median(lambda: r.rollout(m, datas, state0, control, control_spec=spec), repeats)
+    return run
+
+
+def bench_native(steps, repeats):
+    _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, jax.random.key(0))
+    return _median(lambda: ro._rollout_native(tps[0], keys[0], n_blocks=steps // 10, decimate=10), repeats)
+
+
+def bench_native_physics(steps, repeats):
+    """A bare ``mj_step`` loop (open loop, no controller): the native physics cost alone."""
+    m = mj_model()
+    d = mujoco.MjData(m)
+
+    def loop():
+        for _ in range(steps):
+            d.ctrl[:] = 0.01
+            mujoco.mj_step(m, d)
+
+    return _median(loop, repeats)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 256, 1024, 4096])
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default="results/bench_sim.json")
+    args = ap.parse_args(argv)
+    rows = []
+    native = bench_native(args.steps, args.repeats)
+    native_sps = args.steps / native
+    native_phys_sps = args.steps / bench_native_physics(args.steps, args.repeats)
+    for b in args.batches:
+        c1, r1, c, r = bench_mjx(b, args.steps, args.repeats)
+        rr = bench_rollout(b, args.steps, args.repeats)
+        rows.append(dict(batch=b, mjx_compile_s=c, mjx_run_s=r, mjx_steps_per_s=b * args.steps / r,
+                         mjx_1dev_compile_s=c1, mjx_1dev_steps_per_s=b * args.steps / r1, devices=jax.local_device_count(),
+                         rollout2_run_s=rr, rollout2_steps_per_s=b * args.steps / rr,
+                         native_steps_per_s=native_sps, native_physics_steps_per_s=native_phys_sps, ratio_mjx_vs_rollout2=(b * args.steps / r) / (b * args.steps / rr)))
+        print(rows[-1], flush=True)
+    print(f"{'batch':>6s} {'MJX compile s':>13s} {'MJX steps/s':>12s} {'MJX 1-dev steps/s':>17s} {'rollout(2) steps/s':>18s} {'native steps/s':>14s} {'mj_step loop':>12s} {'MJX/rollout':>11s}")
+    for r in rows:
+        print(f"{r['batch']:6d} {r['mjx_compile_s']:13.2f} {r['mjx_steps_per_s']:12.3g} {r['mjx_1dev_steps_per_s']:17.3g} "
+              f"{r['rollout2_steps_per_s']:18.3g} {r['native_steps_per_s']:14.3g} {r['native_physics_steps_per_s']:12.3g} {r['ratio_mjx_vs_rollout2']:11.2f}")
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(dict(steps=args.steps, rows=rows, cpu_count=os.cpu_count(), jax=jax.__version__,
+                                   mujoco=mujoco.__version__), indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
