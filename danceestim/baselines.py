@@ -87,8 +87,8 @@ class ThresholdRules:
 @dataclasses.dataclass(frozen=True)
 class NNConfig:
     widths: tuple[int, ...] = (16, 64)
-    learning_rates: tuple[float, ...] = (1e-3, 1e-2)
-    epochs: int = 400
+    learning_rates: tuple[float, ...] = (3e-3, 1e-2)
+    epochs: int = 1500  # full-batch steps; the best validation epoch is kept (early stopping)
     val_fraction: float = 0.25
     kappa: float = 1.5
     t_instant: float = 0.02
@@ -96,11 +96,11 @@ class NNConfig:
 
 
 def _mlp_init(key, n_in, width, n_out):
-    k1, k2 = jax.random.split(key)
+    k1, k2, k3 = jax.random.split(key, 3)
     return {
         "w1": jax.random.normal(k1, (n_in, width)) * jnp.sqrt(2.0 / n_in), "b1": jnp.zeros(width),
         "w2": jax.random.normal(k2, (width, width)) * jnp.sqrt(2.0 / width), "b2": jnp.zeros(width),
-        "w3": jnp.zeros((width, n_out)), "b3": jnp.zeros(n_out),
+        "w3": jax.random.normal(k3, (width, n_out)) * 0.1 / jnp.sqrt(width), "b3": jnp.zeros(n_out),
     }
 
 

@@ -1,0 +1,272 @@
+"""Hyperparameter sweeps: kappa x L x M x N (= T) x T_effective, per subject; and skill.
+
+How the grid is computed (few compiled programs, one scoring pass per trained group):
+
+* kappa and L need no retraining: one forward pass gives the final-state posterior over all N
+  states, hence every L (reverse cumulative logsumexp), and the Evaluator is vectorised over
+  kappa. Every (kappa, L) cell of a trained model set comes from one call.
+* M is padded: a model with M < M_max components gets M_max - M extra components of weight
+  exactly zero, which Baum-Welch keeps at zero (no responsibility ever reaches them), so it is
+  the same model. All M values and all T_effective values of one T train together, all
+  subjects too: ``[n_teff x n_M, S, 12]`` models in one ``baum_welch`` call.
+* N = T changes the window shape, so each T is one group: ``len(n_segments)`` training
+  programs and as many scoring programs in all.
+
+Results are one tidy CSV (``cells.csv``), one row per (subject, kappa, L, M, N, T_effective),
+appended group by group with flush + fsync as groups finish. On restart the finished cells
+are read back and skipped; a group is only recomputed for its missing cells, which are then
+the only rows written: no cell is lost or written twice. Simulated data are cached in the
+output folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import itertools
+import json
+import os
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+import sim
+from danceestim import hmm
+from danceestim.data import Dataset
+from danceestim.estimator import StepEstimator, _gather_candidates, _score_tail, decide
+from danceestim.features import windows_for
+from danceestim.knowledge import PAPER_SEQUENCES
+from danceestim.metrics import summarize
+from experiments import figures
+from experiments.configs import SweepConfig, to_dict
+
+FIELDS = ["subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective", "success", "stop",
+          "mistake", "transitions", "sequences", "successful_sequences", "rate_method1", "rate_method2"]
+KEY_FIELDS = ("subject", "kappa", "n_last", "n_mix", "n_segments", "t_effective")
+
+
+def _cell_key(row) -> tuple:
+    return (str(row["subject"]), float(row["kappa"]), int(row["n_last"]), int(row["n_mix"]),
+            int(row["n_segments"]), round(float(row["t_effective"]), 6))
+
+
+def read_done(path: pathlib.Path) -> set:
+    """Keys of finished cells; a torn last line (interrupted write) is dropped from the file."""
+    if not path.exists():
+        return set()
+    text = path.read_text()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+        path.write_text(text)
+    rows = list(csv.DictReader(text.splitlines()))
+    return {_cell_key(r) for r in rows}
+
+
+class CellWriter:
+    def __init__(self, path: pathlib.Path):
+        self.path = path
+        new = not path.exists() or path.stat().st_size == 0
+        self.fh = open(path, "a", newline="")
+        self.w = csv.DictWriter(self.fh, fieldnames=FIELDS)
+        if new:
+            self.w.writeheader()
+            self._sync()
+
+    def write(self, rows):
+        self.w.writerows(rows)
+        self._sync()
+
+    def _sync(self):
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+
+    def close(self):
+        self.fh.close()
+
+
+def _cached_simulation(out: pathlib.Path, name: str, make) -> Dataset:
+    path = out / f"{name}.npz"
+    if path.exists():
+        return Dataset.load(path)
+    ds = make()
+    ds.save(path)
+    return ds
+
+
+def pad_mixtures(params: hmm.HMMParams, m_max: int) -> hmm.HMMParams:
+    """Add zero-weight components so every model has ``m_max`` (the same model)."""
+    extra = m_max - params.n_mix
+    if extra == 0:
+        return params
+    rep = lambda x, axis: jnp.concatenate([x] + [jnp.take(x, jnp.array([0]), axis=axis)] * extra, axis=axis)  # noqa: E731
+    ax_w = params.log_weights.ndim - 1
+    return params.replace(
+        log_weights=jnp.concatenate([params.log_weights, jnp.full(params.log_weights.shape[:-1] + (extra,), -jnp.inf, params.log_weights.dtype)], axis=ax_w),
+        means=rep(params.means, params.means.ndim - 2),
+        chol=rep(params.chol, params.chol.ndim - 3),
+    )
+
+
+def train_group(cfg: SweepConfig, train: Dataset, n_segments: int):
+    """Train every (T_effective, M) for one T, all subjects, in one baum_welch call.
+
+    Returns ``params`` with batch ``[n_teff, n_M, S, 12]`` and the subject ids.
+    """
+    table = train.transitions()
+    subs = tuple(int(s) for s in np.unique(table.subject))
+    per_teff = []
+    for te in cfg.t_effective:
+        est = StepEstimator(dataclasses.replace(cfg.hmm, n_segments=n_segments, n_states=None, t_effective=te))
+        sets = [est.training_set(train, table.select(table.subject == s)) for s in subs]
+        v = min(x.shape[1] for x in sets)
+        per_teff.append(np.stack([x[:, :v] for x in sets]))  # [S, 12, V, T, D]
+    v = min(x.shape[2] for x in per_teff)
+    data = np.stack([x[:, :, :v] for x in per_teff])  # [n_teff, S, 12, V, T, D]
+    m_max = max(cfg.n_mix)
+    inits = []
+    for m in cfg.n_mix:
+        p = hmm.init_paper(data, m, cov_floor=cfg.hmm.cov_floor)
+        inits.append(pad_mixtures(p, m_max))
+    p0 = jax.tree.map(lambda *x: jnp.stack(x, axis=1), *inits)  # [n_teff, n_M, S, 12]
+    obs = np.broadcast_to(data[:, None], (data.shape[0], len(cfg.n_mix)) + data.shape[1:])
+    params, _ = hmm.baum_welch(p0, obs, n_iter=cfg.hmm.n_iter, cov_floor=cfg.hmm.cov_floor)
+    return params, subs
+
+
+def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, subject_names, todo: set):
+    """All (kappa, L) cells of one trained group from one scoring pass per T_effective."""
+    table = test.transitions()
+    kappas = np.asarray(cfg.kappa, np.float64)
+    log_k = jnp.asarray(np.log(kappas), jnp.float32)
+    ls = [l for l in cfg.n_last if l <= n_segments]
+    rows = []
+    for i, te in enumerate(cfg.t_effective):
+        w = windows_for(test, table, t_effective=te, n_segments=n_segments)
+        tail = _score_tail(params[i], jnp.asarray(w))  # [B, n_M, S, 12, N]
+        pos = np.searchsorted(np.asarray(subs), table.subject)
+        tail = tail[jnp.arange(len(w)), :, jnp.asarray(pos)]  # [B, n_M, 12, N]
+        for j, m in enumerate(cfg.n_mix):
+            for l_ in ls:
+                lp = _gather_candidates(tail[:, j, :, l_ - 1], jnp.asarray(table.prev))
+                dec = np.asarray(jax.vmap(lambda k: decide(lp, jnp.asarray(table.prev), k))(log_k))  # [n_kappa, B]
+                for ki, kap in enumerate(kappas):
+                    for s in subs:
+                        name = subject_names[s]
+                        row = {"subject": name, "kappa": float(kap), "n_last": l_, "n_mix": m, "n_states": n_segments,
+                               "n_segments": n_segments, "t_effective": float(te)}
+                        if _cell_key(row) not in todo:
+                            continue
+                        sel = table.subject == s
+                        row.update(summarize(dec[ki][sel], table.select(sel)))
+                        rows.append(row)
+    return rows
+
+
+def run_sweep(cfg: SweepConfig, out, *, progress: bool = True) -> dict:
+    out = figures.ensure_dir(out)
+    (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+    t_start = time.perf_counter()
+    key = jax.random.key(cfg.seed)
+    k_train, k_test, k_pop = jax.random.split(key, 3)
+    s = cfg.sim
+    train = _cached_simulation(out, "train", lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.train_trials, key=k_train, decimate=s.decimate, progress=progress))
+    test = _cached_simulation(out, "test", lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.test_trials, key=k_test, decimate=s.decimate, progress=progress))
+    t_sim = time.perf_counter() - t_start
+    cells_path = out / "cells.csv"
+    done = read_done(cells_path)
+    all_keys = {
+        _cell_key({"subject": n, "kappa": k, "n_last": l_, "n_mix": m, "n_segments": t, "t_effective": te})
+        for n, k, l_, m, t, te in itertools.product(train.subject_names, cfg.kappa, cfg.n_last, cfg.n_mix, cfg.n_segments, cfg.t_effective)
+        if l_ <= t
+    }
+    writer = CellWriter(cells_path)
+    groups = list(cfg.n_segments)
+    n_compiled = 0
+    bar = tqdm(groups, desc="sweep groups (T)", disable=not progress)
+    for t in bar:
+        todo = {k for k in all_keys - done if k[4] == t}
+        if not todo:
+            continue
+        params, subs = train_group(cfg, train, t)
+        rows = score_group(cfg, test, params, subs, t, train.subject_names, todo)
+        writer.write(rows)
+        done |= {_cell_key(r) for r in rows}
+        n_compiled += 2
+    writer.close()
+    summary = {"cells": len(all_keys), "cells_done": len(done & all_keys), "groups": len(groups),
+               "compiled_programs_this_run": n_compiled, "simulate_s": t_sim, "total_s": time.perf_counter() - t_start}
+    if cfg.population > 0:
+        summary["population"] = run_population(cfg, out, k_pop, progress)
+    make_sweep_figures(cfg, out)
+    summary["total_s"] = time.perf_counter() - t_start
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def run_population(cfg: SweepConfig, out: pathlib.Path, key, progress: bool) -> dict:
+    """Success rate against skill for a sampled population, at the config's hyperparameters."""
+    k_sub, k_train, k_test = jax.random.split(key, 3)
+    skills = np.linspace(0.0, 1.0, cfg.population)
+    pop = sim.sample_subjects(k_sub, cfg.population, skill=skills)
+    n = cfg.population_trials
+    train = sim.simulate(pop, PAPER_SEQUENCES, n, key=k_train, decimate=cfg.sim.decimate, progress=progress)
+    test = sim.simulate(pop, PAPER_SEQUENCES, n, key=k_test, decimate=cfg.sim.decimate, progress=progress)
+    est = StepEstimator(cfg.hmm).fit(train, by_subject=True)
+    table = test.transitions()
+    dec = est.predict(test, table)
+    rows = []
+    for i, subj in enumerate(pop):
+        sel = table.subject == i
+        r = summarize(dec[sel], table.select(sel))
+        rows.append({"subject": subj.name, "skill": float(skills[i]), **r})
+    with open(out / "population.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    figures.skill_curve(out / "skill.png", skills, {"hmm": np.array([r["rate_method1"] for r in rows])})
+    return {"subjects": len(rows), "mean_rate_method1": float(np.mean([r["rate_method1"] for r in rows]))}
+
+
+def load_cells(path) -> list[dict]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:
+    rows = load_cells(out / "cells.csv")
+    if not rows:
+        return
+    num = lambda r, k: float(r[k])  # noqa: E731
+    subjects = sorted({r["subject"] for r in rows})
+    t_ref = cfg.hmm.n_segments if cfg.hmm.n_segments in cfg.n_segments else cfg.n_segments[-1]
+    te_ref = cfg.hmm.t_effective if cfg.hmm.t_effective in cfg.t_effective else cfg.t_effective[0]
+    m_ref = cfg.hmm.n_mix if cfg.hmm.n_mix in cfg.n_mix else cfg.n_mix[0]
+    l_ref = cfg.hmm.n_last if cfg.hmm.n_last in cfg.n_last else cfg.n_last[0]
+    k_ref = cfg.hmm.kappa if cfg.hmm.kappa in cfg.kappa else cfg.kappa[0]
+    for subj in subjects:
+        sr = [r for r in rows if r["subject"] == subj]
+        # kappa x L at the reference M, T, T_effective
+        mat = np.full((len(cfg.n_last), len(cfg.kappa)), np.nan)
+        for r in sr:
+            if int(r["n_mix"]) == m_ref and int(r["n_segments"]) == t_ref and abs(num(r, "t_effective") - te_ref) < 1e-9:
+                mat[cfg.n_last.index(int(r["n_last"])), list(cfg.kappa).index(num(r, "kappa"))] = num(r, "rate_method1")
+        figures.heatmap(out / f"heat_kappa_L_{subj}.png", mat, [f"{k:g}" for k in cfg.kappa], [str(l) for l in cfg.n_last],
+                        "kappa", "L", f"subject {subj}: M={m_ref}, N=T={t_ref}, T_eff={te_ref}s")
+        mat = np.full((len(cfg.n_segments), len(cfg.n_mix)), np.nan)
+        for r in sr:
+            if int(r["n_last"]) == l_ref and abs(num(r, "kappa") - k_ref) < 1e-9 and abs(num(r, "t_effective") - te_ref) < 1e-9:
+                mat[cfg.n_segments.index(int(r["n_segments"])), cfg.n_mix.index(int(r["n_mix"]))] = num(r, "rate_method1")
+        figures.heatmap(out / f"heat_M_N_{subj}.png", mat, [str(m) for m in cfg.n_mix], [str(t) for t in cfg.n_segments],
+                        "M", "N = T", f"subject {subj}: kappa={k_ref:g}, L={l_ref}, T_eff={te_ref}s")
+    curves = {}
+    for subj in subjects:
+        sr = [r for r in rows if r["subject"] == subj and int(r["n_mix"]) == m_ref and int(r["n_segments"]) == t_ref
+              and abs(num(r, "t_effective") - te_ref) < 1e-9 and int(r["n_last"]) == l_ref]
+        sr.sort(key=lambda r: num(r, "kappa"))
+        n = np.array([num(r, "transitions") for r in sr])
+        curves[f"{subj} (hmm)"] = (100 * np.array([num(r, "stop") for r in sr]) / n, 100 * np.array([num(r, "mistake") for r in sr]) / n)
+    figures.tradeoff(out / "tradeoff_stop_mistake.png", curves, "kappa from 1 (right-top) to large (STOP-heavy)")

@@ -1,0 +1,86 @@
+"""The experiments: CLI end to end on a tiny setting, sweep resume, notebook, bad arguments."""
+
+import csv
+import json
+import pathlib
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+from experiments import cli
+
+def _rows(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+TINY = ["--set", "sim.subjects=A,C", "--set", "sim.train_trials=3", "--set", "hmm.n_mix=1", "--set", "hmm.n_iter=3",
+        "--set", "nn.epochs=40", "--set", "nn.widths=8", "--set", "nn.learning_rates=0.01",
+        "--set", "discriminative_steps=3", "--no-progress"]
+
+
+def test_paper_cli_end_to_end(tmp_path, capsys):
+    out = tmp_path / "paper"
+    assert cli.main(["paper", "--out", str(out), "--seed", "4"] + TINY) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["version"] == 1 and set(res["results"]) == {"A", "C"}
+    for subj, by_method in res["results"].items():
+        assert set(by_method) == {"hmm", "hmm_mmi", "nn", "rules"}
+        for m, r in by_method.items():
+            # 15 trials x 8 transitions (sequence 1) + 15 x 4 (sequence 2); 30 dances
+            assert r["transitions"] == 15 * 8 + 15 * 4 == 180
+            assert r["success"] + r["stop"] + r["mistake"] == 180
+            assert r["sequences"] == 30
+            assert 0 <= r["rate_method1"] <= 100 and abs(r["rate_method1"] - 100 * r["success"] / 180) < 1e-9
+    for f in ["table1.csv", "table1.md", "table2.csv", "table2.md", "config.json", "fig11_A.png", "fig11_C.png", "fig12_13_fy.png"]:
+        assert (out / f).stat().st_size > 0, f
+    assert len(_rows(out / "table1.csv")) == 8
+    printed = capsys.readouterr().out
+    assert "Table II" in printed
+
+
+def test_bad_arguments(tmp_path, capsys):
+    assert cli.main(["paper", "--out", str(tmp_path), "--set", "hmm.nope=1"]) == 2
+    assert "unknown config key" in capsys.readouterr().err
+    assert cli.main(["paper", "--out", str(tmp_path), "--set", "hmm.kappa=0.5"]) == 2
+    assert "kappa must be >= 1" in capsys.readouterr().err
+    assert cli.main(["paper", "--out", str(tmp_path), "--set", "hmm.n_mix"]) == 2
+    assert "key=value" in capsys.readouterr().err
+    assert cli.main(["sweep", "--out", str(tmp_path), "--set", "sim.subjects=Z", "--no-progress"]) == 2
+    assert "unknown subject" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["dance"])
+
+
+SWEEP = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=2", "--set", "hmm.n_iter=3",
+         "--set", "kappa=1,2", "--set", "n_last=1,2", "--set", "n_mix=1,2", "--set", "n_segments=4,5",
+         "--set", "t_effective=0.3", "--no-progress"]
+
+
+def test_sweep_resumes_without_loss_or_duplicates(tmp_path):
+    out = tmp_path / "sweep"
+    assert cli.main(["sweep", "--out", str(out)] + SWEEP) == 0
+    full = _rows(out / "cells.csv")
+    assert len(full) == 2 * 2 * 2 * 2  # kappa x L x M x N, one subject, one T_effective
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cells"] == summary["cells_done"] == 16
+    # interrupt: drop the N=5 group and leave a torn half-line behind
+    lines = (out / "cells.csv").read_text().splitlines(keepends=True)
+    kept = [lines[0]] + [l for l in lines[1:] if ",5,5," not in l]
+    (out / "cells.csv").write_text("".join(kept) + "A,1.0,1,1,5,5,0.3,1")
+    assert cli.main(["sweep", "--out", str(out)] + SWEEP) == 0
+    again = _rows(out / "cells.csv")
+    keys = [(r["kappa"], r["n_last"], r["n_mix"], r["n_segments"]) for r in again]
+    assert len(keys) == len(set(keys)) == 16
+    assert sorted(map(str, again)) == sorted(map(str, full))  # same cells, same numbers
+    assert json.loads((out / "summary.json").read_text())["compiled_programs_this_run"] == 2  # only N=5 redone
+    for f in ["heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"]:
+        assert (out / f).exists()
+
+
+def test_notebook_runs():
+    path = pathlib.Path(__file__).parent.parent / "experiments" / "notebooks" / "parameter_study.ipynb"
+    nb = nbformat.read(path, as_version=4)
+    NotebookClient(nb, timeout=600, kernel_name="python3").execute()
+    assert any("rates" in "".join(c.get("source", "")) for c in nb.cells)
