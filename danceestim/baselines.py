@@ -10,7 +10,7 @@
   standardised instantaneous F/T vector plus the previous step (one-hot) to the next step,
   softmax masked to the candidates; validation split, early stopping (best validation epoch),
   a small search over width and learning rate on the training split only; the kappa STOP rule
-  on the output probabilities.
+  on the output probabilities, its kappa chosen on the same validation split (unless given).
 
 Both share :class:`~danceestim.estimator.StepEstimator`'s ``fit(dataset)`` / ``predict(dataset)``.
 """
@@ -90,7 +90,8 @@ class NNConfig:
     learning_rates: tuple[float, ...] = (3e-3, 1e-2)
     epochs: int = 1500  # full-batch steps; the best validation epoch is kept (early stopping)
     val_fraction: float = 0.25
-    kappa: float = 1.5
+    kappa: float | None = None  # None: chosen on the validation split from kappa_grid
+    kappa_grid: tuple[float, ...] = (1.0, 1.2, 1.5, 2.0, 3.0)
     t_instant: float = 0.02
     seed: int = 0
 
@@ -141,8 +142,11 @@ class NeuralNetwork:
 
     def __init__(self, config: NNConfig | None = None, **overrides):
         self.config = dataclasses.replace(config or NNConfig(), **overrides)
-        check_kappa(self.config.kappa)
+        if self.config.kappa is not None:
+            check_kappa(self.config.kappa)
+        check_kappa(self.config.kappa_grid)
         self.params = None
+        self.kappa = self.config.kappa
 
     def _inputs(self, dataset, table):
         x = extract_instant(dataset, table, t_instant=self.config.t_instant)
@@ -173,22 +177,39 @@ class NeuralNetwork:
                 if best is None or float(vl) < best[0]:
                     best = (float(vl), p, width, lr)
         self.val_loss, self.params, self.width, self.learning_rate = best
+        if c.kappa is None:
+            # The STOP threshold on this network's own probabilities, chosen like its width and
+            # learning rate: best validation success (ties: the larger, safer kappa).
+            lp = self._log_probs_std(xs[va], table.prev[va])
+            best_k, best_rate = None, -1.0
+            for k in sorted(c.kappa_grid):
+                dec = np.asarray(decide(jnp.asarray(lp, jnp.float32), jnp.asarray(table.prev[va]), jnp.float32(np.log(k))))
+                rate = float(np.mean(dec == table.next[va]))
+                if rate >= best_rate:
+                    best_k, best_rate = k, rate
+            self.kappa = float(best_k)
+        else:
+            self.kappa = float(c.kappa)
         return self
+
+    def _log_probs_std(self, xs, prev):
+        _, next_step, valid = candidate_table()
+        lp = np.asarray(_mlp(self.params, jnp.asarray(xs)))
+        out = np.where(valid[prev], np.take_along_axis(lp, next_step[prev], 1), -np.inf)
+        top = out.max(1, keepdims=True)
+        return out - top - np.log(np.sum(np.exp(out - top), 1, keepdims=True))  # log softmax over candidates
 
     def log_probs(self, dataset: Dataset, table: Transitions | None = None) -> np.ndarray:
         if self.params is None:
             raise ValueError("NeuralNetwork is not fitted: call fit() first")
         table = dataset.transitions() if table is None else table
         xs = (self._inputs(dataset, table) - self.mean) / self.std
-        _, next_step, valid = candidate_table()
-        lp = np.asarray(_mlp(self.params, jnp.asarray(xs)))  # [B, 5] logits
-        cand = next_step[table.prev]
-        out = np.where(valid[table.prev], np.take_along_axis(lp, cand, 1), -np.inf)
-        top = out.max(1, keepdims=True)
-        return out - top - np.log(np.sum(np.exp(out - top), 1, keepdims=True))  # log softmax over candidates
+        return self._log_probs_std(xs, table.prev)
 
     def predict(self, dataset: Dataset, table: Transitions | None = None, *, kappa=None) -> np.ndarray:
         table = dataset.transitions() if table is None else table
-        kap = check_kappa(self.config.kappa if kappa is None else kappa)
+        if self.params is None:
+            raise ValueError("NeuralNetwork is not fitted: call fit() first")
+        kap = check_kappa(self.kappa if kappa is None else kappa)
         lp = jnp.asarray(self.log_probs(dataset, table), jnp.float32)
         return np.asarray(decide(lp, jnp.asarray(table.prev), jnp.float32(np.log(kap))))

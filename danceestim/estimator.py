@@ -40,10 +40,10 @@ class EstimatorConfig:
 
     n_segments: int = 10  # T
     n_states: int | None = None  # N; None = T (the paper's initialisation)
-    n_mix: int = 2  # M
-    t_effective: float = 0.4  # seconds of data before the boundary
+    n_mix: int = 1  # M
+    t_effective: float = 1.0  # seconds of data before the boundary
     offset: float = 0.0  # window end relative to the boundary (s)
-    kappa: float = 1.5
+    kappa: float = 2.0
     n_last: int = 2  # L
     cov_floor: float = 1e-2
     n_iter: int = 20

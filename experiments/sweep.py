@@ -195,12 +195,14 @@ def run_sweep(cfg: SweepConfig, out, *, progress: bool = True) -> dict:
         rows = score_group(cfg, test, params, subs, t, train.subject_names, todo)
         writer.write(rows)
         done |= {_cell_key(r) for r in rows}
-        n_compiled += 2
+        n_compiled += len(cfg.n_mix) + 2  # init_paper per M, one baum_welch, one scoring pass
     writer.close()
     summary = {"cells": len(all_keys), "cells_done": len(done & all_keys), "groups": len(groups),
-               "compiled_programs_this_run": n_compiled, "simulate_s": t_sim, "total_s": time.perf_counter() - t_start}
+               "compiled_programs_this_run": n_compiled, "simulate_s": t_sim,
+               "grid_total_s": time.perf_counter() - t_start}  # simulation + every grid cell
     if cfg.population > 0:
         summary["population"] = run_population(cfg, out, k_pop, progress)
+    nn_tradeoff(cfg, train, test, out)
     make_sweep_figures(cfg, out)
     summary["total_s"] = time.perf_counter() - t_start
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -229,6 +231,29 @@ def run_population(cfg: SweepConfig, out: pathlib.Path, key, progress: bool) -> 
         w.writerows(rows)
     figures.skill_curve(out / "skill.png", skills, {"hmm": np.array([r["rate_method1"] for r in rows])})
     return {"subjects": len(rows), "mean_rate_method1": float(np.mean([r["rate_method1"] for r in rows]))}
+
+
+def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Path) -> None:
+    """The NN baseline's STOP/mistake trade-off over the same kappa values (``nn_tradeoff.csv``)."""
+    path = out / "nn_tradeoff.csv"
+    if path.exists():
+        return
+    from danceestim.baselines import NeuralNetwork
+
+    table = test.transitions()
+    rows = []
+    for s, name in enumerate(train.subject_names):
+        nn = NeuralNetwork(seed=s).fit(train.select(train.subject == s))
+        sel = table.subject == s
+        sub = table.select(sel)
+        for k in cfg.kappa:
+            rows.append({"subject": name, "method": "nn", "kappa": float(k), **summarize(nn.predict(test, sub, kappa=k), sub)})
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
 
 
 def load_cells(path) -> list[dict]:
@@ -269,4 +294,10 @@ def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:
         sr.sort(key=lambda r: num(r, "kappa"))
         n = np.array([num(r, "transitions") for r in sr])
         curves[f"{subj} (hmm)"] = (100 * np.array([num(r, "stop") for r in sr]) / n, 100 * np.array([num(r, "mistake") for r in sr]) / n)
-    figures.tradeoff(out / "tradeoff_stop_mistake.png", curves, "kappa from 1 (right-top) to large (STOP-heavy)")
+    if (out / "nn_tradeoff.csv").exists():
+        nn_rows = load_cells(out / "nn_tradeoff.csv")
+        for subj in subjects:
+            sr = sorted([r for r in nn_rows if r["subject"] == subj], key=lambda r: num(r, "kappa"))
+            n = np.array([num(r, "transitions") for r in sr])
+            curves[f"{subj} (nn)"] = (100 * np.array([num(r, "stop") for r in sr]) / n, 100 * np.array([num(r, "mistake") for r in sr]) / n)
+    figures.tradeoff(out / "tradeoff_stop_mistake.png", curves, "STOP vs mistakes as kappa grows (per subject and method)")

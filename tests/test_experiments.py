@@ -74,7 +74,7 @@ def test_sweep_resumes_without_loss_or_duplicates(tmp_path):
     keys = [(r["kappa"], r["n_last"], r["n_mix"], r["n_segments"]) for r in again]
     assert len(keys) == len(set(keys)) == 16
     assert sorted(map(str, again)) == sorted(map(str, full))  # same cells, same numbers
-    assert json.loads((out / "summary.json").read_text())["compiled_programs_this_run"] == 2  # only N=5 redone
+    assert json.loads((out / "summary.json").read_text())["compiled_programs_this_run"] == 4  # only N=5 redone
     for f in ["heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"]:
         assert (out / f).exists()
 
