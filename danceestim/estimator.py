@@ -38,13 +38,13 @@ FORMAT_VERSION = 1
 class EstimatorConfig:
     """Hyperparameters of the HMM step estimator (defaults: see README, "Defaults")."""
 
-    n_segments: int = 10  # T
+    n_segments: int = 8  # T
     n_states: int | None = None  # N; None = T (the paper's initialisation)
-    n_mix: int = 1  # M
-    t_effective: float = 1.0  # seconds of data before the boundary
+    n_mix: int = 2  # M
+    t_effective: float = 0.3  # seconds of data before the boundary
     offset: float = 0.0  # window end relative to the boundary (s)
     kappa: float = 2.0
-    n_last: int = 2  # L
+    n_last: int = 4  # L
     cov_floor: float = 1e-2
     n_iter: int = 20
     seed: int = 0  # only for init_left_to_right when N != T

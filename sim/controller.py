@@ -7,10 +7,13 @@ loop) so both backends run the same equations.
   (``human.hand_target``) and the robot's hold point; the wrench is applied to the upper body
   through ``xfrc_applied`` (force at the centre of mass plus ``r x F`` for the hold point).
 * ``motion_generator``: the robot follows its own step trajectory (feed-forward reference
-  velocity) with admittance to the measured force/moment: ``v = v_ref + R(yaw) f_h / c``,
-  ``omega = omega_ref + tau_h / c_rot``, where ``f_h = -f_sensor`` is the push the sensor
-  attributes to the partner (MuJoCo's force sensor reports the wrench the base exerts on the
-  upper body, opposite to an external push in steady state).
+  velocity plus a weak pull back to the reference pose, so yielding never accumulates into
+  drift) with admittance to the measured force/moment:
+  ``v = v_ref + k_p (p_ref - p) + R(yaw) f_h / c``, ``omega = omega_ref + k_p (yaw_ref - yaw)
+  + tau_h / c_rot``, where ``f_h = -f_sensor`` is the push the sensor attributes to the partner
+  (MuJoCo's force sensor reports the wrench the base exerts on the upper body, opposite to an
+  external push in steady state). A steady 30 N lead then offsets the robot by
+  30 / (c k_p) = 5 cm from its own plan.
 """
 
 from __future__ import annotations
@@ -19,6 +22,16 @@ HOLD_OFFSET = 0.20  # m in front of the base centre (site "hold" in the MJCF)
 ROT_STIFFNESS_ARM = 0.04  # m^2: rotational arm stiffness = K * (0.2 m)^2 (hands 0.2 m off-centre)
 ADMITTANCE_LIN = 300.0  # N s/m: 30 N of lead gives 0.1 m/s of yielding
 ADMITTANCE_ROT = 40.0  # N m s/rad
+TRACK_GAIN = 2.0  # 1/s: pull back to the reference pose (time constant 0.5 s)
+SENSOR_FILTER_TAU = 0.01  # s: first-order low-pass of the F/T reading fed to the admittance.
+# Without it the loop is unstable at 1 kHz: the reading includes the upper body's inertial
+# reaction (30 kg x acceleration), fed back one step late with gain kv * m_upper / (c * m) = 5.
+
+
+def filter_sensor(prev, reading, dt):
+    """One step of the F/T low-pass used by the Motion Generator (not by the recording)."""
+    alpha = dt / (SENSOR_FILTER_TAU + dt)
+    return prev + alpha * (reading - prev)
 
 
 def hold_point(xp, pose):
@@ -56,12 +69,13 @@ def coupling_wrench(xp, hand_pose, hand_vel, base_pose, base_vel, stiffness, dam
 HOLD_HEIGHT = 1.40  # m: hold site height above the floor (MJCF: 0.15 + 0.45 + 0.80)
 
 
-def motion_generator(xp, ref_vel, sensor, base_pose):
+def motion_generator(xp, ref_pose, ref_vel, sensor, base_pose):
     """Velocity command ``[3]`` (world x, y, yaw rate) from the reference and the F/T reading."""
     c, s = xp.cos(base_pose[2]), xp.sin(base_pose[2])
     fx, fy = -sensor[0], -sensor[1]  # partner's push in the sensor (= base) frame
     tau = -sensor[5]
-    vx = ref_vel[0] + (c * fx - s * fy) / ADMITTANCE_LIN
-    vy = ref_vel[1] + (s * fx + c * fy) / ADMITTANCE_LIN
-    wz = ref_vel[2] + tau / ADMITTANCE_ROT
+    err = ref_pose - base_pose
+    vx = ref_vel[0] + TRACK_GAIN * err[0] + (c * fx - s * fy) / ADMITTANCE_LIN
+    vy = ref_vel[1] + TRACK_GAIN * err[1] + (s * fx + c * fy) / ADMITTANCE_LIN
+    wz = ref_vel[2] + TRACK_GAIN * err[2] + tau / ADMITTANCE_ROT
     return xp.stack([vx, vy, wz])

@@ -41,17 +41,17 @@ UPPER_COM_Z = 1.25  # m: the upper body's centre of mass height (on the base axi
 
 def _targets(tp: human.TrialParams, t):
     hand_pose, hand_vel = human.hand_target(tp, t)
-    _, ref_vel = jax.jvp(lambda tt: human.reference_pose(tp, tt), (t,), (jnp.ones_like(t),))
-    return hand_pose, hand_vel, ref_vel
+    ref_pose, ref_vel = jax.jvp(lambda tt: human.reference_pose(tp, tt), (t,), (jnp.ones_like(t),))
+    return hand_pose, hand_vel, ref_pose, ref_vel
 
 
 _targets_over_time = jax.jit(jax.vmap(_targets, in_axes=(None, 0)))
 
 
-def _control(xp, hand_pose, hand_vel, ref_vel, qpos, qvel, sensor, stiffness, damping):
+def _control(xp, hand_pose, hand_vel, ref_pose, ref_vel, qpos, qvel, sensor, stiffness, damping):
     com = xp.stack([qpos[0], qpos[1], UPPER_COM_Z + 0.0 * qpos[0]])
     wrench = controller.coupling_wrench(xp, hand_pose, hand_vel, qpos[:3], qvel[:3], stiffness, damping, com)
-    ctrl = controller.motion_generator(xp, ref_vel, sensor, qpos[:3])
+    ctrl = controller.motion_generator(xp, ref_pose, ref_vel, sensor, qpos[:3])
     return wrench, ctrl
 
 
@@ -65,21 +65,23 @@ def _rollout_one(m, tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
     d = d.replace(qpos=d.qpos.at[:3].set(start))
     d = mjx.sensor_acc(m, mjx.forward(m, d))
 
-    def phys(d, i):
+    def phys(carry, i):
+        d, filt = carry
         t = i.astype(jnp.float32) * dt
-        hp, hv, rv = _targets(tp, t)
-        wrench, ctrl = _control(jnp, hp, hv, rv, d.qpos, d.qvel, d.sensordata[:6], tp.stiffness, tp.damping)
+        hp, hv, rp, rv = _targets(tp, t)
+        filt = controller.filter_sensor(filt, d.sensordata[:6], dt)
+        wrench, ctrl = _control(jnp, hp, hv, rp, rv, d.qpos, d.qvel, filt, tp.stiffness, tp.damping)
         d = d.replace(xfrc_applied=d.xfrc_applied.at[upper].set(wrench), ctrl=ctrl)
         d = mjx.forward(m, d)
         d = mjx.sensor_acc(m, d)
         d = mjx.euler(m, d)
-        return d, d.sensordata[:6]
+        return (d, filt), d.sensordata[:6]
 
-    def block(d, b):
-        d, s = lax.scan(phys, d, b * decimate + jnp.arange(decimate))
-        return d, jnp.mean(s, axis=0)
+    def block(carry, b):
+        carry, s = lax.scan(phys, carry, b * decimate + jnp.arange(decimate))
+        return carry, jnp.mean(s, axis=0)
 
-    _, out = lax.scan(block, d, jnp.arange(n_blocks))
+    _, out = lax.scan(block, (d, d.sensordata[:6]), jnp.arange(n_blocks))
     noise = jax.random.normal(noise_key, out.shape, out.dtype) * tp.sensor_noise / jnp.sqrt(float(decimate))
     return out + noise
 
@@ -138,13 +140,16 @@ def _rollout_native(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
     upper = ids(model)["upper"]
     n = n_blocks * decimate
     ts = jnp.arange(n, dtype=jnp.float32) * model.opt.timestep
-    hp, hv, rv = (np.asarray(a, np.float64) for a in _targets_over_time(tp, ts))
+    hp, hv, rp, rv = (np.asarray(a, np.float64) for a in _targets_over_time(tp, ts))
     data.qpos[:3] = np.asarray(follower_pose(tp.start_poses[0]), np.float64)
     mujoco.mj_forward(model, data)
     k, c = float(tp.stiffness), float(tp.damping)
     out = np.zeros((n, 6))
+    filt = data.sensordata[:6].copy()
+    dt = model.opt.timestep
     for i in range(n):
-        wrench, ctrl = _control(np, hp[i], hv[i], rv[i], data.qpos, data.qvel, data.sensordata[:6], k, c)
+        filt = controller.filter_sensor(filt, data.sensordata[:6], dt)
+        wrench, ctrl = _control(np, hp[i], hv[i], rp[i], rv[i], data.qpos, data.qvel, filt, k, c)
         data.xfrc_applied[upper] = wrench
         data.ctrl[:] = ctrl
         mujoco.mj_step(model, data)

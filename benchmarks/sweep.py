@@ -1,0 +1,88 @@
+"""Sweep cost: grid size vs wall time and number of XLA compiles, and what dominates.
+
+Runs ``experiments.sweep.run_sweep`` on grids of growing size over the same simulated data
+(simulated once, cached in the output folder, timed separately), counting backend compiles
+and their total duration with ``jax.monitoring``. Prints a table and writes
+``results/bench_sweep.json``.
+
+Run: ``python benchmarks/sweep.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import shutil
+import sys
+import tempfile
+import time
+
+# benchmarks/sim.py would shadow the sim package: keep this folder off the path.
+sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+
+import jax
+
+from experiments import sweep
+from experiments.configs import SweepConfig
+
+_COMPILES = {"n": 0, "s": 0.0}
+
+
+def _listener(event, duration, **_):
+    if event == "/jax/core/compile/backend_compile_duration":
+        _COMPILES["n"] += 1
+        _COMPILES["s"] += duration
+
+
+GRIDS = {
+    "tiny": dict(kappa=(1.5, 2.0), n_last=(1, 2), n_mix=(2,), n_segments=(8,), t_effective=(0.3,)),
+    "small": dict(kappa=(1.0, 1.5, 2.0, 3.0, 10.0), n_last=(1, 2, 3, 4), n_mix=(1, 2), n_segments=(8,), t_effective=(0.3, 0.6)),
+    "default": {},
+    "large": dict(n_segments=(4, 6, 8, 10, 12), t_effective=(0.3, 0.45, 0.6)),
+}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="results/bench_sweep.json")
+    ap.add_argument("--grids", nargs="+", default=["tiny", "small", "default", "large"])
+    args = ap.parse_args(argv)
+    jax.monitoring.register_event_duration_secs_listener(_listener)
+    work = pathlib.Path(tempfile.mkdtemp(prefix="bench_sweep_"))
+    base = SweepConfig()
+    # simulate once (cached), so each grid below is timed on the same data
+    t0 = time.perf_counter()
+    sweep.run_sweep(dataclasses.replace(base, **GRIDS["tiny"]), work / "data", progress=False)
+    sim_s = time.perf_counter() - t0
+    rows = []
+    for name in args.grids:
+        cfg = dataclasses.replace(base, **GRIDS[name])
+        out = work / name
+        out.mkdir()
+        for f in ("train.npz", "test.npz"):
+            shutil.copy(work / "data" / f, out / f)
+        _COMPILES.update(n=0, s=0.0)
+        t0 = time.perf_counter()
+        summary = sweep.run_sweep(cfg, out, progress=False)
+        wall = time.perf_counter() - t0
+        rows.append(dict(grid=name, cells=summary["cells"], groups=summary["groups"], wall_s=wall,
+                         compiles=_COMPILES["n"], compile_s=_COMPILES["s"],
+                         cells_per_s=summary["cells"] / wall, dominant="compile" if _COMPILES["s"] > wall / 2 else "run"))
+        print(rows[-1], flush=True)
+    print(f"\nsimulation (train + test, 3 subjects, compile included): {sim_s:.1f} s (first run; cached after)")
+    print(f"{'grid':>8s} {'cells':>6s} {'T groups':>8s} {'wall s':>7s} {'compiles':>8s} {'compile s':>9s} {'cells/s':>8s} dominant")
+    for r in rows:
+        print(f"{r['grid']:>8s} {r['cells']:6d} {r['groups']:8d} {r['wall_s']:7.1f} {r['compiles']:8d} {r['compile_s']:9.1f} "
+              f"{r['cells_per_s']:8.0f} {r['dominant']}")
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(dict(simulate_s=sim_s, rows=rows), indent=2))
+    print(f"wrote {out}")
+    shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
