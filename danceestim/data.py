@@ -15,10 +15,30 @@ import numpy as np
 
 from danceestim.knowledge import Step, check_sequence
 
-__all__ = ["Dataset", "Transitions", "FORMAT_VERSION", "CHANNELS"]
+__all__ = ["Dataset", "Transitions", "FORMAT_VERSION", "CHANNELS", "save_npz", "load_npz"]
 
 FORMAT_VERSION = 1
 CHANNELS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+
+
+def save_npz(path, header: dict, arrays: dict, *, compressed: bool = False) -> None:
+    """Write ``arrays`` plus a JSON ``header`` to ``path`` atomically (temp file + rename), so
+    an interrupted save never leaves a half-written file."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "wb") as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, header=np.asarray(json.dumps(header)), **arrays)
+    tmp.replace(path)
+
+
+def load_npz(path, version: int, what: str):
+    """``(header, arrays)`` from :func:`save_npz`; a different format version is an error."""
+    with np.load(path, allow_pickle=False) as z:
+        header = json.loads(str(z["header"]))
+        if header.get("version") != version:
+            raise ValueError(f"{path}: {what} format version {header.get('version')} is not {version}")
+        return header, {k: z[k] for k in z.files if k != "header"}
 
 
 class Transitions(NamedTuple):
@@ -115,29 +135,20 @@ class Dataset:
         )
 
     def save(self, path) -> None:
-        path = pathlib.Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         header = dict(version=FORMAT_VERSION, rate_hz=float(self.rate_hz), subject_names=list(self.subject_names),
                       seed=int(self.seed), meta=self.meta)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(
-                fh, header=np.asarray(json.dumps(header)), forces=self.forces, n_samples=self.n_samples, steps=self.steps,
-                boundaries=self.boundaries, subject=self.subject, trial=self.trial,
-            )
-        tmp.replace(path)  # atomic: an interrupted save never leaves a half-written file
+        arrays = dict(forces=self.forces, n_samples=self.n_samples, steps=self.steps, boundaries=self.boundaries,
+                      subject=self.subject, trial=self.trial)
+        save_npz(path, header, arrays, compressed=True)
 
     @classmethod
     def load(cls, path) -> "Dataset":
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(str(z["header"]))
-            if header.get("version") != FORMAT_VERSION:
-                raise ValueError(f"{path}: dataset format version {header.get('version')} is not {FORMAT_VERSION}")
-            return cls(
-                forces=z["forces"], n_samples=z["n_samples"], steps=z["steps"], boundaries=z["boundaries"],
-                subject=z["subject"], trial=z["trial"], rate_hz=header["rate_hz"],
-                subject_names=tuple(header["subject_names"]), seed=header["seed"], meta=header["meta"],
-            )
+        header, z = load_npz(path, FORMAT_VERSION, "dataset")
+        return cls(
+            forces=z["forces"], n_samples=z["n_samples"], steps=z["steps"], boundaries=z["boundaries"],
+            subject=z["subject"], trial=z["trial"], rate_hz=header["rate_hz"],
+            subject_names=tuple(header["subject_names"]), seed=header["seed"], meta=header["meta"],
+        )
 
 
 def step_names(values) -> list[str]:

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from danceestim import hmm
-from danceestim.data import Dataset, Transitions
+from danceestim.data import Dataset, Transitions, load_npz, save_npz
 from danceestim.features import windows_for
 from danceestim.knowledge import N_TRANSITIONS, STOP, WALTZ, Step, candidate_table
 
@@ -282,26 +282,18 @@ class StepEstimator:
     # ------------------------------------------------------------------ persistence
     def save(self, path) -> None:
         self._check_ready()
-        path = pathlib.Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         header = dict(version=FORMAT_VERSION, config=dataclasses.asdict(self.config),
                       subjects=None if self.subjects is None else list(self.subjects), max_jump=self.params.max_jump)
         arrays = {f.name: np.asarray(getattr(self.params, f.name)) for f in dataclasses.fields(self.params) if f.name != "max_jump"}
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, header=np.asarray(json.dumps(header)), **arrays)
-        tmp.replace(path)
+        save_npz(path, header, arrays)
 
     @classmethod
     def load(cls, path) -> "StepEstimator":
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(str(z["header"]))
-            if header.get("version") != FORMAT_VERSION:
-                raise ValueError(f"{path}: estimator format version {header.get('version')} is not {FORMAT_VERSION}")
-            est = cls(EstimatorConfig(**header["config"]))
-            est.params = hmm.HMMParams(
-                **{k: jnp.asarray(z[k]) for k in ("log_init", "log_trans", "log_weights", "means", "chol")},
-                max_jump=header["max_jump"],
-            )
-            est.subjects = None if header["subjects"] is None else tuple(header["subjects"])
+        header, z = load_npz(path, FORMAT_VERSION, "estimator")
+        est = cls(EstimatorConfig(**header["config"]))
+        est.params = hmm.HMMParams(
+            **{k: jnp.asarray(z[k]) for k in ("log_init", "log_trans", "log_weights", "means", "chol")},
+            max_jump=header["max_jump"],
+        )
+        est.subjects = None if header["subjects"] is None else tuple(header["subjects"])
         return est

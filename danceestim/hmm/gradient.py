@@ -20,10 +20,9 @@ import optax
 from jax import lax
 
 from danceestim.hmm.inference import _validate
-from danceestim.hmm._batch import broadcast_apply
-from danceestim.hmm.inference import _filter_one
-from danceestim.hmm.learning import DEFAULT_COV_FLOOR, channel_scale
-from danceestim.hmm.params import EVENT_DIMS, HMMParams
+from danceestim.hmm.inference import _apply, _filter_one, training_frames
+from danceestim.hmm.learning import DEFAULT_COV_FLOOR
+from danceestim.hmm.params import HMMParams
 
 __all__ = ["fit_gradient"]
 
@@ -77,12 +76,7 @@ def _from_raw(raw: _Raw, template: HMMParams, scale, cov_floor) -> HMMParams:
 
 def _fit_one(params: HMMParams, obs, lengths, n_steps: int, learning_rate, cov_floor):
     dtype = params.means.dtype
-    obs = obs.astype(dtype)
-    v, t_max, _ = obs.shape
-    lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), (v,))
-    mask = jnp.arange(t_max)[None, :] < lengths[:, None]
-    obs = jnp.where(mask[..., None], obs, 0.0)
-    scale = channel_scale(obs, mask)
+    obs, lengths, mask, scale = training_frames(obs.astype(dtype), lengths)
     n_frames = jnp.sum(mask).astype(dtype)
     raw = _to_raw(params, scale, cov_floor)
     opt = optax.adam(learning_rate)
@@ -106,10 +100,7 @@ def _fit_one(params: HMMParams, obs, lengths, n_steps: int, learning_rate, cov_f
 
 @partial(jax.jit, static_argnames=("n_steps",))
 def _fit_gradient_jit(params, obs, lengths, n_steps, learning_rate, cov_floor):
-    t_max = obs.shape[-2]
-    fn = lambda p, o, l: _fit_one(p, o, t_max if l is None else l, n_steps, learning_rate, cov_floor)  # noqa: E731
-    lens = None if lengths is None else jnp.asarray(lengths, jnp.int32)
-    return broadcast_apply(fn, [params, obs, lens], [params.replace(**EVENT_DIMS), 3, 1])
+    return _apply(lambda p, o, l: _fit_one(p, o, l, n_steps, learning_rate, cov_floor), params, obs, lengths, seq_rank=3)
 
 
 def fit_gradient(

@@ -203,11 +203,31 @@ def _as_array(x):
     return x if isinstance(x, jax.Array) else jnp.asarray(x)
 
 
-def _apply(kernel, params, obs, lengths):
+def _apply(kernel, params, obs, lengths, seq_rank: int = 2):
+    """Run ``kernel(params_1, obs_1, length(s))`` over broadcast batch axes.
+
+    ``seq_rank`` is the event rank of one kernel call's ``obs``: 2 for a sequence ``[T, D]``,
+    3 for a training set ``[V, T, D]`` (then lengths are ``[V]``). Missing lengths are T.
+    """
     obs = _as_array(obs)
     lens = None if lengths is None else jnp.asarray(lengths, jnp.int32)
     fn = lambda p, o, l: kernel(p, o, obs.shape[-2] if l is None else l)  # noqa: E731
-    return broadcast_apply(fn, [params, obs, lens], [params.replace(**EVENT_DIMS), 2, 0])
+    return broadcast_apply(fn, [params, obs, lens], [params.replace(**EVENT_DIMS), seq_rank, seq_rank - 2])
+
+
+def training_frames(obs, lengths):
+    """Common prologue of the training kernels for ``obs [V, T, D]``.
+
+    Returns ``(obs, lengths [V], mask [V, T], scale [D])`` with padding frames zeroed and the
+    per-channel scale of the valid frames (see ``learning.channel_scale``).
+    """
+    from danceestim.hmm.learning import channel_scale
+
+    v, t_max, _ = obs.shape
+    lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), (v,))
+    mask = jnp.arange(t_max)[None, :] < lengths[:, None]
+    obs = jnp.where(mask[..., None], obs, 0.0)
+    return obs, lengths, mask, channel_scale(obs, mask)
 
 
 @jax.jit

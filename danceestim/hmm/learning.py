@@ -23,10 +23,9 @@ import jax.numpy as jnp
 from jax import lax
 
 from danceestim.hmm.inference import _validate
-from danceestim.hmm._batch import broadcast_apply
 from danceestim.hmm.emissions import band_to_dense, log_trans_band
-from danceestim.hmm.inference import _posteriors_band
-from danceestim.hmm.params import EVENT_DIMS, HMMParams
+from danceestim.hmm.inference import _apply, _posteriors_band, training_frames
+from danceestim.hmm.params import HMMParams
 
 __all__ = ["baum_welch", "DEFAULT_COV_FLOOR", "floor_covariance", "channel_scale"]
 
@@ -121,12 +120,7 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
 def _em_one(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
     """EM on one model with one training set ``obs [V, T, D]``; returns (params, loglik [n_iter])."""
     dtype = params.means.dtype
-    obs = obs.astype(dtype)
-    v, t_max, _ = obs.shape
-    lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), (v,))
-    mask = jnp.arange(t_max)[None, :] < lengths[:, None]
-    obs = jnp.where(mask[..., None], obs, 0.0)
-    scale = channel_scale(obs, mask)
+    obs, lengths, mask, scale = training_frames(obs.astype(dtype), lengths)
     estep = jax.vmap(_posteriors_band, in_axes=(None, 0, 0))
     cov_floor = jnp.asarray(cov_floor, dtype)
     tol = jnp.asarray(-jnp.inf if tol is None else tol, dtype)
@@ -149,10 +143,7 @@ def _em_one(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
 
 @partial(jax.jit, static_argnames=("n_iter",))
 def _baum_welch_jit(params, obs, lengths, n_iter, tol, cov_floor):
-    t_max = obs.shape[-2]
-    fn = lambda p, o, l: _em_one(p, o, t_max if l is None else l, n_iter, tol, cov_floor)  # noqa: E731
-    lens = None if lengths is None else jnp.asarray(lengths, jnp.int32)
-    return broadcast_apply(fn, [params, obs, lens], [params.replace(**EVENT_DIMS), 3, 1])
+    return _apply(lambda p, o, l: _em_one(p, o, l, n_iter, tol, cov_floor), params, obs, lengths, seq_rank=3)
 
 
 def baum_welch(
