@@ -106,9 +106,10 @@ def _mlp_init(key, n_in, width, n_out):
 
 
 def _mlp(p, x):
-    h = jax.nn.relu(x @ p["w1"] + p["b1"])
-    h = jax.nn.relu(h @ p["w2"] + p["b2"])
-    return h @ p["w3"] + p["b3"]
+    """``x [B, F]`` -> logits ``[B, 5]``."""
+    h = jax.nn.relu(x @ p["w1"] + p["b1"][None, :])
+    h = jax.nn.relu(h @ p["w2"] + p["b2"][None, :])
+    return h @ p["w3"] + p["b3"][None, :]
 
 
 def _masked_logp(p, x, mask):

@@ -55,15 +55,28 @@ def _control(xp, hand_pose, hand_vel, ref_pose, ref_vel, qpos, qvel, sensor, sti
     return wrench, ctrl
 
 
-def _rollout_one(m, tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: int):
+def _mjx_step(m, d):
+    """``forward -> sensor_acc -> euler``. MJX's own code relies on implicit rank promotion,
+    so it is traced with it allowed (our code around it is checked with it raised)."""
     from mujoco import mjx
 
+    with jax.numpy_rank_promotion("allow"):
+        return mjx.euler(m, mjx.sensor_acc(m, mjx.forward(m, d)))
+
+
+def _mjx_init(m, qpos3):
+    from mujoco import mjx
+
+    with jax.numpy_rank_promotion("allow"):
+        d = mjx.make_data(m)
+        d = d.replace(qpos=d.qpos.at[:3].set(qpos3))
+        return mjx.sensor_acc(m, mjx.forward(m, d))
+
+
+def _rollout_one(m, tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: int):
     upper = ids()["upper"]
     dt = m.opt.timestep
-    d = mjx.make_data(m)
-    start = follower_pose(tp.start_poses[0])
-    d = d.replace(qpos=d.qpos.at[:3].set(start))
-    d = mjx.sensor_acc(m, mjx.forward(m, d))
+    d = _mjx_init(m, follower_pose(tp.start_poses[0]))
 
     def phys(carry, i):
         d, filt = carry
@@ -71,10 +84,7 @@ def _rollout_one(m, tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
         hp, hv, rp, rv = _targets(tp, t)
         filt = controller.filter_sensor(filt, d.sensordata[:6], dt)
         wrench, ctrl = _control(jnp, hp, hv, rp, rv, d.qpos, d.qvel, filt, tp.stiffness, tp.damping)
-        d = d.replace(xfrc_applied=d.xfrc_applied.at[upper].set(wrench), ctrl=ctrl)
-        d = mjx.forward(m, d)
-        d = mjx.sensor_acc(m, d)
-        d = mjx.euler(m, d)
+        d = _mjx_step(m, d.replace(xfrc_applied=d.xfrc_applied.at[upper].set(wrench), ctrl=ctrl))
         return (d, filt), d.sensordata[:6]
 
     def block(carry, b):

@@ -6,9 +6,10 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-# STYLE.md asks for rank_promotion="raise" and dtype_promotion="strict"; the engine relies on
-# NumPy broadcasting of batch axes in places, so the suite runs with the defaults (see README).
-jax.config.update("jax_numpy_rank_promotion", "allow")
+# Implicit rank promotion is an error in our code (MJX's internals are traced with it allowed,
+# see sim.rollout._mjx_step). Dtype promotion stays "standard": the engine mixes Python
+# scalars with float32/float64 arrays on purpose (weak types keep the input dtype).
+jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "standard")
 
 

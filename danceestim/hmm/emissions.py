@@ -60,7 +60,7 @@ def prepare(params: HMMParams) -> Prepared:
     eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), params.chol.shape)
     inv_chol = solve_triangular(params.chol, eye, lower=True)
     center = jnp.mean(params.means, axis=(0, 1))
-    white_means = jnp.einsum("nmij,nmj->nmi", inv_chol, params.means - center)
+    white_means = jnp.einsum("nmij,nmj->nmi", inv_chol, params.means - center[None, None, :])
     log_diag = jnp.log(jnp.diagonal(params.chol, axis1=-2, axis2=-1))
     log_norm = params.log_weights - jnp.sum(log_diag, -1) - 0.5 * d * jnp.log(2 * jnp.pi).astype(dtype)
     return Prepared(
@@ -87,7 +87,7 @@ def lse_leading(x: jax.Array) -> jax.Array:
     m = jnp.max(x, axis=0)
     finite = jnp.isfinite(m)
     ms = jnp.where(finite, m, 0.0)
-    total = jnp.sum(jnp.exp(x - ms), axis=0)
+    total = jnp.sum(jnp.exp(x - ms[None]), axis=0)
     return jnp.where(finite, ms + jnp.log(jnp.where(finite, total, 1.0)), m)
 
 
@@ -113,7 +113,7 @@ def component_log_probs(prep: Prepared, obs: jax.Array) -> jax.Array:
 
     The mixture axis leads so that :func:`lse_leading` can reduce it cheaply.
     """
-    xc = obs - prep.center
+    xc = obs - prep.center[None, :]
     return jnp.moveaxis(prep.log_norm, -1, 0)[:, None, :] - 0.5 * _whitened_sq_norm(prep, xc)
 
 

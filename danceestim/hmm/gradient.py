@@ -39,6 +39,7 @@ def _to_raw(params: HMMParams, scale, cov_floor) -> _Raw:
     d = params.n_features
     cov = params.chol @ jnp.swapaxes(params.chol, -1, -2)
     floor = cov_floor * jnp.diag(scale**2)
+    floor = floor.reshape((1,) * (cov.ndim - 2) + floor.shape)
     # Remove the floor part so the round trip starts from the same covariance. A covariance
     # sitting on the floor (an eigenvalue clipped by Baum-Welch) leaves a singular remainder:
     # there, remove only half of it (a slightly wider start, but finite).
@@ -63,8 +64,10 @@ def _from_raw(raw: _Raw, template: HMMParams, scale, cov_floor) -> HMMParams:
     log_w = jax.nn.log_softmax(raw.weight_logits, axis=-1)
     d = raw.means.shape[-1]
     eye = jnp.eye(d, dtype=raw.means.dtype)
+    eye = eye.reshape((1,) * (raw.chol_raw.ndim - 2) + eye.shape)
     lower = jnp.tril(raw.chol_raw, -1) + jnp.exp(jnp.diagonal(raw.chol_raw, axis1=-2, axis2=-1))[..., None] * eye
-    cov = lower @ jnp.swapaxes(lower, -1, -2) + cov_floor * jnp.diag(scale**2)
+    floor = (cov_floor * jnp.diag(scale**2)).reshape(eye.shape)
+    cov = lower @ jnp.swapaxes(lower, -1, -2) + floor
     return template.replace(
         log_init=jnp.where(init_mask, log_init, -jnp.inf),
         log_trans=jnp.where(trans_mask, log_trans, -jnp.inf),

@@ -175,7 +175,7 @@ def _posteriors_band(params: HMMParams, obs: jax.Array, length):
     width = prep.band.shape[-1]
     nxt = log_b[1:] + log_beta[1:]  # [T-1, N]
     log_xi = jnp.stack(
-        [log_alpha[:-1] + prep.band[:, d] + jax.vmap(_shift_left, (0, None))(nxt, d) for d in range(width)],
+        [log_alpha[:-1] + prep.band[None, :, d] + jax.vmap(_shift_left, (0, None))(nxt, d) for d in range(width)],
         axis=-1,
     ) - ll  # [T-1, N, J+1]
     valid_pair = (jnp.arange(1, t_max) < length)[:, None, None]

@@ -92,7 +92,7 @@ def equal_size_clusters(x, n_clusters: int, *, max_iter: int | None = None):
         raise ValueError(f"cannot split V={v} samples into M={n_clusters} non-empty clusters")
     max_iter = 4 * v * v if max_iter is None else max_iter
     base = jnp.asarray(_chunk_labels(v, n_clusters))
-    xc = x - jnp.mean(x, axis=0)
+    xc = x - jnp.mean(x, axis=0, keepdims=True)
     cov = xc.T @ xc
     _, evecs = jnp.linalg.eigh(cov)
     dirs = jnp.concatenate([evecs[:, ::-1][:, : min(2, dim)].T, jnp.eye(dim, dtype=x.dtype)], axis=0)
@@ -117,7 +117,7 @@ def _weighted_gauss(x, w, scale, cov_floor):
     """Weighted mean and (floored) covariance of ``x [F, D]`` with weights ``w [F]``."""
     n = jnp.maximum(jnp.sum(w), jnp.finfo(x.dtype).tiny)
     mu = jnp.sum(w[:, None] * x, axis=0) / n
-    dx = x - mu
+    dx = x - mu[None, :]
     cov = jnp.einsum("f,fi,fj->ij", w, dx, dx) / n
     return mu, floor_covariance(cov, scale, cov_floor)
 
@@ -227,8 +227,8 @@ def _ltr_one(key, obs, lengths, n_states: int, n_mix: int, max_jump: int, cov_fl
         mu_s, cov_s = _weighted_gauss(x, w, scale, cov_floor)
         mus, covs = jax.vmap(lambda r: _weighted_gauss(x, r, scale, cov_floor), in_axes=1)(resp)
         alive = cnt > 0
-        mus = jnp.where(alive[:, None], mus, mu_s)
-        covs = jnp.where(alive[:, None, None], covs, cov_s)
+        mus = jnp.where(alive[:, None], mus, mu_s[None])
+        covs = jnp.where(alive[:, None, None], covs, cov_s[None])
         wts = jnp.maximum(cnt / tot, 1.0 / (100.0 * n_mix))  # no dead component at the start
         return jnp.log(wts / jnp.sum(wts)), mus, covs
 

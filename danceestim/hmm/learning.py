@@ -52,7 +52,7 @@ def channel_scale(obs, mask):
     w = mask.astype(obs.dtype)[..., None]
     n = jnp.maximum(jnp.sum(w), 1.0)
     mean = jnp.sum(w * obs, axis=(0, 1)) / n
-    var = jnp.sum(w * (obs - mean) ** 2, axis=(0, 1)) / n
+    var = jnp.sum(w * (obs - mean[None, None, :]) ** 2, axis=(0, 1)) / n
     eps = jnp.finfo(obs.dtype).eps
     var = jnp.maximum(var, (RESOLUTION_ULPS * eps * jnp.abs(mean)) ** 2)
     pos = var > 0
@@ -68,6 +68,7 @@ def floor_covariance(cov, scale, cov_floor):
     eigenvalue lower bound: clip the eigenvalues, transform back.
     """
     outer = scale[:, None] * scale[None, :]
+    outer = outer.reshape((1,) * (cov.ndim - 2) + outer.shape)  # explicit batch axes
     c = cov / outer
     c = 0.5 * (c + jnp.swapaxes(c, -1, -2))
     evals, evecs = jnp.linalg.eigh(c)
@@ -103,7 +104,7 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
     denom = jnp.where(alive, nk, 1.0)[..., None]
     sx = jnp.einsum("vtnm,vtd->nmd", mixture, obs)
     means = jnp.where(alive[..., None], sx / denom, params.means)
-    diff = obs[:, :, None, None, :] - means  # [V, T, N, M, D]
+    diff = obs[:, :, None, None, :] - means[None, None]  # [V, T, N, M, D]
     diff = jnp.where(mask[:, :, None, None, None], diff, 0.0)
     sxx = jnp.einsum("vtnm,vtnmi,vtnmj->nmij", mixture, diff, diff)
     cov_old = params.chol @ jnp.swapaxes(params.chol, -1, -2)
