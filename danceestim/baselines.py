@@ -30,7 +30,7 @@ from danceestim.estimator import check_kappa, decide
 from danceestim.features import extract_instant
 from danceestim.knowledge import Step, candidate_table, successors
 
-__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig"]
+__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig", "METHODS"]
 
 
 class ThresholdRules:
@@ -214,3 +214,13 @@ class NeuralNetwork:
         kap = check_kappa(self.kappa if kappa is None else kappa)
         lp = jnp.asarray(self.log_probs(dataset, table), jnp.float32)
         return np.asarray(decide(lp, jnp.asarray(table.prev), jnp.float32(np.log(kap))))
+
+
+def _methods():
+    from danceestim.estimator import StepEstimator
+
+    return {"hmm": StepEstimator, "nn": NeuralNetwork, "rules": ThresholdRules}
+
+
+METHODS = _methods()
+"""Every method by name: ``METHODS[name]()`` has ``fit(dataset)`` and ``predict(dataset, table)``."""

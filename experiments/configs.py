@@ -49,6 +49,7 @@ class SweepConfig:
     n_last: tuple[int, ...] = (1, 2, 3, 4)
     n_mix: tuple[int, ...] = (1, 2, 3)
     n_segments: tuple[int, ...] = (6, 8, 10)  # T (and N = T)
+    n_states: tuple[int, ...] = ()  # non-empty: T fixed at hmm.n_segments, these N, general init
     t_effective: tuple[float, ...] = (0.3, 0.6)
     population: int = 0  # > 0: also a population from sim.sample_subjects, success vs skill
     population_trials: int = 10

@@ -10,7 +10,8 @@ How the grid is computed (few compiled programs, one scoring pass per trained gr
   the same model. All M values and all T_effective values of one T train together, all
   subjects too: ``[n_teff x n_M, S, 12]`` models in one ``baum_welch`` call.
 * N = T changes the window shape, so each T is one group: ``len(n_segments)`` training
-  programs and as many scoring programs in all.
+  programs and as many scoring programs in all. With ``n_states`` given, T stays at
+  ``hmm.n_segments`` and each N is a group, initialised by ``init_left_to_right``.
 
 Results are one tidy CSV (``cells.csv``), one row per (subject, kappa, L, M, N, T_effective),
 appended group by group with flush + fsync as groups finish. On restart the finished cells
@@ -46,12 +47,19 @@ from experiments.configs import SweepConfig, to_dict
 
 FIELDS = ["subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective", "success", "stop",
           "mistake", "transitions", "sequences", "successful_sequences", "rate_method1", "rate_method2"]
-KEY_FIELDS = ("subject", "kappa", "n_last", "n_mix", "n_segments", "t_effective")
+KEY_FIELDS = ("subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective")
 
 
 def _cell_key(row) -> tuple:
-    return (str(row["subject"]), float(row["kappa"]), int(row["n_last"]), int(row["n_mix"]),
+    return (str(row["subject"]), float(row["kappa"]), int(row["n_last"]), int(row["n_mix"]), int(row["n_states"]),
             int(row["n_segments"]), round(float(row["t_effective"]), 6))
+
+
+def groups_of(cfg: SweepConfig) -> list[tuple[int, int]]:
+    """The trained groups as ``(T, N)`` pairs."""
+    if cfg.n_states:
+        return [(cfg.hmm.n_segments, int(n)) for n in cfg.n_states]
+    return [(int(t), int(t)) for t in cfg.n_segments]
 
 
 def read_done(path: pathlib.Path) -> set:
@@ -111,8 +119,8 @@ def pad_mixtures(params: hmm.HMMParams, m_max: int) -> hmm.HMMParams:
     )
 
 
-def train_group(cfg: SweepConfig, train: Dataset, n_segments: int):
-    """Train every (T_effective, M) for one T, all subjects, in one baum_welch call.
+def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, n_states: int | None = None):
+    """Train every (T_effective, M) for one (T, N), all subjects, in one baum_welch call.
 
     Returns ``params`` with batch ``[n_teff, n_M, S, 12]`` and the subject ids.
     """
@@ -128,8 +136,13 @@ def train_group(cfg: SweepConfig, train: Dataset, n_segments: int):
     data = np.stack([x[:, :, :v] for x in per_teff])  # [n_teff, S, 12, V, T, D]
     m_max = max(cfg.n_mix)
     inits = []
+    n_states = n_segments if n_states is None else n_states
     for m in cfg.n_mix:
-        p = hmm.init_paper(data, m, cov_floor=cfg.hmm.cov_floor)
+        if n_states == n_segments:
+            p = hmm.init_paper(data, m, cov_floor=cfg.hmm.cov_floor)
+        else:
+            p = hmm.init_left_to_right(data, None, n_states, m, jax.random.fold_in(jax.random.key(cfg.hmm.seed), m),
+                                       cov_floor=cfg.hmm.cov_floor)
         inits.append(pad_mixtures(p, m_max))
     p0 = jax.tree.map(lambda *x: jnp.stack(x, axis=1), *inits)  # [n_teff, n_M, S, 12]
     obs = np.broadcast_to(data[:, None], (data.shape[0], len(cfg.n_mix)) + data.shape[1:])
@@ -137,12 +150,14 @@ def train_group(cfg: SweepConfig, train: Dataset, n_segments: int):
     return params, subs
 
 
-def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, subject_names, todo: set):
+def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, subject_names, todo: set,
+                n_states: int | None = None):
     """All (kappa, L) cells of one trained group from one scoring pass per T_effective."""
+    n_states = n_segments if n_states is None else n_states
     table = test.transitions()
     kappas = np.asarray(cfg.kappa, np.float64)
     log_k = jnp.asarray(np.log(kappas), jnp.float32)
-    ls = [l for l in cfg.n_last if l <= n_segments]
+    ls = [l for l in cfg.n_last if l <= n_states]
     rows = []
     for i, te in enumerate(cfg.t_effective):
         w = windows_for(test, table, t_effective=te, n_segments=n_segments)
@@ -156,7 +171,7 @@ def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, 
                 for ki, kap in enumerate(kappas):
                     for s in subs:
                         name = subject_names[s]
-                        row = {"subject": name, "kappa": float(kap), "n_last": l_, "n_mix": m, "n_states": n_segments,
+                        row = {"subject": name, "kappa": float(kap), "n_last": l_, "n_mix": m, "n_states": n_states,
                                "n_segments": n_segments, "t_effective": float(te)}
                         if _cell_key(row) not in todo:
                             continue
@@ -179,20 +194,20 @@ def run_sweep(cfg: SweepConfig, out, *, progress: bool = True) -> dict:
     cells_path = out / "cells.csv"
     done = read_done(cells_path)
     all_keys = {
-        _cell_key({"subject": n, "kappa": k, "n_last": l_, "n_mix": m, "n_segments": t, "t_effective": te})
-        for n, k, l_, m, t, te in itertools.product(train.subject_names, cfg.kappa, cfg.n_last, cfg.n_mix, cfg.n_segments, cfg.t_effective)
-        if l_ <= t
+        _cell_key({"subject": n, "kappa": k, "n_last": l_, "n_mix": m, "n_states": ns, "n_segments": t, "t_effective": te})
+        for n, k, l_, m, (t, ns), te in itertools.product(train.subject_names, cfg.kappa, cfg.n_last, cfg.n_mix, groups_of(cfg), cfg.t_effective)
+        if l_ <= ns
     }
     writer = CellWriter(cells_path)
-    groups = list(cfg.n_segments)
+    groups = groups_of(cfg)
     n_compiled = 0
-    bar = tqdm(groups, desc="sweep groups (T)", disable=not progress)
-    for t in bar:
-        todo = {k for k in all_keys - done if k[4] == t}
+    bar = tqdm(groups, desc="sweep groups (T, N)", disable=not progress)
+    for t, ns in bar:
+        todo = {k for k in all_keys - done if k[4] == ns and k[5] == t}
         if not todo:
             continue
-        params, subs = train_group(cfg, train, t)
-        rows = score_group(cfg, test, params, subs, t, train.subject_names, todo)
+        params, subs = train_group(cfg, train, t, ns)
+        rows = score_group(cfg, test, params, subs, t, train.subject_names, todo, ns)
         writer.write(rows)
         done |= {_cell_key(r) for r in rows}
         n_compiled += len(cfg.n_mix) + 2  # init_paper per M, one baum_welch, one scoring pass
@@ -267,30 +282,39 @@ def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:
         return
     num = lambda r, k: float(r[k])  # noqa: E731
     subjects = sorted({r["subject"] for r in rows})
-    t_ref = cfg.hmm.n_segments if cfg.hmm.n_segments in cfg.n_segments else cfg.n_segments[-1]
+    groups = groups_of(cfg)
+    ref = (cfg.hmm.n_segments, cfg.hmm.states)
+    t_ref, n_ref = ref if ref in groups else groups[-1]
     te_ref = cfg.hmm.t_effective if cfg.hmm.t_effective in cfg.t_effective else cfg.t_effective[0]
     m_ref = cfg.hmm.n_mix if cfg.hmm.n_mix in cfg.n_mix else cfg.n_mix[0]
     l_ref = cfg.hmm.n_last if cfg.hmm.n_last in cfg.n_last else cfg.n_last[0]
     k_ref = cfg.hmm.kappa if cfg.hmm.kappa in cfg.kappa else cfg.kappa[0]
+    n_axis = [ns for _, ns in groups]
+
+    def at(r, t=None, n=None, m=None, te=None, l_=None, k=None):
+        return ((t is None or int(r["n_segments"]) == t) and (n is None or int(r["n_states"]) == n)
+                and (m is None or int(r["n_mix"]) == m) and (te is None or abs(num(r, "t_effective") - te) < 1e-9)
+                and (l_ is None or int(r["n_last"]) == l_) and (k is None or abs(num(r, "kappa") - k) < 1e-9))
+
     for subj in subjects:
         sr = [r for r in rows if r["subject"] == subj]
-        # kappa x L at the reference M, T, T_effective
+        # kappa x L at the reference M, (T, N), T_effective
         mat = np.full((len(cfg.n_last), len(cfg.kappa)), np.nan)
         for r in sr:
-            if int(r["n_mix"]) == m_ref and int(r["n_segments"]) == t_ref and abs(num(r, "t_effective") - te_ref) < 1e-9:
+            if at(r, t=t_ref, n=n_ref, m=m_ref, te=te_ref):
                 mat[cfg.n_last.index(int(r["n_last"])), list(cfg.kappa).index(num(r, "kappa"))] = num(r, "rate_method1")
         figures.heatmap(out / f"heat_kappa_L_{subj}.png", mat, [f"{k:g}" for k in cfg.kappa], [str(l) for l in cfg.n_last],
-                        "kappa", "L", f"subject {subj}: M={m_ref}, N=T={t_ref}, T_eff={te_ref}s")
-        mat = np.full((len(cfg.n_segments), len(cfg.n_mix)), np.nan)
+                        "kappa", "L", f"subject {subj}: M={m_ref}, T={t_ref}, N={n_ref}, T_eff={te_ref}s")
+        mat = np.full((len(n_axis), len(cfg.n_mix)), np.nan)
         for r in sr:
-            if int(r["n_last"]) == l_ref and abs(num(r, "kappa") - k_ref) < 1e-9 and abs(num(r, "t_effective") - te_ref) < 1e-9:
-                mat[cfg.n_segments.index(int(r["n_segments"])), cfg.n_mix.index(int(r["n_mix"]))] = num(r, "rate_method1")
-        figures.heatmap(out / f"heat_M_N_{subj}.png", mat, [str(m) for m in cfg.n_mix], [str(t) for t in cfg.n_segments],
-                        "M", "N = T", f"subject {subj}: kappa={k_ref:g}, L={l_ref}, T_eff={te_ref}s")
+            if at(r, l_=l_ref, k=k_ref, te=te_ref) and int(r["n_states"]) in n_axis:
+                mat[n_axis.index(int(r["n_states"])), cfg.n_mix.index(int(r["n_mix"]))] = num(r, "rate_method1")
+        figures.heatmap(out / f"heat_M_N_{subj}.png", mat, [str(m) for m in cfg.n_mix], [str(n) for n in n_axis],
+                        "M", "N" + (" = T" if not cfg.n_states else f" (T={cfg.hmm.n_segments})"),
+                        f"subject {subj}: kappa={k_ref:g}, L={l_ref}, T_eff={te_ref}s")
     curves = {}
     for subj in subjects:
-        sr = [r for r in rows if r["subject"] == subj and int(r["n_mix"]) == m_ref and int(r["n_segments"]) == t_ref
-              and abs(num(r, "t_effective") - te_ref) < 1e-9 and int(r["n_last"]) == l_ref]
+        sr = [r for r in rows if r["subject"] == subj and at(r, t=t_ref, n=n_ref, m=m_ref, te=te_ref, l_=l_ref)]
         sr.sort(key=lambda r: num(r, "kappa"))
         n = np.array([num(r, "transitions") for r in sr])
         curves[f"{subj} (hmm)"] = (100 * np.array([num(r, "stop") for r in sr]) / n, 100 * np.array([num(r, "mistake") for r in sr]) / n)

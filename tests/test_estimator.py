@@ -186,3 +186,18 @@ def test_discriminative_fine_tuning_improves_its_objective():
     a = np.asarray(hmm.to_probs(est.params)[1])
     assert np.all(a[:, ~hmm.band_mask(5, 2)] == 0)
     assert np.all(np.isfinite(est.reference_log_probs(train.transitions().prev, est.windows(train, train.transitions()))[:, :2]))
+
+
+def test_methods_by_name_share_the_interface():
+    from danceestim.baselines import METHODS
+
+    rng = np.random.default_rng(4)
+    train = synthetic_dataset(rng, n_trials=5)
+    test = synthetic_dataset(rng, n_trials=2)
+    table = test.transitions()
+    for name, cls in METHODS.items():
+        kw = {"n_segments": 5, "n_mix": 1, "t_effective": 0.5} if name == "hmm" else ({"epochs": 50} if name == "nn" else {})
+        m = cls(**kw).fit(train)
+        assert m.name == name
+        dec = m.predict(test, table)
+        assert dec.shape == (len(table),) and set(np.unique(dec)) <= set(range(-1, 5))

@@ -68,10 +68,11 @@ def test_sweep_resumes_without_loss_or_duplicates(tmp_path):
     # interrupt: drop the N=5 group and leave a torn half-line behind
     lines = (out / "cells.csv").read_text().splitlines(keepends=True)
     kept = [lines[0]] + [l for l in lines[1:] if ",5,5," not in l]
+    assert len(kept) == 1 + 8
     (out / "cells.csv").write_text("".join(kept) + "A,1.0,1,1,5,5,0.3,1")
     assert cli.main(["sweep", "--out", str(out)] + SWEEP) == 0
     again = _rows(out / "cells.csv")
-    keys = [(r["kappa"], r["n_last"], r["n_mix"], r["n_segments"]) for r in again]
+    keys = [(r["kappa"], r["n_last"], r["n_mix"], r["n_states"], r["n_segments"]) for r in again]
     assert len(keys) == len(set(keys)) == 16
     assert sorted(map(str, again)) == sorted(map(str, full))  # same cells, same numbers
     assert json.loads((out / "summary.json").read_text())["compiled_programs_this_run"] == 4  # only N=5 redone
@@ -84,3 +85,18 @@ def test_notebook_runs():
     nb = nbformat.read(path, as_version=4)
     NotebookClient(nb, timeout=600, kernel_name="python3").execute()
     assert any("rates" in "".join(c.get("source", "")) for c in nb.cells)
+
+
+def test_sweep_fixed_t_general_init(tmp_path):
+    """N != T: T fixed at hmm.n_segments, N varied, init_left_to_right."""
+    out = tmp_path / "sweep_n"
+    args = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=2", "--set", "hmm.n_iter=3",
+            "--set", "hmm.n_segments=6", "--set", "n_states=3,4", "--set", "kappa=1,2", "--set", "n_last=1,4",
+            "--set", "n_mix=1", "--set", "t_effective=0.3", "--no-progress"]
+    assert cli.main(["sweep", "--out", str(out)] + args) == 0
+    rows = _rows(out / "cells.csv")
+    # L = 4 only exists for N = 4: (2 kappa x 1 L for N=3) + (2 kappa x 2 L for N=4)
+    assert len(rows) == 2 + 4
+    assert {r["n_segments"] for r in rows} == {"6"} and {r["n_states"] for r in rows} == {"3", "4"}
+    for r in rows:
+        assert int(r["success"]) + int(r["stop"]) + int(r["mistake"]) == int(r["transitions"]) == 24
