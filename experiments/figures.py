@@ -8,6 +8,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402,F401
 import numpy as np  # noqa: E402
 
 from danceestim.data import Dataset, Transitions  # noqa: E402
@@ -38,6 +39,7 @@ def outcome_grid(path, subject: str, table: Transitions, decisions: dict[str, np
             ax.set_xticks(range(len(seq) - 1))
             ax.set_xticklabels([f"{a.name}\n{b.name}" for a, b in zip(seq[:-1], seq[1:])], fontsize=6)
             ax.set_ylabel("trial" if col == 0 else "")
+            ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
             ax.set_title(f"{m}: {seq_name}", fontsize=9)
             ax.invert_yaxis()
     handles = [plt.Line2D([], [], color=_COLORS[k], marker=_MARKS[k], linestyle="", label=_LABELS[k]) for k in _COLORS]
