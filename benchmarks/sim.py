@@ -35,7 +35,7 @@ from mujoco import rollout as mj_rollout
 
 from danceestim import PAPER_SEQUENCES
 from sim import rollout as ro
-from sim.model import ids, mj_model, mjx_model
+from sim.model import mj_model, mjx_model
 
 
 def _median(fn, repeats):

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from danceestim.knowledge import Step, check_sequence
+from danceestim.knowledge import check_sequence
 
 __all__ = ["Dataset", "Transitions", "FORMAT_VERSION", "CHANNELS", "save_npz", "load_npz"]
 
@@ -150,6 +150,3 @@ class Dataset:
             subject_names=tuple(header["subject_names"]), seed=header["seed"], meta=header["meta"],
         )
 
-
-def step_names(values) -> list[str]:
-    return ["STOP" if int(v) < 0 else Step(int(v)).name for v in values]

@@ -16,9 +16,6 @@ changing them needs no retraining and scoring a grid of them costs one pass.
 from __future__ import annotations
 
 import dataclasses
-import json
-import pathlib
-from functools import partial
 
 import jax
 import jax.numpy as jnp

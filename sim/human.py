@@ -145,7 +145,6 @@ class TrialParams(NamedTuple):
 
 
 def _initial_direction(step: Step) -> np.ndarray:
-    g = STEP_GEOMETRY[step]
     p = np.asarray(step_pose(int(step), 0.05))[:2]
     return p / np.linalg.norm(p) if np.linalg.norm(p) > 0 else np.array([1.0, 0.0])
 

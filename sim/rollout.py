@@ -20,7 +20,7 @@ bounded, one compile for all chunks); a progress bar shows the chunks.
 from __future__ import annotations
 
 from functools import partial
-from typing import Mapping, Sequence
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp

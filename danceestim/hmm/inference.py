@@ -11,7 +11,6 @@ length``) are no-ops in both recursions.
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -115,10 +114,6 @@ def _backward(prep: Prepared, log_b: jax.Array, length) -> jax.Array:
 
     _, rest = lax.scan(step, last, (log_b[1:], jnp.arange(t_max - 1)), reverse=True)
     return jnp.concatenate([rest, last[None]])
-
-
-def _lengths_or_full(lengths, t_max):
-    return jnp.asarray(t_max if lengths is None else lengths, jnp.int32)
 
 
 def _valid_frames(obs, length):

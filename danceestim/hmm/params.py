@@ -15,7 +15,6 @@ part of the model class and the shapes the inference kernels compile for.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +22,7 @@ import numpy as np
 
 from danceestim.hmm import _checks
 
-__all__ = ["HMMParams", "from_probs", "to_probs", "band_mask", "batch_shape", "event_dims"]
+__all__ = ["HMMParams", "from_probs", "to_probs", "band_mask", "EVENT_DIMS"]
 
 
 @jax.tree_util.register_dataclass
@@ -68,15 +67,6 @@ class HMMParams:
 
 # Event rank of each leaf, used to find and broadcast the batch axes.
 EVENT_DIMS = {"log_init": 1, "log_trans": 2, "log_weights": 2, "means": 3, "chol": 4}
-
-
-def event_dims(params: HMMParams) -> HMMParams:
-    """A pytree like ``params`` whose leaves are the event ranks of its leaves."""
-    return params.replace(**EVENT_DIMS)
-
-
-def batch_shape(params: HMMParams) -> tuple[int, ...]:
-    return params.batch_shape
 
 
 def band_mask(n_states: int, max_jump: int) -> np.ndarray:
