@@ -33,6 +33,7 @@ him: her pose is the leader's pose composed with ``(HOLD_DISTANCE, 0, pi)``.
 from __future__ import annotations
 
 import enum
+import functools
 from typing import NamedTuple, Sequence
 
 import jax.numpy as jnp
@@ -155,6 +156,7 @@ def transition_index(prev: Step | str | int, nxt: Step | str | int) -> int:
         ) from None
 
 
+@functools.lru_cache(maxsize=None)
 def candidate_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Padded per-step candidate tables for batched evaluation.
 
@@ -172,6 +174,8 @@ def candidate_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             model_idx[s, k] = transition_index(s, n)
             next_step[s, k] = int(n)
             valid[s, k] = True
+    for a in (model_idx, next_step, valid):
+        a.setflags(write=False)  # cached: shared by every caller
     return model_idx, next_step, valid
 
 
