@@ -15,8 +15,6 @@ Run: ``python benchmarks/hmm.py [--repeats 5] [--hmmlearn-windows 200]``.
 from __future__ import annotations
 
 import argparse
-import json
-import pathlib
 import platform
 import time
 import warnings
@@ -25,19 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _common import median_seconds, write_json
 from danceestim import hmm
 from danceestim.hmm import inference, learning
 
 K, N, M, D, T, V, ITERS, W = 12, 10, 3, 6, 10, 15, 20, 10_000
-
-
-def _median_run(fn, repeats):
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
 
 
 def _compile(jitted, *args, **kw):
@@ -50,7 +40,7 @@ def matmul_peak(repeats):
     a = jnp.ones((2048, 2048), jnp.float32)
     f = jax.jit(lambda x: x @ x)
     f(a).block_until_ready()
-    t = _median_run(lambda: f(a), repeats)
+    t = median_seconds(lambda: f(a), repeats)
     return 2 * 2048**3 / t / 1e9
 
 
@@ -83,11 +73,11 @@ def main(argv=None):
     # ---------------------------------------------------------------- danceestim
     trj = jnp.asarray(train)
     fit_c, fit_compile = _compile(learning._baum_welch_jit, p0, trj, None, ITERS, None, learning.DEFAULT_COV_FLOOR)
-    fit_run = _median_run(lambda: fit_c(p0, trj, None, None, learning.DEFAULT_COV_FLOOR), args.repeats)
+    fit_run = median_seconds(lambda: fit_c(p0, trj, None, None, learning.DEFAULT_COV_FLOOR), args.repeats)
     fitted, _ = fit_c(p0, trj, None, None, learning.DEFAULT_COV_FLOOR)
     wj = jnp.asarray(windows)[:, None]
     sc_c, sc_compile = _compile(inference._final_log_post_jit, fitted, wj, None)
-    sc_run = _median_run(lambda: sc_c(fitted, wj, None), args.repeats)
+    sc_run = median_seconds(lambda: sc_c(fitted, wj, None), args.repeats)
     res["danceestim"] = dict(fit_compile_s=fit_compile, fit_run_s=fit_run, score_compile_s=sc_compile, score_run_s=sc_run)
     rows.append(("danceestim", fit_compile, fit_run, sc_compile, sc_run))
 
@@ -110,12 +100,12 @@ def main(argv=None):
         pstack = jax.tree.map(lambda *x: jnp.stack(x), *plist)
         dfit = jax.jit(jax.vmap(lambda p, e: model.fit_em(p, props, e, num_iters=ITERS, verbose=False)))
         dfit_c, d_compile = _compile(dfit, pstack, trj)
-        d_run = _median_run(lambda: dfit_c(pstack, trj), args.repeats)
+        d_run = median_seconds(lambda: dfit_c(pstack, trj), args.repeats)
         dparams, _ = dfit_c(pstack, trj)
         dscore = jax.jit(jax.vmap(lambda e: jax.vmap(lambda p: model.marginal_log_prob(p, e))(dparams)))
         wj2 = jnp.asarray(windows)
         ds_c, ds_compile = _compile(dscore, wj2)
-        ds_run = _median_run(lambda: ds_c(wj2), args.repeats)
+        ds_run = median_seconds(lambda: ds_c(wj2), args.repeats)
         res["dynamax"] = dict(fit_compile_s=d_compile, fit_run_s=d_run, score_compile_s=ds_compile, score_run_s=ds_run)
         rows.append(("dynamax (jit(vmap))", d_compile, d_run, ds_compile, ds_run))
     except Exception as exc:  # a peer failing must not hide our numbers
@@ -167,10 +157,7 @@ def main(argv=None):
     rf = res["roofline"]
     print(f"roofline: fit {rf['fit_gflop']:.3f} GFLOP at {rf['fit_gflops']:.1f} GFLOP/s, score {rf['score_gflop']:.2f} GFLOP "
           f"at {rf['score_gflops']:.1f} GFLOP/s; float32 matmul peak {peak:.0f} GFLOP/s")
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2))
-    print(f"wrote {out}")
+    write_json(args.out, res)
 
 
 if __name__ == "__main__":

@@ -13,10 +13,7 @@ Run: ``python benchmarks/sim.py [--batches 1 256 1024 4096] [--steps 1000]``; wr
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import pathlib
-import sys
 import time
 
 # Two host devices (one per core) so the MJX rollout can shard_map over them; must be set
@@ -24,8 +21,9 @@ import time
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count()}").strip()
 
-# This file is benchmarks/sim.py: keep its folder off the path so "import sim" is the package.
-sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+import _common  # noqa: E402  (from this folder, before it leaves the path)
+
+_common.drop_own_folder_from_path()  # this file is benchmarks/sim.py: "import sim" is the package
 
 import jax
 import jax.numpy as jnp
@@ -38,15 +36,6 @@ from sim import rollout as ro
 from sim.model import mj_model, mjx_model
 
 
-def _median(fn, repeats):
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
-
-
 def bench_mjx(batch, steps, repeats, decimate=10):
     _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, jax.random.key(0))
     tp = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tps[0])
@@ -57,12 +46,12 @@ def bench_mjx(batch, steps, repeats, decimate=10):
     t0 = time.perf_counter()
     compiled = ro._rollout_batch.lower(m, tp, ks, n_blocks, decimate).compile()
     compile_1 = time.perf_counter() - t0
-    run_1 = _median(lambda: compiled(m, tp, ks), repeats)
+    run_1 = _common.median_seconds(lambda: compiled(m, tp, ks), repeats)
     # all host devices (shard_map + lax.map groups), as sim.simulate runs it
     t0 = time.perf_counter()
     jax.block_until_ready(ro.run_worlds(tp, ks, n_blocks, decimate))
     first = time.perf_counter() - t0
-    run_all = _median(lambda: ro.run_worlds(tp, ks, n_blocks, decimate), repeats)
+    run_all = _common.median_seconds(lambda: ro.run_worlds(tp, ks, n_blocks, decimate), repeats)
     return compile_1, run_1, max(first - run_all, 0.0), run_all
 
 
@@ -77,13 +66,13 @@ def bench_rollout(batch, steps, repeats, nthread=2):
     state0 = np.zeros((batch, mujoco.mj_stateSize(m, full)))
     with mj_rollout.Rollout(nthread=nthread) as r:
         r.rollout(m, datas, state0, control, control_spec=spec)  # warm-up
-        run = _median(lambda: r.rollout(m, datas, state0, control, control_spec=spec), repeats)
+        run = _common.median_seconds(lambda: r.rollout(m, datas, state0, control, control_spec=spec), repeats)
     return run
 
 
 def bench_native(steps, repeats):
     _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, jax.random.key(0))
-    return _median(lambda: ro._rollout_native(tps[0], keys[0], n_blocks=steps // 10, decimate=10), repeats)
+    return _common.median_seconds(lambda: ro._rollout_native(tps[0], keys[0], n_blocks=steps // 10, decimate=10), repeats)
 
 
 def bench_native_physics(steps, repeats):
@@ -96,7 +85,7 @@ def bench_native_physics(steps, repeats):
             d.ctrl[:] = 0.01
             mujoco.mj_step(m, d)
 
-    return _median(loop, repeats)
+    return _common.median_seconds(loop, repeats)
 
 
 def main(argv=None):
@@ -122,11 +111,8 @@ def main(argv=None):
     for r in rows:
         print(f"{r['batch']:6d} {r['mjx_compile_s']:13.2f} {r['mjx_steps_per_s']:12.3g} {r['mjx_1dev_steps_per_s']:17.3g} "
               f"{r['rollout2_steps_per_s']:18.3g} {r['native_steps_per_s']:14.3g} {r['native_physics_steps_per_s']:12.3g} {r['ratio_mjx_vs_rollout2']:11.2f}")
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(dict(steps=args.steps, rows=rows, cpu_count=os.cpu_count(), jax=jax.__version__,
-                                   mujoco=mujoco.__version__), indent=2))
-    print(f"wrote {out}")
+    _common.write_json(args.out, dict(steps=args.steps, rows=rows, cpu_count=os.cpu_count(), jax=jax.__version__,
+                                      mujoco=mujoco.__version__))
 
 
 if __name__ == "__main__":

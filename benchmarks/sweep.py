@@ -12,16 +12,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import pathlib
 import shutil
-import sys
 import tempfile
 import time
 
-# benchmarks/sim.py would shadow the sim package: keep this folder off the path.
-sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+import _common  # noqa: E402  (from this folder, before it leaves the path)
+
+_common.drop_own_folder_from_path()  # benchmarks/sim.py would shadow the sim package
 
 import jax
 
@@ -77,10 +75,7 @@ def main(argv=None):
     for r in rows:
         print(f"{r['grid']:>8s} {r['cells']:6d} {r['groups']:8d} {r['wall_s']:7.1f} {r['compiles']:8d} {r['compile_s']:9.1f} "
               f"{r['cells_per_s']:8.0f} {r['dominant']}")
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(dict(simulate_s=sim_s, rows=rows), indent=2))
-    print(f"wrote {out}")
+    _common.write_json(args.out, dict(simulate_s=sim_s, rows=rows))
     shutil.rmtree(work, ignore_errors=True)
 
 

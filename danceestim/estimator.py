@@ -249,6 +249,10 @@ class StepEstimator:
         """
         self._check_ready()
         prev, windows, subject = self._check_inputs(prev, windows, subject)
+        return self._reference_log_probs(prev, windows, n_last, subject)
+
+    def _reference_log_probs(self, prev, windows, n_last, subject):
+        """:meth:`reference_log_probs` on inputs already checked by ``_check_inputs``."""
         ls = check_l(self.config.n_last if n_last is None else n_last, self.params.n_states)
         tail = self._tail(windows, subject)
         out = jnp.stack([_gather_candidates(tail[..., int(l) - 1], jnp.asarray(prev)) for l in np.atleast_1d(ls)])
@@ -262,7 +266,7 @@ class StepEstimator:
         self._check_ready()
         prev_arr, windows, subject = self._check_inputs(prev, windows, subject)
         kap = check_kappa(self.config.kappa if kappa is None else kappa)
-        lp = self.reference_log_probs(prev_arr, windows, n_last=n_last, subject=subject)
+        lp = self._reference_log_probs(prev_arr, windows, n_last, subject)
         lk = jnp.asarray(np.log(kap), jnp.float32)
         if np.ndim(kap):
             out = jax.vmap(lambda k: decide(lp, prev_arr, k), out_axes=-2)(lk)  # [..., nk, B]

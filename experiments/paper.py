@@ -101,10 +101,9 @@ def run_paper(cfg: PaperConfig, out, *, progress: bool = True) -> dict:
     for s, name in enumerate(subj_names):
         sel = table.subject == s
         sub_table = table.select(sel)
-        te = test  # decisions are computed on the whole test set, then split per subject
-        dec = {m: d[sel] for m, d in decisions_all.items()}
-        dec["nn"] = methods_by_subject[s]["nn"].predict(te, sub_table)
-        dec["rules"] = methods_by_subject[s]["rules"].predict(te, sub_table)
+        dec = {m: d[sel] for m, d in decisions_all.items()}  # the HMMs scored all subjects at once
+        dec["nn"] = methods_by_subject[s]["nn"].predict(test, sub_table)
+        dec["rules"] = methods_by_subject[s]["rules"].predict(test, sub_table)
         dec = {m: dec[m] for m in METHOD_ORDER if m in dec}
         results[name] = {m: summarize(d, sub_table) for m, d in dec.items()}
         conf[name] = {m: confusion(d, sub_table.next).tolist() for m, d in dec.items()}

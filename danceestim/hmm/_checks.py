@@ -105,10 +105,9 @@ def check_obs(obs, n_features: int, *, min_rank: int = 2, what: str = "obs") -> 
         raise ValueError(f"{what} has D={shape[-1]} features but the model has D={n_features}")
     if shape[-2] < 1:
         raise ValueError(f"{what} has no time steps (T=0)")
-    if not np.issubdtype(np.dtype(getattr(obs, "dtype", np.float32)), np.floating) and not np.issubdtype(
-        np.dtype(getattr(obs, "dtype", np.float32)), np.integer
-    ):
-        raise ValueError(f"{what} must be numeric, got dtype {obs.dtype}")
+    dtype = np.dtype(getattr(obs, "dtype", np.float32))
+    if dtype.kind not in "fiu":
+        raise ValueError(f"{what} must be numeric, got dtype {dtype}")
 
 
 def check_lengths(lengths, obs_shape, *, seq_rank: int = 2, what: str = "obs"):
