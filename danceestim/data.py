@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from danceestim.files import atomic_open
 from danceestim.knowledge import check_sequence
 
 __all__ = ["Dataset", "Transitions", "FORMAT_VERSION", "CHANNELS", "save_npz", "load_npz"]
@@ -22,14 +23,13 @@ CHANNELS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 
 
 def save_npz(path, header: dict, arrays: dict, *, compressed: bool = False) -> None:
-    """Write ``arrays`` plus a JSON ``header`` to ``path`` atomically (temp file + rename), so
-    an interrupted save never leaves a half-written file."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "wb") as fh:
-        (np.savez_compressed if compressed else np.savez)(fh, header=np.asarray(json.dumps(header)), **arrays)
-    tmp.replace(path)
+    """Write ``arrays`` plus a JSON ``header`` to ``path`` atomically (see
+    :mod:`danceestim.files`): an interrupted or failed save never leaves a half-written file
+    or a temp file behind. The header is serialised first, so a non-JSON value fails before
+    anything is written."""
+    text = json.dumps(header)
+    with atomic_open(path, "wb") as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, header=np.asarray(text), **arrays)
 
 
 def load_npz(path, version: int, what: str):
