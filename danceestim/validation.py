@@ -1,0 +1,113 @@
+"""Argument checks shared by every public entry point (host side, before anything compiles).
+
+Each check names the argument in its message and raises ``TypeError`` for a value of the
+wrong kind (a string where a number belongs, a float where an integer belongs, a complex
+array) and ``ValueError`` for a value of the right kind that is out of range (NaN, kappa < 1,
+a negative count). ``bool`` is never accepted as a number. Arrays that are abstract tracers
+(inside a caller's own ``jit``) get their shape and dtype checked but not their values.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import jax
+import numpy as np
+
+__all__ = [
+    "FLOAT_DTYPES",
+    "is_concrete",
+    "check_int",
+    "check_real",
+    "check_float_dtype",
+    "check_int_array",
+    "check_finite_array",
+]
+
+FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+"""The floating dtypes the engine computes in (float16 has no LAPACK kernels; complex is no
+probability)."""
+
+
+def is_concrete(x) -> bool:
+    """False for an abstract tracer (values unknown at trace time)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _kind(value) -> str:
+    return f"{type(value).__name__} {value!r}" if np.ndim(value) == 0 else f"array of {np.asarray(value).dtype}"
+
+
+def check_int(name: str, value, *, lo: int | None = None, hi: int | None = None) -> int:
+    """An integer scalar (Python or NumPy int; not bool, not float) in ``[lo, hi]``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {_kind(value)}")
+    v = int(value)
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        rng = f">= {lo}" if hi is None else (f"<= {hi}" if lo is None else f"in {lo}..{hi}")
+        raise ValueError(f"{name} must be {rng}, got {v}")
+    return v
+
+
+def check_real(
+    name: str,
+    value,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    allow_inf: bool = False,
+) -> float:
+    """A real scalar (not bool, not complex, not a string), finite unless ``allow_inf``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {_kind(value)}")
+    v = float(value)
+    if np.isnan(v) or (not allow_inf and not np.isfinite(v)):
+        raise ValueError(f"{name} must be a finite number, got {v}")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise ValueError(f"{name} must be {'>' if lo_open else '>='} {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise ValueError(f"{name} must be <= {hi}, got {v}")
+    return v
+
+
+def _dtype_of(x) -> np.dtype:
+    dt = getattr(x, "dtype", None)
+    return np.dtype(dt) if dt is not None else np.asarray(x).dtype
+
+
+def check_float_dtype(name: str, x) -> np.dtype:
+    """``x`` must hold float32 or float64 values; returns its dtype."""
+    dt = _dtype_of(x)
+    if dt not in FLOAT_DTYPES:
+        hint = " (cast with .astype(np.float32))" if dt.kind in "iub" or dt == np.float16 else ""
+        raise TypeError(f"{name} must be float32 or float64, got {dt}{hint}")
+    return dt
+
+
+def check_int_array(name: str, x, *, lo: int | None = None, hi: int | None = None) -> np.ndarray | None:
+    """Integer ids (Python/NumPy ints; not bools, not floats) in ``[lo, hi]``.
+
+    Returns the host array (``None`` for an abstract tracer, whose values are unknown).
+    """
+    dt = _dtype_of(x)
+    if dt.kind not in "iu":
+        raise TypeError(f"{name} must be integers, got {_kind(x)}")
+    if not is_concrete(x):
+        return None
+    h = np.asarray(x)
+    if h.size and ((lo is not None and h.min() < lo) or (hi is not None and h.max() > hi)):
+        bad = h[(h < (lo if lo is not None else h.min())) | (h > (hi if hi is not None else h.max()))]
+        rng = f">= {lo}" if hi is None else (f"<= {hi}" if lo is None else f"in {lo}..{hi}")
+        raise ValueError(f"{name} must be {rng}, got {np.unique(bad)[:5].tolist()}")
+    return h
+
+
+def check_finite_array(name: str, x) -> None:
+    """No NaN or inf anywhere in ``x`` (skipped for tracers); the message counts them."""
+    if not is_concrete(x):
+        return
+    h = np.asarray(x)
+    ok = np.isfinite(h)
+    if not np.all(ok):
+        raise ValueError(f"{name} contains {int(h.size - np.count_nonzero(ok))} NaN/inf value(s)")
