@@ -2,43 +2,240 @@
 
 Produced by the simulator (``sim.simulate``) or by a real robot's logs; consumed by the
 estimators without any dependency on mujoco.
+
+Files (:func:`save_npz` / :func:`load_npz`) are npz archives: one JSON ``header`` member
+(``version``, ``kind`` and the object's fields) plus plain numeric arrays. Every way a file can
+be bad ends in one :class:`~danceestim.errors.FormatError` (a ``ValueError``) naming the file
+and the problem; a missing file is a :class:`~danceestim.errors.MissingFileError` (both a
+``FormatError`` and a ``FileNotFoundError``). Object arrays (pickles) are refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
-import pathlib
+import math
+import os
+import zipfile
 from typing import NamedTuple
 
 import numpy as np
+from numpy.lib import format as npy_format
 
+from danceestim.errors import FormatError, MissingFileError
 from danceestim.files import atomic_open
-from danceestim.knowledge import check_sequence
+from danceestim.knowledge import Step, check_sequence, successors
+from danceestim.validation import check_float_dtype, check_int, check_int_array, check_real
 
-__all__ = ["Dataset", "Transitions", "FORMAT_VERSION", "CHANNELS", "save_npz", "load_npz"]
+__all__ = [
+    "Dataset", "Transitions", "FORMAT_VERSION", "CHANNELS", "KINDS", "FormatError", "MissingFileError",
+    "save_npz", "load_npz", "check_table", "int_ids",
+]
 
 FORMAT_VERSION = 1
 CHANNELS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+KINDS = ("dataset", "estimator")
+"""The kinds of file :func:`save_npz` writes (the header's ``kind``)."""
+
+DATASET_ARRAYS = ("forces", "n_samples", "steps", "boundaries", "subject", "trial")
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a local file header / an empty archive
+_MAX_HEADER = 10_000_000  # bytes of JSON header we are willing to parse
 
 
-def save_npz(path, header: dict, arrays: dict, *, compressed: bool = False) -> None:
+def int_ids(name: str, x, *, lo: int | None = None, hi: int | None = None, ndim: int | None = None) -> np.ndarray:
+    """``x`` as a host array of integers in ``[lo, hi]`` (see :func:`~danceestim.validation.check_int_array`:
+    bools and floats are a ``TypeError``, even integral ones); an *empty* list/array of any real
+    dtype is taken as an empty integer array (``np.asarray([])`` is float64)."""
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError) as exc:
+        raise TypeError(f"{name} must be an integer array, got {type(x).__name__} ({exc})") from None
+    if a.size == 0 and a.dtype.kind in "fiu":
+        a = a.astype(np.int64)
+    a = check_int_array(name, a, lo=lo, hi=hi)
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"{name} must be {ndim}-dimensional, got shape {a.shape}")
+    return a
+
+
+def _asarray(name: str, x) -> np.ndarray:
+    try:
+        return np.asarray(x)
+    except (ValueError, TypeError) as exc:  # ragged nested lists ...
+        raise TypeError(f"{name} must be an array, got {type(x).__name__} ({exc})") from None
+
+
+# ----------------------------------------------------------------------------- files
+class _Fields(dict):
+    """A dict whose missing keys are a :class:`FormatError` naming the file (not a KeyError)."""
+
+    def __init__(self, data, missing: str):
+        super().__init__(data)
+        self._missing = missing
+
+    def __missing__(self, key):
+        raise FormatError(f"{self._missing} {key!r}")
+
+
+def save_npz(path, header: dict, arrays: dict, *, kind: str | None = None, compressed: bool = False) -> None:
     """Write ``arrays`` plus a JSON ``header`` to ``path`` atomically (see
     :mod:`danceestim.files`): an interrupted or failed save never leaves a half-written file
     or a temp file behind. The header is serialised first, so a non-JSON value fails before
-    anything is written."""
-    text = json.dumps(header)
+    anything is written.
+
+    Args:
+        kind: the kind of file (one of :data:`KINDS`), stored as the header's ``kind`` and
+            checked by :func:`load_npz`; ``None`` keeps ``header["kind"]`` if it has one (a
+            file without a kind is accepted on load by the version-1 rule there).
+        compressed: deflate the members.
+    """
+    if not isinstance(header, dict):
+        raise TypeError(f"header must be a dict, got {type(header).__name__}")
+    if not isinstance(arrays, dict):
+        raise TypeError(f"arrays must be a dict, got {type(arrays).__name__}")
+    header = dict(header)
+    kind = header.get("kind") if kind is None else kind
+    if kind is not None:
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+        header["kind"] = kind
+    out = {}
+    for name, a in arrays.items():
+        if not isinstance(name, str) or not name.isidentifier() or name == "header":
+            raise ValueError(f"array member names must be identifiers other than 'header', got {name!r}")
+        a = _asarray(f"arrays[{name!r}]", a)
+        if a.dtype.hasobject:
+            raise TypeError(f"arrays[{name!r}] holds Python objects; only numeric/string arrays can be saved")
+        out[name] = a
+    try:
+        text = json.dumps(header)
+    except (TypeError, ValueError, RecursionError) as exc:
+        raise TypeError(f"{path}: the header is not JSON-serialisable: {exc}") from None
     with atomic_open(path, "wb") as fh:
-        (np.savez_compressed if compressed else np.savez)(fh, header=np.asarray(text), **arrays)
+        (np.savez_compressed if compressed else np.savez)(fh, header=np.asarray(text), **out)
 
 
-def load_npz(path, version: int, what: str):
-    """``(header, arrays)`` from :func:`save_npz`; a different format version is an error."""
-    with np.load(path, allow_pickle=False) as z:
-        header = json.loads(str(z["header"]))
-        if header.get("version") != version:
-            raise ValueError(f"{path}: {what} format version {header.get('version')} is not {version}")
-        return header, {k: z[k] for k in z.files if k != "header"}
+def _parse_npy(data: bytes, where: str) -> np.ndarray:
+    """One ``.npy`` member's bytes -> array, without ever unpickling or over-allocating."""
+    bio = io.BytesIO(data)
+    try:
+        version = npy_format.read_magic(bio)
+        if version == (1, 0):
+            shape, fortran, dtype = npy_format.read_array_header_1_0(bio)
+        elif version == (2, 0):
+            shape, fortran, dtype = npy_format.read_array_header_2_0(bio)
+        else:
+            raise FormatError(f"{where} uses .npy format version {version}, which this reader does not support")
+    except FormatError:
+        raise
+    except Exception as exc:  # noqa: BLE001 -- any parse failure of foreign bytes is a format error
+        raise FormatError(f"{where} is not a valid .npy array ({type(exc).__name__}: {exc})") from exc
+    if dtype.hasobject:
+        raise FormatError(
+            f"{where} holds Python objects (a pickled payload); object arrays are refused "
+            "(files are read with allow_pickle=False)"
+        )
+    offset = bio.tell()
+    count = math.prod(shape)
+    expected = count * dtype.itemsize
+    if len(data) - offset != expected:
+        what = "truncated" if len(data) - offset < expected else "followed by extra bytes"
+        raise FormatError(f"{where} is {what}: its header promises {expected} data bytes, found {len(data) - offset}")
+    arr = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+    return arr.reshape(shape, order="F" if fortran else "C").copy()
+
+
+def _read_members(path, what: str) -> dict[str, np.ndarray]:
+    try:
+        fh = open(path, "rb")
+    except FileNotFoundError:
+        raise MissingFileError(f"{path}: no such {what} file", path) from None
+    except IsADirectoryError:
+        raise FormatError(f"{path}: is a directory, not a {what} file") from None
+    except (OSError, TypeError, ValueError) as exc:
+        raise FormatError(f"{path}: cannot open the {what} file: {exc}") from exc
+    with fh:
+        try:
+            size = os.fstat(fh.fileno()).st_size
+            magic = fh.read(4)
+            fh.seek(0)
+        except OSError as exc:
+            raise FormatError(f"{path}: cannot read the {what} file: {exc}") from exc
+        if size == 0:
+            raise FormatError(f"{path}: the {what} file is empty")
+        if magic not in _ZIP_MAGIC:
+            hint = " (a single .npy array?)" if magic == npy_format.MAGIC_PREFIX[:4] else ""
+            raise FormatError(f"{path}: not an npz (zip) archive{hint}; is it a {what} file?")
+        try:
+            with zipfile.ZipFile(fh) as zf:
+                infos = zf.infolist()
+                names = [i.filename for i in infos]
+                dup = sorted({n for n in names if names.count(n) > 1})
+                if dup:
+                    raise FormatError(f"{path}: the archive has duplicate members {dup}")
+                raw = {}
+                for info in infos:
+                    if not info.filename.endswith(".npy"):
+                        raise FormatError(f"{path}: unexpected member {info.filename!r} (not a .npy array)")
+                    raw[info.filename[:-4]] = zf.read(info)  # checks the CRC
+        except FormatError:
+            raise
+        except Exception as exc:  # noqa: BLE001 -- BadZipFile, zlib.error, EOFError, OSError, ...
+            raise FormatError(
+                f"{path}: the {what} file is truncated or corrupted ({type(exc).__name__}: {exc})"
+            ) from exc
+    return {name: _parse_npy(data, f"{path}: member {name!r}") for name, data in raw.items()}
+
+
+def load_npz(path, version: int, what: str, *, required=()) -> tuple[dict, dict]:
+    """``(header, arrays)`` from :func:`save_npz`.
+
+    Checks, each failing with a :class:`FormatError` that names ``path``: the file is a
+    readable, uncorrupted npz archive; it has a ``header`` member holding a JSON object; the
+    header's ``version`` is the integer ``version``; its ``kind`` (if present) is ``what``; the
+    ``required`` array members exist; no member holds Python objects. Files without a ``kind``
+    (written before kinds were stored) are accepted when their version matches; a file of the
+    wrong kind then fails on its missing members. A missing file is a :class:`MissingFileError`.
+
+    Looking up an absent header field or array in the returned dicts is also a
+    :class:`FormatError` naming the file (never a ``KeyError``).
+    """
+    members = _read_members(path, what)
+    if "header" not in members:
+        raise FormatError(f"{path}: no 'header' member; not a {what} file written by danceestim")
+    h = members.pop("header")
+    if h.ndim != 0 or h.dtype.kind != "U":
+        raise FormatError(f"{path}: the header member must be a text scalar, got {h.dtype} of shape {h.shape}")
+    text = str(h[()])
+    if len(text) > _MAX_HEADER:
+        raise FormatError(f"{path}: the header is implausibly long ({len(text)} characters)")
+    try:
+        header = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise FormatError(f"{path}: the header is not valid JSON ({exc})") from None
+    if not isinstance(header, dict):
+        raise FormatError(f"{path}: the header must be a JSON object, got {type(header).__name__}")
+    kind = header.get("kind")
+    if "kind" in header and not isinstance(kind, str):
+        raise FormatError(f"{path}: the header's kind must be a string, got {kind!r}")
+    if kind is not None and kind != what:
+        raise FormatError(f"{path}: this is a {kind} file, not a {what} file")
+    if "version" not in header:
+        raise FormatError(f"{path}: the header has no format version")
+    v = header["version"]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise FormatError(f"{path}: the format version must be an integer, got {v!r}")
+    if v != version:
+        raise FormatError(f"{path}: {what} format version {v} is not {version}")
+    missing = [k for k in required if k not in members]
+    if missing:
+        raise FormatError(
+            f"{path}: the {what} file has no array(s) {', '.join(missing)} "
+            f"(found: {', '.join(sorted(members)) or 'none'}; is it a different kind of file?)"
+        )
+    return (_Fields(header, f"{path}: the {what} header has no field"),
+            _Fields(members, f"{path}: the {what} file has no array"))
 
 
 class Transitions(NamedTuple):
@@ -59,22 +256,57 @@ class Transitions(NamedTuple):
         return Transitions(*(a[mask] for a in self))
 
 
+def check_table(table, dataset: "Dataset | None" = None, name: str = "table") -> Transitions:
+    """``table`` must be a :class:`Transitions` of equal-length 1-d integer fields, steps in
+    0..4 and (given ``dataset``) rollouts among its dances. Returns it with host arrays."""
+    if not isinstance(table, Transitions):
+        raise TypeError(f"{name} must be a Transitions (from Dataset.transitions()), got {type(table).__name__}")
+    fields = {f: int_ids(f"{name}.{f}", getattr(table, f), ndim=1) for f in Transitions._fields}
+    lengths = {f: len(a) for f, a in fields.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"{name}: every field must have the same length, got {lengths}")
+    for f in ("prev", "next"):
+        check_int_array(f"{name}.{f}", fields[f], lo=0, hi=len(Step) - 1)
+    if dataset is not None and len(fields["rollout"]):
+        if dataset.n_rollouts == 0:
+            raise ValueError(f"{name}.rollout refers to dances, but the dataset has none")
+        check_int_array(f"{name}.rollout", fields["rollout"], lo=0, hi=dataset.n_rollouts - 1)
+    return Transitions(**fields)
+
+
+def _allowed() -> np.ndarray:
+    a = np.zeros((len(Step), len(Step)), bool)
+    for s in Step:
+        for n in successors(s):
+            a[s, n] = True
+    return a
+
+
+_ALLOWED = _allowed()
+
+
 @dataclasses.dataclass(frozen=True)
 class Dataset:
     """Dances recorded at ``rate_hz``, padded to a common length.
 
     Attributes:
-        forces: ``[R, S, 6]`` float32 F/T samples (Fx, Fy, Fz in N; Mx, My, Mz in N m).
-        n_samples: ``[R]`` valid samples per dance.
-        steps: ``[R, K]`` step sequence per dance (Step values, ``-1`` padding).
+        forces: ``[R, S, 6]`` float32 (or float64) F/T samples (Fx, Fy, Fz in N; Mx, My, Mz in
+            N m); all finite.
+        n_samples: ``[R]`` valid samples per dance (``0..S``).
+        steps: ``[R, K]`` step sequence per dance (Step values, then ``-1`` padding only).
         boundaries: ``[R, K + 1]`` sample index where step ``k`` starts (entry ``K`` where the
             last one ends); ``-1`` padding.
         subject: ``[R]`` subject index into ``subject_names``.
         trial: ``[R]`` trial number.
-        rate_hz: sample rate of ``forces``.
-        subject_names: names of the subjects.
+        rate_hz: sample rate of ``forces`` (finite, positive).
+        subject_names: names of the subjects (non-empty, unique, non-empty strings).
         seed: the seed the data was generated from (or -1).
-        meta: free-form JSON-serialisable metadata.
+        meta: free-form JSON-serialisable metadata (a dict).
+
+    The constructor checks all of this (a ``TypeError`` for the wrong kind of value -- float
+    or bool ids, complex or integer forces, a string rate; a ``ValueError`` for a bad value),
+    naming the field and, where it applies, the dance. Integer fields must have an integer
+    dtype (floats are refused even when integral); ``forces`` must be float32 or float64.
     """
 
     forces: np.ndarray
@@ -89,27 +321,95 @@ class Dataset:
     meta: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
-        f = np.asarray(self.forces)
+        def put(name, value):
+            object.__setattr__(self, name, value)
+
+        # scalars and names first: the arrays' checks use them
+        put("rate_hz", check_real("rate_hz", self.rate_hz, lo=0.0, lo_open=True))
+        put("seed", check_int("seed", self.seed))
+        names = self.subject_names
+        if isinstance(names, (str, bytes)) or not isinstance(names, (list, tuple, np.ndarray)):
+            raise TypeError(f"subject_names must be a tuple of strings, got {type(names).__name__}")
+        names = tuple(names)
+        if not names:
+            raise ValueError("subject_names must name at least one subject, got ()")
+        bad = [n for n in names if not isinstance(n, str)]
+        if bad:
+            raise TypeError(f"subject_names must be strings, got {bad[0]!r} ({type(bad[0]).__name__})")
+        names = tuple(str(n) for n in names)
+        if any(not n for n in names):
+            raise ValueError(f"subject_names must be non-empty strings, got {names}")
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"subject_names must be unique, got duplicates {dup}")
+        put("subject_names", names)
+        if not isinstance(self.meta, dict):
+            raise TypeError(f"meta must be a dict, got {type(self.meta).__name__}")
+        try:
+            json.dumps(self.meta)
+        except (TypeError, ValueError, RecursionError) as exc:
+            raise TypeError(f"meta must be JSON-serialisable (it is saved as JSON): {exc}") from None
+
+        f = _asarray("forces", self.forces)
+        check_float_dtype("forces", f)
         if f.ndim != 3 or f.shape[-1] != len(CHANNELS):
             raise ValueError(f"forces must have shape [R, S, 6], got {f.shape}")
-        r = f.shape[0]
-        for name in ("n_samples", "subject", "trial"):
-            if np.shape(getattr(self, name)) != (r,):
-                raise ValueError(f"{name} must have shape [{r}], got {np.shape(getattr(self, name))}")
-        if np.ndim(self.steps) != 2 or np.shape(self.steps)[0] != r:
-            raise ValueError(f"steps must have shape [{r}, K], got {np.shape(self.steps)}")
-        if np.shape(self.boundaries) != (r, np.shape(self.steps)[1] + 1):
-            raise ValueError(f"boundaries must have shape [{r}, K + 1], got {np.shape(self.boundaries)}")
-        if not self.rate_hz > 0:
-            raise ValueError(f"rate_hz must be positive, got {self.rate_hz}")
-        if np.any(np.asarray(self.n_samples) > f.shape[1]):
-            raise ValueError("n_samples exceeds the padded length of forces")
-        for i in range(r):
-            n = int(np.sum(np.asarray(self.steps[i]) >= 0))
-            check_sequence(list(np.asarray(self.steps[i][:n])))
-            b = np.asarray(self.boundaries[i][: n + 1])
-            if np.any(np.diff(b) <= 0) or b[0] < 0 or b[-1] > self.n_samples[i]:
-                raise ValueError(f"dance {i}: step boundaries must increase inside its samples")
+        r, s_max = f.shape[:2]
+        finite = np.isfinite(f).all(axis=(1, 2))
+        if not finite.all():
+            i = int(np.argmin(finite))
+            raise ValueError(f"forces of dance {i} contain NaN/inf values ({int(np.sum(~finite))} dance(s) affected)")
+        put("forces", f)
+
+        n_samples = int_ids("n_samples", self.n_samples, lo=0, hi=s_max)
+        subject = int_ids("subject", self.subject, lo=0, hi=len(names) - 1)
+        trial = int_ids("trial", self.trial)
+        for name, a in (("n_samples", n_samples), ("subject", subject), ("trial", trial)):
+            if a.shape != (r,):
+                raise ValueError(f"{name} must have shape [{r}], got {a.shape}")
+        steps = int_ids("steps", self.steps, lo=-1, hi=len(Step) - 1)
+        if steps.ndim != 2 or steps.shape[0] != r:
+            raise ValueError(f"steps must have shape [{r}, K], got {steps.shape}")
+        bounds = int_ids("boundaries", self.boundaries)
+        k = steps.shape[1]
+        if bounds.shape != (r, k + 1):
+            raise ValueError(f"boundaries must have shape [{r}, K + 1 = {k + 1}], got {bounds.shape}")
+        for name, a in (("n_samples", n_samples), ("subject", subject), ("trial", trial),
+                        ("steps", steps), ("boundaries", bounds)):
+            put(name, a)
+        if r == 0:
+            return
+
+        # steps: valid Step values, then -1 padding only; every pair a waltz transition
+        valid = steps >= 0
+        gap = np.any(valid[:, 1:] & ~valid[:, :-1], axis=1)
+        if gap.any():
+            i = int(np.argmax(gap))
+            raise ValueError(f"steps of dance {i}: -1 padding must come after the last step, got {steps[i].tolist()}")
+        n = valid.sum(1)
+        if np.any(n < 2):
+            i = int(np.argmax(n < 2))
+            raise ValueError(f"steps of dance {i}: a step sequence needs at least 2 steps, got {int(n[i])}")
+        pair = valid[:, 1:] & ~_ALLOWED[np.maximum(steps[:, :-1], 0), np.maximum(steps[:, 1:], 0)]
+        if pair.any():
+            i = int(np.argmax(pair.any(1)))
+            try:
+                check_sequence([int(x) for x in steps[i, : n[i]]])
+            except ValueError as exc:
+                raise ValueError(f"steps of dance {i}: {exc}") from None
+
+        # boundaries: inside 0..n_samples and strictly increasing over the n + 1 used entries
+        j = np.arange(k + 1)
+        used = j[None, :] <= n[:, None]
+        outside = used & ((bounds < 0) | (bounds > n_samples[:, None]))
+        not_inc = (j[None, :-1] < n[:, None]) & (np.diff(bounds, axis=1) <= 0)
+        bad = outside.any(1) | not_inc.any(1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(
+                f"boundaries of dance {i} must increase inside its samples 0..n_samples={int(n_samples[i])}, "
+                f"got {bounds[i, : n[i] + 1].tolist()}"
+            )
 
     @property
     def n_rollouts(self) -> int:
@@ -139,14 +439,23 @@ class Dataset:
                       seed=int(self.seed), meta=self.meta)
         arrays = dict(forces=self.forces, n_samples=self.n_samples, steps=self.steps, boundaries=self.boundaries,
                       subject=self.subject, trial=self.trial)
-        save_npz(path, header, arrays, compressed=True)
+        save_npz(path, header, arrays, kind="dataset", compressed=True)
 
     @classmethod
     def load(cls, path) -> "Dataset":
-        header, z = load_npz(path, FORMAT_VERSION, "dataset")
-        return cls(
-            forces=z["forces"], n_samples=z["n_samples"], steps=z["steps"], boundaries=z["boundaries"],
-            subject=z["subject"], trial=z["trial"], rate_hz=header["rate_hz"],
-            subject_names=tuple(header["subject_names"]), seed=header["seed"], meta=header["meta"],
-        )
-
+        """Read a file written by :meth:`save`; anything wrong with it (including arrays that
+        do not make a valid dataset) is a :class:`FormatError` naming the file."""
+        header, z = load_npz(path, FORMAT_VERSION, "dataset", required=DATASET_ARRAYS)
+        names = header["subject_names"]
+        if not isinstance(names, list):
+            raise FormatError(f"{path}: the dataset header's subject_names must be a list, got {type(names).__name__}")
+        try:
+            return cls(
+                forces=z["forces"], n_samples=z["n_samples"], steps=z["steps"], boundaries=z["boundaries"],
+                subject=z["subject"], trial=z["trial"], rate_hz=header["rate_hz"],
+                subject_names=tuple(names), seed=header["seed"], meta=header["meta"],
+            )
+        except FormatError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise FormatError(f"{path}: not a valid dataset: {exc}") from exc
