@@ -25,25 +25,46 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from danceestim.data import Dataset, Transitions
+from danceestim.data import Dataset, Transitions, check_table
 from danceestim.estimator import check_kappa, decide
 from danceestim.features import extract_instant
 from danceestim.knowledge import Step, candidate_table, successors
+from danceestim.validation import check_int, check_real
 
 __all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig", "METHODS"]
+
+
+def _check_dataset(name: str, dataset) -> Dataset:
+    if not isinstance(dataset, Dataset):
+        raise TypeError(f"{name}: dataset must be a Dataset, got {type(dataset).__name__}")
+    return dataset
+
+
+def _table(name: str, dataset, table) -> Transitions:
+    _check_dataset(name, dataset)
+    return dataset.transitions() if table is None else check_table(table, dataset)
+
+
+def _sequence(name: str, value, check) -> tuple:
+    """A non-empty tuple/list of items, each passed through ``check(f"{name}[i]", item)``."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)):
+        raise TypeError(f"{name} must be a non-empty tuple, got {type(value).__name__} {value!r}")
+    if len(value) == 0:
+        raise ValueError(f"{name} must not be empty")
+    return tuple(check(f"{name}[{i}]", v) for i, v in enumerate(value))
 
 
 class ThresholdRules:
     name = "rules"
 
     def __init__(self, *, t_instant: float = 0.02, coverage: float = 0.9):
-        if not 0 < coverage <= 1:
-            raise ValueError(f"coverage must lie in (0, 1], got {coverage}")
+        t_instant = check_real("t_instant", t_instant, lo=0.0, lo_open=True)
+        coverage = check_real("coverage", coverage, lo=0.0, lo_open=True, hi=1.0)
         self.t_instant, self.coverage = t_instant, coverage
         self.rules: dict[int, list[tuple[int, float, float]]] | None = None
 
     def fit(self, dataset: Dataset) -> "ThresholdRules":
-        table = dataset.transitions()
+        table = _table("ThresholdRules.fit", dataset, None)
         x = extract_instant(dataset, table, t_instant=self.t_instant)
         q = (1 - self.coverage) / 2
         self.rules = {}
@@ -74,7 +95,7 @@ class ThresholdRules:
     def predict(self, dataset: Dataset, table: Transitions | None = None) -> np.ndarray:
         if self.rules is None:
             raise ValueError("ThresholdRules is not fitted: call fit() first")
-        table = dataset.transitions() if table is None else table
+        table = _table("ThresholdRules.predict", dataset, table)
         x = extract_instant(dataset, table, t_instant=self.t_instant)
         out = np.full(len(table), -1, np.int32)
         for i, (p, xi) in enumerate(zip(table.prev, x)):
@@ -94,6 +115,21 @@ class NNConfig:
     kappa_grid: tuple[float, ...] = (1.0, 1.2, 1.5, 2.0, 3.0)
     t_instant: float = 0.02
     seed: int = 0
+
+    def validate(self) -> "NNConfig":
+        """Check every field (each error names it); returns ``self``."""
+        _sequence("widths", self.widths, lambda n, v: check_int(n, v, lo=1))
+        _sequence("learning_rates", self.learning_rates, lambda n, v: check_real(n, v, lo=0.0, lo_open=True))
+        check_int("epochs", self.epochs, lo=1)
+        check_real("val_fraction", self.val_fraction, lo=0.0, lo_open=True)
+        if not self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be < 1, got {self.val_fraction}")
+        if self.kappa is not None:
+            check_real("kappa", self.kappa, lo=1.0)
+        _sequence("kappa_grid", self.kappa_grid, lambda n, v: check_real(n, v, lo=1.0))
+        check_real("t_instant", self.t_instant, lo=0.0, lo_open=True)
+        check_int("seed", self.seed, lo=0, hi=2**63 - 1)
+        return self
 
 
 def _mlp_init(key, n_in, width, n_out):
@@ -142,10 +178,13 @@ class NeuralNetwork:
     name = "nn"
 
     def __init__(self, config: NNConfig | None = None, **overrides):
-        self.config = dataclasses.replace(config or NNConfig(), **overrides)
-        if self.config.kappa is not None:
-            check_kappa(self.config.kappa)
-        check_kappa(self.config.kappa_grid)
+        if config is not None and not isinstance(config, NNConfig):
+            raise TypeError(f"config must be an NNConfig, got {type(config).__name__}")
+        known = {f.name for f in dataclasses.fields(NNConfig)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise TypeError(f"NeuralNetwork: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        self.config = dataclasses.replace(config or NNConfig(), **overrides).validate()
         self.params = None
         self.kappa = self.config.kappa
 
@@ -155,7 +194,13 @@ class NeuralNetwork:
 
     def fit(self, dataset: Dataset) -> "NeuralNetwork":
         c = self.config
-        table = dataset.transitions()
+        table = _table("NeuralNetwork.fit", dataset, None)
+        n_val = max(1, int(round(c.val_fraction * len(table))))
+        if len(table) - n_val < 1:
+            raise ValueError(
+                f"NeuralNetwork.fit: {len(table)} transition(s) are too few to split with "
+                f"val_fraction={c.val_fraction} (need at least one training and one validation sample)"
+            )
         x = self._inputs(dataset, table)
         self.mean, self.std = x.mean(0), x.std(0) + 1e-6
         self.mean[-len(Step):], self.std[-len(Step):] = 0.0, 1.0  # one-hot stays as is
@@ -167,7 +212,6 @@ class NeuralNetwork:
             mask[rows[:, 0], next_step[table.prev, k]] |= valid[table.prev, k]
         rng = np.random.default_rng(c.seed)
         perm = rng.permutation(len(table))
-        n_val = max(1, int(round(c.val_fraction * len(table))))
         va, tr = perm[:n_val], perm[n_val:]
         best = None
         key = jax.random.key(c.seed)
@@ -203,15 +247,15 @@ class NeuralNetwork:
     def log_probs(self, dataset: Dataset, table: Transitions | None = None) -> np.ndarray:
         if self.params is None:
             raise ValueError("NeuralNetwork is not fitted: call fit() first")
-        table = dataset.transitions() if table is None else table
+        table = _table("NeuralNetwork.log_probs", dataset, table)
         xs = (self._inputs(dataset, table) - self.mean) / self.std
         return self._log_probs_std(xs, table.prev)
 
     def predict(self, dataset: Dataset, table: Transitions | None = None, *, kappa=None) -> np.ndarray:
-        table = dataset.transitions() if table is None else table
         if self.params is None:
             raise ValueError("NeuralNetwork is not fitted: call fit() first")
-        kap = check_kappa(self.kappa if kappa is None else kappa)
+        table = _table("NeuralNetwork.predict", dataset, table)
+        kap = check_kappa(self.kappa if kappa is None else check_real("kappa", kappa, lo=1.0))
         lp = jnp.asarray(self.log_probs(dataset, table), jnp.float32)
         return np.asarray(decide(lp, jnp.asarray(table.prev), jnp.float32(np.log(kap))))
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from danceestim.data import Transitions
+from danceestim.data import Transitions, check_table, int_ids
 from danceestim.knowledge import STOP, Step
 
 __all__ = ["SUCCESS", "STOP_OUTCOME", "MISTAKE", "outcomes", "summarize", "confusion", "format_table"]
@@ -13,9 +13,22 @@ SUCCESS, STOP_OUTCOME, MISTAKE = 0, 1, 2
 OUTCOME_NAMES = ("success", "stop", "mistake")
 
 
+def _check(decisions, truth) -> tuple[np.ndarray, np.ndarray]:
+    """Integer decisions in -1..4 (-1 = STOP) and true next steps in 0..4, of one shape."""
+    d = int_ids("decisions", decisions, lo=int(STOP), hi=len(Step) - 1)
+    t = int_ids("truth", truth, lo=0, hi=len(Step) - 1)
+    if d.shape != t.shape:
+        raise ValueError(f"decisions and truth must have the same shape, got {d.shape} and {t.shape}")
+    return d, t
+
+
 def outcomes(decisions, truth) -> np.ndarray:
-    """Per decision: 0 success, 1 STOP, 2 mistake."""
-    d, t = np.asarray(decisions), np.asarray(truth)
+    """Per decision: 0 success, 1 STOP, 2 mistake.
+
+    ``decisions`` are integer Step values or -1 (STOP), ``truth`` integer Step values, of the
+    same shape; anything else is a ``TypeError``/``ValueError`` naming the argument.
+    """
+    d, t = _check(decisions, truth)
     return np.where(d == t, SUCCESS, np.where(d == int(STOP), STOP_OUTCOME, MISTAKE)).astype(np.int8)
 
 
@@ -25,7 +38,11 @@ def summarize(decisions, table: Transitions) -> dict:
     Method 1: successful transitions / transitions tried. Method 2: dances whose every
     transition succeeded / dances tried.
     """
-    o = outcomes(decisions, table.next)
+    table = check_table(table)
+    d = int_ids("decisions", decisions)
+    if d.shape != (len(table),):
+        raise ValueError(f"decisions must have shape [{len(table)}] (one per transition of table), got {d.shape}")
+    o = outcomes(d, table.next)
     dances = np.unique(table.rollout)
     seq_ok = np.array([np.all(o[table.rollout == r] == SUCCESS) for r in dances])
     n = len(o)
@@ -43,9 +60,11 @@ def summarize(decisions, table: Transitions) -> dict:
 
 def confusion(decisions, truth) -> np.ndarray:
     """``[5, 6]`` counts: rows true next step, columns decided step (last column STOP)."""
+    d, t = _check(decisions, truth)
+    if d.ndim != 1:
+        raise ValueError(f"decisions and truth must be 1-dimensional, got shape {d.shape}")
     m = np.zeros((len(Step), len(Step) + 1), np.int64)
-    for d, t in zip(np.asarray(decisions), np.asarray(truth)):
-        m[int(t), len(Step) if d < 0 else int(d)] += 1
+    np.add.at(m, (t, np.where(d < 0, len(Step), d)), 1)
     return m
 
 
