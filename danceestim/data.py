@@ -176,6 +176,11 @@ def _read_members(path, what: str) -> dict[str, np.ndarray]:
                     raise FormatError(f"{path}: the archive has duplicate members {dup}")
                 raw = {}
                 for info in infos:
+                    if info.compress_size > size:
+                        raise FormatError(
+                            f"{path}: member {info.filename!r} claims {info.compress_size} bytes, more than the "
+                            f"whole file ({size}); the {what} file is corrupted"
+                        )
                     if not info.filename.endswith(".npy"):
                         raise FormatError(f"{path}: unexpected member {info.filename!r} (not a .npy array)")
                     raw[info.filename[:-4]] = zf.read(info)  # checks the CRC
@@ -249,11 +254,15 @@ class Transitions(NamedTuple):
     subject: np.ndarray
     trial: np.ndarray
 
-    def __len__(self) -> int:
+    def __len__(self) -> int:  # rows, not fields
         return len(self.rollout)
 
     def select(self, mask) -> "Transitions":
         return Transitions(*(a[mask] for a in self))
+
+
+# NamedTuple's _make (behind _replace) checks len() against the 7 fields, but len() counts rows.
+Transitions._make = classmethod(lambda cls, iterable: cls(*iterable))
 
 
 def check_table(table, dataset: "Dataset | None" = None, name: str = "table") -> Transitions:
