@@ -22,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from danceestim import hmm
-from danceestim.data import Dataset, Transitions, load_npz, save_npz
+from danceestim.hmm import _checks as hmm_checks
+from danceestim.data import Dataset, FormatError, Transitions, load_npz, save_npz
 from danceestim.features import windows_for
 from danceestim.knowledge import N_TRANSITIONS, STOP, WALTZ, Step, candidate_table
+from danceestim.validation import check_float_dtype, check_int, check_int_array, check_real, is_concrete
 
 __all__ = ["EstimatorConfig", "StepEstimator", "evaluate", "decide", "FORMAT_VERSION"]
 
@@ -50,16 +52,21 @@ class EstimatorConfig:
     discriminative_gen_weight: float = 1.0
 
     def validate(self) -> "EstimatorConfig":
-        if self.n_segments < 1 or self.n_mix < 1 or self.n_iter < 1:
-            raise ValueError("n_segments, n_mix and n_iter must be >= 1")
-        if self.n_states is not None and self.n_states < 1:
-            raise ValueError(f"n_states must be >= 1, got {self.n_states}")
-        check_kappa(self.kappa)
-        check_l(self.n_last, self.states)
-        if not self.cov_floor > 0:
-            raise ValueError(f"cov_floor must be positive, got {self.cov_floor}")
-        if not self.t_effective > 0:
-            raise ValueError(f"t_effective must be positive, got {self.t_effective}")
+        """Check every field's type and range, and their combinations; returns ``self``."""
+        check_int("n_segments", self.n_segments, lo=1)
+        if self.n_states is not None:
+            check_int("n_states", self.n_states, lo=1)
+        check_int("n_mix", self.n_mix, lo=1)
+        check_real("t_effective", self.t_effective, lo=0.0, lo_open=True)
+        check_real("offset", self.offset)
+        check_real("kappa", self.kappa, lo=1.0)
+        check_int("n_last", self.n_last, lo=1, hi=self.states)
+        check_real("cov_floor", self.cov_floor, lo=0.0, lo_open=True)
+        check_int("n_iter", self.n_iter, lo=1)
+        check_int("seed", self.seed, lo=0)
+        check_int("discriminative_steps", self.discriminative_steps, lo=0)
+        check_real("discriminative_lr", self.discriminative_lr, lo=0.0, lo_open=True)
+        check_real("discriminative_gen_weight", self.discriminative_gen_weight, lo=0.0)
         return self
 
     @property
@@ -68,15 +75,23 @@ class EstimatorConfig:
 
 
 def check_kappa(kappa) -> np.ndarray:
+    """kappa (scalar or 1-D grid) as float64; each a real number >= 1."""
+    if isinstance(kappa, (str, bytes)) or np.asarray(kappa).dtype.kind not in "iuf":
+        raise TypeError(f"kappa must be a real number >= 1 or an array of them, got {kappa!r}")
     k = np.asarray(kappa, np.float64)
+    if k.ndim > 1 or k.size == 0:
+        raise ValueError(f"kappa must be a scalar or a non-empty 1-D grid, got shape {k.shape}")
     if not np.all(np.isfinite(k)) or np.any(k < 1):
         raise ValueError(f"kappa must be >= 1 (a ratio of the two best probabilities), got {kappa}")
     return k
 
 
 def check_l(n_last, n_states) -> np.ndarray:
+    """L (scalar or 1-D grid) as int64; each an integer in 1..N."""
     l_ = np.asarray(n_last)
-    if np.any(l_ != np.round(l_)) or np.any(l_ < 1) or np.any(l_ > n_states):
+    if l_.dtype.kind not in "iu":
+        raise TypeError(f"L (n_last) must be an integer in 1..N={n_states} or an array of them, got {n_last!r}")
+    if l_.ndim > 1 or l_.size == 0 or np.any(l_ < 1) or np.any(l_ > n_states):
         raise ValueError(f"L must be an integer in 1..N={n_states}, got {n_last}")
     return l_.astype(np.int64)
 
@@ -93,6 +108,8 @@ def evaluate(log_p, valid, log_kappa):
         ``[...]`` int32: index of the chosen candidate, or ``-1`` for STOP. A lone valid
         candidate is chosen by the rules alone; all-``-inf`` scores are a STOP.
     """
+    if is_concrete(log_p) and np.any(np.isnan(np.asarray(log_p))):
+        raise ValueError("log_p contains NaN (reference log-probabilities are finite or -inf)")
     log_p = jnp.where(valid, log_p, -jnp.inf)
     order = jnp.argsort(-log_p, axis=-1)
     top = jnp.take_along_axis(log_p, order[..., :1], -1)[..., 0]
@@ -188,6 +205,8 @@ class StepEstimator:
     def fit_windows(self, train) -> "StepEstimator":
         """Train from ready windows ``[..., 12, V, T, D]`` (one compiled call for all)."""
         c = self.config
+        check_float_dtype("training windows", train)
+        hmm_checks.check_obs_values(train, None, np.float32, what="training windows")
         train = np.asarray(train, np.float32)
         if train.ndim < 4 or train.shape[-4] != N_TRANSITIONS or train.shape[-2] != c.n_segments:
             raise ValueError(f"training windows must be [..., 12, V, T={c.n_segments}, D], got {train.shape}")
@@ -210,25 +229,55 @@ class StepEstimator:
 
     # ------------------------------------------------------------------ scoring
     def _check_ready(self):
+        """The fitted state is usable: models exist and match the config (also after a user
+        replaced ``params`` or loaded a file)."""
         if self.params is None:
             raise ValueError("this StepEstimator is not fitted: call fit() or load() first")
+        hmm_checks.check_params(self.params, what="StepEstimator.params")
+        want = (N_TRANSITIONS,) if self.subjects is None else (len(self.subjects), N_TRANSITIONS)
+        if self.params.batch_shape != want:
+            who = "pooled" if self.subjects is None else f"fitted per subject ({len(self.subjects)} subjects)"
+            raise ValueError(
+                f"StepEstimator.params must hold {want} models ({who}: one per waltz transition), "
+                f"got batch shape {self.params.batch_shape}"
+            )
+        if self.params.n_states != self.config.states:
+            raise ValueError(
+                f"StepEstimator.params have N={self.params.n_states} states but the config says N={self.config.states}"
+            )
 
     def _check_inputs(self, prev, windows, subject):
         c = self.config
+        shape = np.shape(windows)
+        if len(shape) != 3 or shape[1:] != (c.n_segments, self.params.n_features):
+            raise ValueError(
+                f"windows must have shape [B, T={c.n_segments}, D={self.params.n_features}], got {tuple(shape)}"
+            )
+        check_float_dtype("windows", windows)
+        hmm_checks.check_obs_values(windows, None, self.params.dtype, what="windows")
         windows = np.asarray(windows, np.float32)
-        if windows.ndim != 3 or windows.shape[1:] != (c.n_segments, self.params.n_features):
-            raise ValueError(f"windows must have shape [B, T={c.n_segments}, D={self.params.n_features}], got {windows.shape}")
-        if not np.all(np.isfinite(windows)):
-            raise ValueError("windows contain NaN/inf values")
-        prev = np.asarray([Step.parse(p) for p in np.atleast_1d(prev)] if np.asarray(prev).dtype.kind in "OUS" else prev)
-        prev = np.broadcast_to(np.asarray(prev, np.int64), windows.shape[:1])
-        if np.any((prev < 0) | (prev >= len(Step))):
-            raise ValueError(f"unknown previous step in {np.unique(prev)}")
+        b = shape[0]
+        if np.asarray(prev).dtype.kind in "OUS":
+            prev = np.asarray([Step.parse(p) for p in np.atleast_1d(prev)], np.int64).reshape(np.shape(prev))
+        ph = check_int_array("prev", prev)
+        if ph is not None and ph.size and (ph.min() < 0 or ph.max() >= len(Step)):
+            raise ValueError(
+                f"unknown previous step in prev: {sorted(set(ph[(ph < 0) | (ph >= len(Step))].tolist()))[:5]} "
+                f"(Step values are 0..{len(Step) - 1}: {', '.join(s_.name for s_ in Step)})"
+            )
+        try:
+            prev = np.broadcast_to(np.asarray(prev, np.int64), (b,))
+        except ValueError:
+            raise ValueError(f"prev of shape {np.shape(prev)} does not match B={b} windows") from None
         if self.subjects is not None:
             if subject is None:
                 raise ValueError("this estimator was fitted per subject: pass subject=")
-            subject = np.broadcast_to(np.asarray(subject, np.int64), windows.shape[:1])
-            unknown = set(np.unique(subject)) - set(self.subjects)
+            check_int_array("subject", subject)
+            try:
+                subject = np.broadcast_to(np.asarray(subject, np.int64), (b,))
+            except ValueError:
+                raise ValueError(f"subject of shape {np.shape(subject)} does not match B={b} windows") from None
+            unknown = set(np.unique(subject).tolist()) - set(self.subjects)
             if unknown:
                 raise ValueError(f"no models for subject(s) {sorted(unknown)}; fitted: {list(self.subjects)}")
         return prev, windows, subject
@@ -236,6 +285,7 @@ class StepEstimator:
     def _tail(self, windows, subject):
         """[B, 12, N] for each window against its own (subject's) models."""
         tail = _score_tail(self.params, jnp.asarray(windows))
+        hmm_checks.check_scores_finite(tail[..., -1], what="windows")  # L = N: the log-likelihood itself
         if self.subjects is None:
             return tail
         # params [S, 12]: tail is [B, S, 12, N]; pick each window's subject.
@@ -282,19 +332,47 @@ class StepEstimator:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path) -> None:
+        """Write the fitted estimator (config, subjects, models) to an npz file, atomically."""
         self._check_ready()
         header = dict(version=FORMAT_VERSION, config=dataclasses.asdict(self.config),
                       subjects=None if self.subjects is None else list(self.subjects), max_jump=self.params.max_jump)
-        arrays = {f.name: np.asarray(getattr(self.params, f.name)) for f in dataclasses.fields(self.params) if f.name != "max_jump"}
-        save_npz(path, header, arrays)
+        arrays = {name: np.asarray(getattr(self.params, name)) for name in PARAM_LEAVES}
+        save_npz(path, header, arrays, kind="estimator")
 
     @classmethod
     def load(cls, path) -> "StepEstimator":
-        header, z = load_npz(path, FORMAT_VERSION, "estimator")
-        est = cls(EstimatorConfig(**header["config"]))
-        est.params = hmm.HMMParams(
-            **{k: jnp.asarray(z[k]) for k in ("log_init", "log_trans", "log_weights", "means", "chol")},
-            max_jump=header["max_jump"],
-        )
-        est.subjects = None if header["subjects"] is None else tuple(header["subjects"])
+        """Read a file written by :meth:`save`; every problem is a :class:`FormatError` naming it.
+
+        The config, the subject ids and the models are validated as if they had been passed in
+        by hand (finite, normalised, band respected, 12 models per subject, N matching).
+        """
+        header, z = load_npz(path, FORMAT_VERSION, "estimator", required=PARAM_LEAVES)
+        try:
+            cfg = header["config"]
+            if not isinstance(cfg, dict):
+                raise TypeError(f"config must be a JSON object, got {type(cfg).__name__}")
+            known = {f.name for f in dataclasses.fields(EstimatorConfig)}
+            unknown = sorted(set(cfg) - known)
+            if unknown:
+                raise ValueError(f"unknown config fields {unknown}")
+            est = cls(EstimatorConfig(**cfg))
+            subjects = header["subjects"]
+            if subjects is not None:
+                if not isinstance(subjects, list) or not subjects:
+                    raise TypeError(f"subjects must be null or a non-empty list of ids, got {subjects!r}")
+                for s_ in subjects:
+                    check_int("subject id", s_, lo=0)
+                if len(set(subjects)) != len(subjects) or subjects != sorted(subjects):
+                    raise ValueError(f"subjects must be sorted unique ids, got {subjects}")
+            est.params = hmm.HMMParams(**{k: jnp.asarray(z[k]) for k in PARAM_LEAVES},
+                                       max_jump=check_int("max_jump", header["max_jump"], lo=0))
+            est.subjects = None if subjects is None else tuple(int(s_) for s_ in subjects)
+            est._check_ready()
+        except FormatError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise FormatError(f"{path}: not a valid estimator file: {exc}") from None
         return est
+
+
+PARAM_LEAVES = ("log_init", "log_trans", "log_weights", "means", "chol")

@@ -49,12 +49,12 @@ def broadcast_apply(fn: Callable, args: Sequence[Any], ranks: Sequence[Any]):
     shapes = [_batch_shape(args[i], ranks[i]) for i in idx]
     full = broadcast_shape(*shapes)
     nb = len(full)
-    mapped_levels = [lvl for lvl in range(nb) if full[lvl] > 1]
+    mapped_levels = [lvl for lvl in range(nb) if full[lvl] != 1]  # size 0 maps too (empty result)
     new_args = list(args)
     in_axes_per_level = []
     for k, i in enumerate(idx):
         shp = (1,) * (nb - len(shapes[k])) + tuple(shapes[k])
-        keep = [lvl for lvl in range(nb) if shp[lvl] > 1]
+        keep = [lvl for lvl in range(nb) if shp[lvl] != 1]
         new_args[i] = jax.tree.map(
             lambda x, r, shp=shp, keep=keep: x.reshape(tuple(shp[l] for l in keep) + x.shape[x.ndim - r:]),
             args[i], ranks[i],
@@ -63,7 +63,7 @@ def broadcast_apply(fn: Callable, args: Sequence[Any], ranks: Sequence[Any]):
         axes = []
         for k, i in enumerate(idx):
             shp = (1,) * (nb - len(shapes[k])) + tuple(shapes[k])
-            axes.append(0 if shp[lvl] > 1 else None)
+            axes.append(0 if shp[lvl] != 1 else None)
         in_axes_per_level.append(axes)
 
     def wrap(f, axes):

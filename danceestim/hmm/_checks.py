@@ -1,38 +1,58 @@
-"""Host-side input validation, run before anything is traced or compiled.
+"""Host-side input validation of the engine, run before anything is traced or compiled.
 
 Every public entry point of ``danceestim.hmm`` calls these first, so bad input raises a
-``ValueError`` that names the problem instead of producing NaN. Value checks (NaN/inf, sums)
-are skipped for abstract tracers (a caller's own ``jit``), shape checks never are.
+``ValueError`` (wrong values) or ``TypeError`` (wrong kind) that names the argument instead of
+producing NaN or a silently wrong number. Value checks (NaN/inf, normalisation, the band,
+the Cholesky factors) are skipped for abstract tracers (a caller's own ``jit``); shape and
+dtype checks never are.
 """
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 
+from danceestim.validation import check_float_dtype, check_int, check_int_array, is_concrete
+
 PROB_ATOL = 1e-4  # float32 probabilities summed over ~10 entries: a few ulps, with margin
+LOGPROB_ATOL = 1e-4  # |log sum p - 0| for normalised log-probability rows, same margin
+
+EVENT_SHAPES = ("log_init", "log_trans", "log_weights", "means", "chol")
 
 
-def is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+def band_mask(n_states: int, max_jump: int) -> np.ndarray:
+    """Boolean ``[N, N]`` mask of allowed transitions ``i -> j``, ``i <= j <= i + max_jump``."""
+    i = np.arange(n_states)[:, None]
+    j = np.arange(n_states)[None, :]
+    return (j >= i) & (j <= i + max_jump)
 
 
-def _host(x) -> np.ndarray | None:
-    return np.asarray(x) if is_concrete(x) else None
+def magnitude_limit(dtype) -> float:
+    """Largest |value| the engine scores reliably in ``dtype``.
+
+    Squared whitened distances of values up to ``max ** 0.25`` stay far from overflow even
+    against components ~1e-9 times narrower than the data (float32: 4.3e9; float64: 1e77).
+    """
+    return float(np.finfo(dtype).max) ** 0.25
 
 
 def check_finite(name: str, x) -> None:
-    h = _host(x)
-    if h is not None and not np.all(np.isfinite(h)):
+    if not is_concrete(x):
+        return
+    h = np.asarray(x)
+    if not np.all(np.isfinite(h)):
         bad = int(np.size(h) - np.count_nonzero(np.isfinite(h)))
         raise ValueError(f"{name} contains {bad} NaN/inf value(s)")
 
 
-def check_prob_arrays(pi, A, weights, means, covs, max_jump) -> None:
-    from danceestim.hmm.params import band_mask
+def check_max_jump(max_jump) -> int:
+    return check_int("max_jump", max_jump, lo=0)
 
-    if int(max_jump) != max_jump or max_jump < 0:
-        raise ValueError(f"max_jump must be a non-negative integer, got {max_jump}")
+
+def check_prob_arrays(pi, A, weights, means, covs, max_jump) -> None:
+    check_max_jump(max_jump)
+    for name, arr in (("pi", pi), ("A", A), ("weights", weights), ("means", means), ("covs", covs)):
+        if arr.dtype.kind not in "fiu" or arr.dtype.kind == "b":
+            raise TypeError(f"{name} must be real numbers, got dtype {arr.dtype}")
     if pi.ndim < 1:
         raise ValueError(f"pi must have shape [..., N], got {pi.shape}")
     n = pi.shape[-1]
@@ -78,7 +98,32 @@ def check_prob_arrays(pi, A, weights, means, covs, max_jump) -> None:
         raise ValueError(f"covs must be positive definite (smallest eigenvalue {eig_min:.3g})")
 
 
-def check_params(params) -> None:
+def _log_rows_normalised(name: str, x: np.ndarray) -> None:
+    """Rows of log-probabilities: no NaN, no +inf, ``logsumexp`` within tolerance of 0."""
+    if np.any(np.isnan(x)) or np.any(x == np.inf):
+        raise ValueError(f"{name} contains NaN or +inf (log-probabilities must be finite or -inf)")
+    x64 = x.astype(np.float64)
+    top = x64.max(-1, keepdims=True)
+    safe = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(divide="ignore"):
+        lse = (safe + np.log(np.sum(np.exp(x64 - safe), -1, keepdims=True)))[..., 0]
+    worst = float(np.max(np.abs(lse))) if lse.size else 0.0
+    if not worst <= LOGPROB_ATOL:  # also catches an all -inf row (lse = -inf)
+        raise ValueError(
+            f"{name} rows must be normalised log-probabilities (log sum exp = 0); worst row is off by {worst:.3g}"
+        )
+
+
+def check_params(params, what: str = "params") -> None:
+    """Shapes, dtypes and (for concrete arrays) values of an ``HMMParams`` pytree."""
+    if not all(hasattr(params, name) for name in EVENT_SHAPES + ("max_jump",)):
+        raise TypeError(f"{what} must be danceestim.hmm.HMMParams, got {type(params).__name__}")
+    max_jump = check_int(f"{what}.max_jump", params.max_jump, lo=0)
+    dtypes = {name: check_float_dtype(f"{what}.{name}", getattr(params, name)) for name in EVENT_SHAPES}
+    if len(set(dtypes.values())) != 1:
+        raise TypeError(f"{what} leaves must share one float dtype, got " + ", ".join(f"{k}: {v}" for k, v in dtypes.items()))
+    if np.ndim(params.means) < 3:
+        raise ValueError(f"{what}.means must have shape [..., N, M, D], got {np.shape(params.means)}")
     if params.n_states < 1 or params.n_mix < 1 or params.n_features < 1:
         raise ValueError(
             f"N, M and D must all be >= 1, got N={params.n_states}, M={params.n_mix}, D={params.n_features}"
@@ -91,9 +136,28 @@ def check_params(params) -> None:
     for name, ev in expect.items():
         arr = getattr(params, name)
         if tuple(arr.shape) != bs + ev:
-            raise ValueError(f"params.{name} must have shape {bs + ev}, got {tuple(arr.shape)}")
-    check_finite("params.means", params.means)
-    check_finite("params.chol", params.chol)
+            raise ValueError(f"{what}.{name} must have shape {bs + ev}, got {tuple(arr.shape)}")
+    if not all(is_concrete(getattr(params, name)) for name in EVENT_SHAPES):
+        return
+    h = {name: np.asarray(getattr(params, name)) for name in EVENT_SHAPES}
+    _log_rows_normalised(f"{what}.log_init", h["log_init"])
+    _log_rows_normalised(f"{what}.log_trans", h["log_trans"])
+    _log_rows_normalised(f"{what}.log_weights", h["log_weights"])
+    outside = ~band_mask(n, max_jump)
+    if np.any(h["log_trans"][..., outside] != -np.inf):
+        i, j = np.argwhere((h["log_trans"] != -np.inf) & outside)[0][-2:]
+        raise ValueError(
+            f"{what}.log_trans: transition {i}->{j} lies outside the left-to-right band "
+            f"(allowed: i <= j <= i + {max_jump}); its log-probability must be -inf"
+        )
+    check_finite(f"{what}.means", h["means"])
+    chol = h["chol"]
+    check_finite(f"{what}.chol", chol)
+    if np.any(np.triu(chol, 1) != 0):
+        raise ValueError(f"{what}.chol must be lower triangular (Cholesky factors); its strict upper part is not zero")
+    diag = np.diagonal(chol, axis1=-2, axis2=-1)
+    if np.any(diag <= 0):
+        raise ValueError(f"{what}.chol must have a positive diagonal (smallest {float(diag.min()):.3g})")
 
 
 def check_obs(obs, n_features: int, *, min_rank: int = 2, what: str = "obs") -> None:
@@ -105,13 +169,11 @@ def check_obs(obs, n_features: int, *, min_rank: int = 2, what: str = "obs") -> 
         raise ValueError(f"{what} has D={shape[-1]} features but the model has D={n_features}")
     if shape[-2] < 1:
         raise ValueError(f"{what} has no time steps (T=0)")
-    dtype = np.dtype(getattr(obs, "dtype", np.float32))
-    if dtype.kind not in "fiu":
-        raise ValueError(f"{what} must be numeric, got dtype {dtype}")
+    check_float_dtype(what, obs)
 
 
-def check_lengths(lengths, obs_shape, *, seq_rank: int = 2, what: str = "obs"):
-    """Validate ``lengths`` against ``obs`` and the finiteness of the frames it covers.
+def check_lengths(lengths, obs_shape, *, what: str = "obs"):
+    """Validate the integer dtype, shape and range of ``lengths`` against ``obs``.
 
     ``obs_shape`` is ``[*S, T, D]``; lengths broadcast against ``S``. Returns nothing; raises.
     """
@@ -121,32 +183,48 @@ def check_lengths(lengths, obs_shape, *, seq_rank: int = 2, what: str = "obs"):
     ls = tuple(np.shape(lengths))
     s = tuple(obs_shape[:-2])
     try:
-        np.broadcast_shapes(ls, s)
+        full = np.broadcast_shapes(ls, s)
     except ValueError:
         raise ValueError(f"lengths of shape {ls} do not broadcast against the sequence axes {s} of {what}") from None
-    if len(ls) > len(s) or np.broadcast_shapes(ls, s) != s:
+    if len(ls) > len(s) or full != s:
         raise ValueError(f"lengths of shape {ls} must broadcast to the sequence axes {s} of {what}")
-    h = _host(lengths)
-    if h is not None:
-        if not np.issubdtype(h.dtype, np.integer):
-            if not np.all(h == np.round(h)):
-                raise ValueError("lengths must be integers")
-        if np.any(h < 1) or np.any(h > t):
-            raise ValueError(f"lengths must lie in 1..T={t}, got min {h.min()} max {h.max()}")
+    h = check_int_array("lengths", lengths)
+    if h is not None and h.size and (np.any(h < 1) or np.any(h > t)):
+        raise ValueError(f"lengths must lie in 1..T={t}, got min {h.min()} max {h.max()}")
 
 
-def check_obs_finite(obs, lengths, what: str = "obs") -> None:
-    h = _host(obs)
-    if h is None:
+def check_obs_values(obs, lengths, work_dtype, what: str = "obs") -> None:
+    """Finite, and within what ``work_dtype`` scores reliably, on the frames ``lengths`` covers."""
+    if not is_concrete(obs) or (lengths is not None and not is_concrete(lengths)):
         return
+    h = np.asarray(obs)
     if lengths is None:
-        check_finite(what, h)
-        return
-    lh = _host(lengths)
-    if lh is None:
-        return
-    t = h.shape[-2]
-    valid = np.arange(t) < np.broadcast_to(lh, h.shape[:-2])[..., None]
-    frames_ok = np.all(np.isfinite(h), axis=-1)
+        valid = np.ones(h.shape[:-1], bool)
+    else:
+        t = h.shape[-2]
+        valid = np.arange(t) < np.broadcast_to(np.asarray(lengths), h.shape[:-2])[..., None]
+    with np.errstate(invalid="ignore"):
+        frames_ok = np.all(np.isfinite(h), axis=-1)
     if np.any(valid & ~frames_ok):
-        raise ValueError(f"{what} contains NaN/inf values inside the sequence lengths")
+        where = "" if lengths is None else " inside the sequence lengths"
+        raise ValueError(f"{what} contains NaN/inf values{where}")
+    limit = magnitude_limit(work_dtype)
+    big = np.max(np.abs(np.where(valid[..., None], h, 0.0)), initial=0.0)
+    if big > limit:
+        raise ValueError(
+            f"{what} holds values up to {big:.3g}, beyond what {np.dtype(work_dtype).name} scores reliably "
+            f"(|x| <= {limit:.3g}); rescale the data (e.g. other units) or enable float64 (jax_enable_x64)"
+        )
+
+
+def check_scores_finite(log_lik, what: str = "obs") -> None:
+    """A finite log-likelihood is the only possible exact answer: a non-finite one is round-off."""
+    if not is_concrete(log_lik):
+        return
+    h = np.asarray(log_lik)
+    if not np.all(np.isfinite(h)):
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(h))[0])
+        raise ValueError(
+            f"{what}: the log-likelihood of entry {idx} is not representable in {h.dtype} (the data lie too far "
+            f"from the model); rescale the data or enable float64 (jax_enable_x64)"
+        )

@@ -16,10 +16,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax import lax
 
+from danceestim.hmm import _checks
 from danceestim.hmm.inference import _validate
+from danceestim.validation import check_int, check_real
 from danceestim.hmm.inference import _apply, _filter_one, training_frames
 from danceestim.hmm.learning import DEFAULT_COV_FLOOR
 from danceestim.hmm.params import HMMParams
@@ -128,11 +131,12 @@ def fit_gradient(
         ``(params, loglik [..., n_steps])``: final model(s) and the total log-likelihood before
         each step.
     """
-    if int(n_steps) != n_steps or n_steps < 1:
-        raise ValueError(f"n_steps must be a positive integer, got {n_steps}")
-    if not learning_rate > 0:
-        raise ValueError(f"learning_rate must be positive, got {learning_rate}")
-    if not cov_floor > 0:
-        raise ValueError(f"cov_floor must be positive, got {cov_floor}")
+    check_int("n_steps", n_steps, lo=1)
+    check_real("learning_rate", learning_rate, lo=0.0, lo_open=True)
+    check_real("cov_floor", cov_floor, lo=0.0, lo_open=True)
     _validate(params, obs, lengths, seq_rank=3)
-    return _fit_gradient_jit(params, jnp.asarray(obs), lengths, int(n_steps), learning_rate, cov_floor)
+    if np.shape(obs)[-3] < 1:
+        raise ValueError("obs has no training sequences (V=0): fit_gradient needs at least one per model")
+    new, trace = _fit_gradient_jit(params, jnp.asarray(obs), lengths, int(n_steps), learning_rate, cov_floor)
+    _checks.check_scores_finite(trace)
+    return new, trace

@@ -190,7 +190,7 @@ def _validate(params: HMMParams, obs, lengths, seq_rank: int = 2) -> None:
     _checks.check_params(params)
     _checks.check_obs(obs, params.n_features, min_rank=seq_rank)
     _checks.check_lengths(lengths, tuple(np.shape(obs)))
-    _checks.check_obs_finite(obs, lengths)
+    _checks.check_obs_values(obs, lengths, params.dtype)
     broadcast_shape(params.batch_shape, tuple(np.shape(obs))[: np.ndim(obs) - seq_rank])
 
 
@@ -252,7 +252,9 @@ def log_likelihood(params: HMMParams, obs, lengths=None) -> jax.Array:
         ``broadcast(P, S)`` array of log-likelihoods.
     """
     _validate(params, obs, lengths)
-    return _log_likelihood_jit(params, obs, lengths)
+    ll = _log_likelihood_jit(params, obs, lengths)
+    _checks.check_scores_finite(ll)
+    return ll
 
 
 def final_state_log_posterior(params: HMMParams, obs, lengths=None) -> tuple[jax.Array, jax.Array]:
@@ -263,7 +265,9 @@ def final_state_log_posterior(params: HMMParams, obs, lengths=None) -> tuple[jax
         each sequence's own last frame.
     """
     _validate(params, obs, lengths)
-    return _final_log_post_jit(params, obs, lengths)
+    ll, log_post = _final_log_post_jit(params, obs, lengths)
+    _checks.check_scores_finite(ll)
+    return ll, log_post
 
 
 def final_state_posterior(params: HMMParams, obs, lengths=None) -> jax.Array:
@@ -278,4 +282,6 @@ def final_state_posterior(params: HMMParams, obs, lengths=None) -> jax.Array:
 def posteriors(params: HMMParams, obs, lengths=None) -> Posteriors:
     """Forward-backward posteriors: state and mixture responsibilities, transition counts."""
     _validate(params, obs, lengths)
-    return _posteriors_jit(params, obs, lengths)
+    post = _posteriors_jit(params, obs, lengths)
+    _checks.check_scores_finite(post.log_likelihood)
+    return post

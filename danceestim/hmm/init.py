@@ -26,6 +26,7 @@ from jax import lax
 from danceestim.hmm import _checks
 from danceestim.hmm.learning import DEFAULT_COV_FLOOR, channel_scale, floor_covariance
 from danceestim.hmm.params import HMMParams, band_mask
+from danceestim.validation import check_float_dtype, check_int, check_real
 
 __all__ = ["init_paper", "init_left_to_right", "equal_size_clusters", "cluster_cost"]
 
@@ -154,14 +155,14 @@ def _check_common(obs, n_mix, max_jump, cov_floor):
     shape = tuple(np.shape(obs))
     if len(shape) < 3:
         raise ValueError(f"obs must have shape [..., V, T, D], got {shape}")
-    if int(n_mix) != n_mix or n_mix < 1:
-        raise ValueError(f"n_mix (M) must be an integer >= 1, got {n_mix}")
-    if int(max_jump) != max_jump or max_jump < 0:
-        raise ValueError(f"max_jump must be a non-negative integer, got {max_jump}")
-    if not cov_floor > 0:
-        raise ValueError(f"cov_floor must be positive, got {cov_floor}")
+    check_int("n_mix (M)", n_mix, lo=1)
+    _checks.check_max_jump(max_jump)
+    check_real("cov_floor", cov_floor, lo=0.0, lo_open=True)
+    check_float_dtype("obs", obs)
     if shape[-1] < 1 or shape[-2] < 1 or shape[-3] < 1:
-        raise ValueError(f"obs has an empty axis: {shape}")
+        raise ValueError(f"obs has an empty axis (V, T and D must be >= 1): {shape}")
+    if any(s_ == 0 for s_ in shape[:-3]):
+        raise ValueError(f"obs has an empty batch axis: {shape}")
 
 
 def init_paper(obs, n_mix: int, *, max_jump: int = 2, cov_floor: float = DEFAULT_COV_FLOOR) -> HMMParams:
@@ -181,10 +182,8 @@ def init_paper(obs, n_mix: int, *, max_jump: int = 2, cov_floor: float = DEFAULT
     v = np.shape(obs)[-3]
     if v < n_mix:
         raise ValueError(f"init_paper needs at least M={n_mix} training sequences per model, got V={v}")
-    _checks.check_finite("obs", obs)
     obs = jnp.asarray(obs)
-    if not jnp.issubdtype(obs.dtype, jnp.floating):
-        obs = obs.astype(jnp.float32)
+    _checks.check_obs_values(obs, None, obs.dtype)
     return _init_paper_jit(obs, int(n_mix), int(max_jump), cov_floor)
 
 
@@ -262,17 +261,16 @@ def init_left_to_right(
         key: PRNG key for the k-means starts (one child per batch entry and state).
     """
     _check_common(obs, n_mix, max_jump, cov_floor)
-    if int(n_states) != n_states or n_states < 1:
-        raise ValueError(f"n_states (N) must be an integer >= 1, got {n_states}")
+    check_int("n_states (N)", n_states, lo=1)
+    if not (hasattr(key, "dtype") and (jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) or key.dtype == jnp.uint32)):
+        raise TypeError(f"key must be a JAX PRNG key (jax.random.key(seed)), got {type(key).__name__}")
     shape = tuple(np.shape(obs))
     _checks.check_lengths(lengths, shape)
-    _checks.check_obs_finite(obs, lengths)
+    _checks.check_obs_values(obs, lengths, jnp.asarray(obs).dtype)
     if lengths is None:
         lengths = np.full(shape[:-2], shape[-2], np.int32)
     lh = np.asarray(lengths)
     if np.any(lh < n_states):
         raise ValueError(f"every sequence needs at least N={n_states} frames; the shortest has {lh.min()}")
     obs = jnp.asarray(obs)
-    if not jnp.issubdtype(obs.dtype, jnp.floating):
-        obs = obs.astype(jnp.float32)
     return _init_ltr_jit(key, obs, jnp.asarray(lengths, jnp.int32), int(n_states), int(n_mix), int(max_jump), cov_floor)

@@ -20,7 +20,11 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
+
+from danceestim.hmm import _checks
+from danceestim.validation import check_int, check_real
 
 from danceestim.hmm.inference import _validate
 from danceestim.hmm.emissions import band_to_dense, log_trans_band
@@ -173,12 +177,14 @@ def baum_welch(
         ``[*broadcast(P, S), n_iter]`` total log-likelihood of the training set under the
         parameters *entering* each iteration (non-decreasing).
     """
-    if int(n_iter) != n_iter or n_iter < 1:
-        raise ValueError(f"n_iter must be a positive integer, got {n_iter}")
-    if not (cov_floor > 0 and jnp.isfinite(cov_floor)):
-        raise ValueError(f"cov_floor must be a positive finite number, got {cov_floor}")
-    if tol is not None and not (tol >= 0):
-        raise ValueError(f"tol must be >= 0 or None, got {tol}")
+    check_int("n_iter", n_iter, lo=1)
+    check_real("cov_floor", cov_floor, lo=0.0, lo_open=True)
+    if tol is not None:
+        check_real("tol", tol, lo=0.0)
     _validate(params, obs, lengths, seq_rank=3)
+    if np.shape(obs)[-3] < 1:
+        raise ValueError("obs has no training sequences (V=0): Baum-Welch needs at least one per model")
     obs = jnp.asarray(obs)
-    return _baum_welch_jit(params, obs, lengths, int(n_iter), tol, cov_floor)
+    new, trace = _baum_welch_jit(params, obs, lengths, int(n_iter), tol, cov_floor)
+    _checks.check_scores_finite(trace)
+    return new, trace

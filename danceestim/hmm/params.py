@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from danceestim.hmm import _checks
+from danceestim.hmm._checks import band_mask
 
 __all__ = ["HMMParams", "from_probs", "to_probs", "band_mask", "EVENT_DIMS"]
 
@@ -69,13 +70,6 @@ class HMMParams:
 EVENT_DIMS = {"log_init": 1, "log_trans": 2, "log_weights": 2, "means": 3, "chol": 4}
 
 
-def band_mask(n_states: int, max_jump: int) -> np.ndarray:
-    """Boolean ``[N, N]`` mask of allowed transitions ``i -> j``, ``i <= j <= i + max_jump``."""
-    i = np.arange(n_states)[:, None]
-    j = np.arange(n_states)[None, :]
-    return (j >= i) & (j <= i + max_jump)
-
-
 def _log(p, dtype):
     p = jnp.asarray(p, dtype)
     return jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), -jnp.inf)
@@ -117,6 +111,7 @@ def from_probs(pi, A, weights, means, covs, max_jump: int = 2, *, dtype=None) ->
 
 def to_probs(params: HMMParams) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
     """Inverse of :func:`from_probs`: ``(pi, A, weights, means, covs)`` as probabilities."""
+    _checks.check_params(params)
     covs = params.chol @ jnp.swapaxes(params.chol, -1, -2)
     return (
         jnp.exp(params.log_init),
