@@ -178,7 +178,14 @@ def files(tmp_path_factory):
     BASE.save(ds_path)
     est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5).fit(synthetic_dataset(np.random.default_rng(0), n_trials=3))
     est.save(est_path)
-    return folder, {"dataset": ds_path.read_bytes(), "estimator": est_path.read_bytes()}
+    return _Files((folder, {"dataset": ds_path.read_bytes(), "estimator": est_path.read_bytes()}))
+
+
+class _Files(tuple):
+    """(folder, {kind: bytes of a valid file}) with a short repr for hypothesis' reports."""
+
+    def __repr__(self):
+        return "<valid dataset and estimator files>"
 
 
 LOADERS = {"dataset": Dataset.load, "estimator": StepEstimator.load}
@@ -213,9 +220,10 @@ def _header(data: bytes) -> dict:
     return json.loads(str(np.load(io.BytesIO(_members(data)["header.npy"]))))
 
 
-def _with_header(data: bytes, header_value) -> bytes:
+def _with_header(data: bytes, header_value=None, *, text=None) -> bytes:
+    """``data`` with its header replaced by ``header_value`` as JSON (or by raw ``text``)."""
     m = _members(data)
-    text = header_value if isinstance(header_value, str) else json.dumps(header_value)
+    text = json.dumps(header_value) if text is None else text
     m["header.npy"] = _npy(np.asarray(text))
     return _zip(m)
 
@@ -296,7 +304,7 @@ def test_header_not_an_object(files, kind, value):
 @given(st.sampled_from(sorted(LOADERS)), st.text(max_size=20).filter(lambda t: not _is_json(t)))
 def test_header_not_json(files, kind, text):
     folder, raw = files
-    _load_fails(folder, kind, _with_header(raw[kind], text), names=("JSON",))
+    _load_fails(folder, kind, _with_header(raw[kind], text=text), names=("JSON",))
 
 
 def _is_json(text):
