@@ -20,9 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from danceestim.hmm.gradient import _from_raw, _to_raw
-from danceestim.hmm.inference import _filter_one
-from danceestim.hmm.learning import channel_scale
+from danceestim.hmm import channel_scale, from_unconstrained, score_final_states, to_unconstrained
 from danceestim.knowledge import WALTZ, candidate_table
 
 __all__ = ["fine_tune"]
@@ -31,7 +29,7 @@ __all__ = ["fine_tune"]
 def _tail_logp(params, windows, n_last):
     """[B, 12] log P_k for windows [B, T, D] against 12 models."""
     def one(p, o):
-        ll, lp = _filter_one(p, o, o.shape[0])
+        ll, lp = score_final_states(p, o)
         return ll + jax.scipy.special.logsumexp(lp[-n_last:])
     return jax.vmap(lambda o: jax.vmap(lambda p: one(p, o))(params))(windows)
 
@@ -40,7 +38,7 @@ def _fine_tune_one(params, train, n_last, n_steps, lr, cov_floor, gen_weight):
     k, v, t, d = train.shape
     mask = jnp.ones((v, t), bool)
     scales = jax.vmap(lambda o: channel_scale(o, mask))(train)  # [12, D]
-    raw = jax.vmap(lambda p, s: _to_raw(p, s, cov_floor))(params, scales)
+    raw = jax.vmap(lambda p, s: to_unconstrained(p, s, cov_floor))(params, scales)
     model_idx, _, valid = candidate_table()
     prev = np.array([int(tr.prev) for tr in WALTZ])
     # windows of model j are examples with prev = WALTZ[j].prev, target = position of j
@@ -52,7 +50,7 @@ def _fine_tune_one(params, train, n_last, n_steps, lr, cov_floor, gen_weight):
     opt = optax.adam(lr)
 
     def loss(r):
-        p = jax.vmap(lambda rr, tmpl, s: _from_raw(rr, tmpl, s, cov_floor))(r, params, scales)
+        p = jax.vmap(lambda rr, tmpl, s: from_unconstrained(rr, tmpl, s, cov_floor))(r, params, scales)
         lp = _tail_logp(p, windows, n_last)  # [B, 12]
         c = jnp.where(cvalid[rows], jnp.take_along_axis(lp, cand[rows], 1), -jnp.inf)
         cond = jax.nn.log_softmax(c, axis=-1)[jnp.arange(k * v), jnp.asarray(target)[rows]]
@@ -66,7 +64,7 @@ def _fine_tune_one(params, train, n_last, n_steps, lr, cov_floor, gen_weight):
         return (optax.apply_updates(r, u), s), val
 
     (raw, _), trace = jax.lax.scan(step, (raw, opt.init(raw)), None, length=n_steps)
-    return jax.vmap(lambda rr, tmpl, s: _from_raw(rr, tmpl, s, cov_floor))(raw, params, scales), trace
+    return jax.vmap(lambda rr, tmpl, s: from_unconstrained(rr, tmpl, s, cov_floor))(raw, params, scales), trace
 
 
 @partial(jax.jit, static_argnames=("n_last", "n_steps"))

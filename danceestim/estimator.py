@@ -213,7 +213,7 @@ class StepEstimator:
         if c.n_states is None or c.n_states == c.n_segments:
             p0 = hmm.init_paper(train, c.n_mix, cov_floor=c.cov_floor)
         else:
-            p0 = hmm.init_left_to_right(train, None, c.n_states, c.n_mix, jax.random.key(c.seed), cov_floor=c.cov_floor)
+            p0 = hmm.init_left_to_right(train, None, c.n_states, c.n_mix, key=jax.random.key(c.seed), cov_floor=c.cov_floor)
         params, ll = hmm.baum_welch(p0, train, n_iter=c.n_iter, cov_floor=c.cov_floor)
         self.params, self.train_loglik = params, np.asarray(ll)
         self.discriminative_loss = None

@@ -190,7 +190,7 @@ def test_equal_size_clustering_near_optimal(rng):
         lab = np.asarray(hmm.equal_size_clusters(jnp.asarray(x, jnp.float32), m))
         counts = np.bincount(lab, minlength=m)
         assert counts.max() - counts.min() <= 1
-        got = float(hinit.cluster_cost(jnp.asarray(x), jnp.asarray(lab), m))
+        got = float(hinit.cluster_cost(jnp.asarray(x), jnp.asarray(lab)))
         ratios.append(got / _exhaustive_cost(x, m))
     ratios = np.array(ratios)
     assert ratios.min() >= 1 - 1e-5  # can never beat the optimum
@@ -215,12 +215,12 @@ def test_init_paper_fig8_layout(rng):
 def test_init_left_to_right_ragged(rng):
     obs = rng.normal(size=(2, 10, 12, 3)) + np.linspace(0, 6, 12)[:, None]
     lengths = rng.integers(6, 13, size=(2, 10))
-    p = hmm.init_left_to_right(obs, lengths, 4, 2, jax.random.key(0))
+    p = hmm.init_left_to_right(obs, lengths, 4, 2, key=jax.random.key(0))
     assert p.batch_shape == (2,) and p.n_states == 4
     new, ll = hmm.baum_welch(p, obs, lengths, n_iter=8)
     _check_em_invariants(p, new, ll, 4)
     with pytest.raises(ValueError, match="at least N=8 frames"):
-        hmm.init_left_to_right(obs, lengths, 8, 2, jax.random.key(0))
+        hmm.init_left_to_right(obs, lengths, 8, 2, key=jax.random.key(0))
 
 
 def test_gradient_fit_reaches_baum_welch(rng):

@@ -2,39 +2,58 @@
 
 Public API (outside scripts rely on these names):
 
-* :class:`HMMParams`, :func:`from_probs`, :func:`to_probs`
-* :func:`log_likelihood`, :func:`final_state_posterior`, :func:`final_state_log_posterior`,
-  :func:`posteriors`
-* :func:`baum_welch`, :func:`fit_gradient`
-* :func:`init_paper`, :func:`init_left_to_right`
+* :class:`HMMParams`, :func:`from_probs`, :func:`to_probs`, :func:`pad_mixtures`,
+  :func:`band_mask`
+* inference (validated, jitted, broadcasting): :func:`log_likelihood`,
+  :func:`final_state_posterior`, :func:`final_state_log_posterior`, :func:`posteriors`
+* the Calculator's kernel (pure, traceable, one model and one sequence):
+  :func:`score_final_states`
+* learning: :func:`baum_welch`, :func:`fit_gradient` (and its parameterisation
+  :class:`Unconstrained`, :func:`to_unconstrained`, :func:`from_unconstrained`),
+  :data:`DEFAULT_COV_FLOOR`, :func:`channel_scale`, :func:`floor_covariance`
+* initial values: :func:`init_paper`, :func:`init_left_to_right`, :func:`equal_size_clusters`
+
+Modules: ``params`` (the pytree), ``emissions`` (GMM log-densities), ``inference``,
+``learning`` (Baum-Welch), ``gradient`` (optax), ``init``; package-private ``_stats`` (the
+leaf: floor, scale, safe log, logsumexp), ``_kernels`` (forward-backward, validation,
+batching), ``_checks``, ``_batch``.
 """
 
-from danceestim.hmm.params import HMMParams, band_mask, from_probs, to_probs
+from danceestim.hmm._stats import DEFAULT_COV_FLOOR, channel_scale, floor_covariance
+from danceestim.hmm.params import HMMParams, band_mask, from_probs, pad_mixtures, to_probs
 from danceestim.hmm.inference import (
     Posteriors,
     final_state_log_posterior,
     final_state_posterior,
     log_likelihood,
     posteriors,
+    score_final_states,
 )
-from danceestim.hmm.learning import DEFAULT_COV_FLOOR, baum_welch
+from danceestim.hmm.learning import baum_welch
 from danceestim.hmm.init import equal_size_clusters, init_left_to_right, init_paper
-from danceestim.hmm.gradient import fit_gradient
+from danceestim.hmm.gradient import Unconstrained, fit_gradient, from_unconstrained, to_unconstrained
 
 __all__ = [
     "HMMParams",
     "band_mask",
     "from_probs",
     "to_probs",
+    "pad_mixtures",
     "Posteriors",
     "log_likelihood",
     "final_state_posterior",
     "final_state_log_posterior",
     "posteriors",
+    "score_final_states",
     "baum_welch",
     "DEFAULT_COV_FLOOR",
+    "channel_scale",
+    "floor_covariance",
     "init_paper",
     "init_left_to_right",
     "equal_size_clusters",
     "fit_gradient",
+    "Unconstrained",
+    "to_unconstrained",
+    "from_unconstrained",
 ]

@@ -1,12 +1,13 @@
 """Full-covariance Gaussian-mixture emission log-densities (paper eqs. 10-11).
 
 For speed the per-model work is done once (:func:`prepare`): the inverse Cholesky factors
-``U = L^{-1}`` and the whitened means ``U (mu - c)``. Scoring a frame against all ``N x M``
-components is then one matmul ``[T, D] x [D, N*M*D]`` followed by a squared norm,
-``log N(x; mu, Sigma) = -1/2 |U (x - c) - U (mu - c)|^2 - sum log diag L - D/2 log 2 pi``.
-``c`` is the model's mean of component means; centring on it keeps float32 exact for data far
-from the origin (the quadratic-feature form ``[1, x, vech(x x^T)]`` has the same matmul shape
-but loses ~|x|^2 / sigma^2 ulps to cancellation, e.g. data offset by +1000).
+``U = L^{-1}`` and the whitened means ``U (mu - c)``. Scoring a frame against every component
+is then ``log N(x; mu, Sigma) = -1/2 |U (x - c) - U (mu - c)|^2 - sum log diag L - D/2 log 2 pi``.
+For D <= 8 the whitening ``U (x - c)`` is unrolled into D (D + 1) / 2 fused multiply-adds per
+component (``U`` is lower triangular), which XLA vectorises over frames and components better
+than a small matmul; above that it is one einsum. ``c`` is the model's mean of component means;
+centring on it keeps float32 exact for data far from the origin (the quadratic-feature form
+``[1, x, vech(x x^T)]`` loses ~|x|^2 / sigma^2 ulps to cancellation, e.g. data offset by +1000).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from jax.scipy.linalg import solve_triangular
 
 from danceestim.hmm.params import HMMParams
 
-__all__ = ["Prepared", "prepare", "component_log_probs", "state_log_probs"]
+__all__ = ["Prepared", "prepare", "component_log_probs", "log_trans_band", "band_to_dense"]
 
 
 class Prepared(NamedTuple):
@@ -27,7 +28,6 @@ class Prepared(NamedTuple):
 
     log_init: jax.Array  # [N]
     band: jax.Array  # [N, J+1]: band[i, d] = log a_{i, i+d} (-inf past the end)
-    log_weights: jax.Array  # [N, M]
     center: jax.Array  # [D]
     inv_chol: jax.Array  # [N, M, D, D]
     white_means: jax.Array  # [N, M, D]
@@ -66,7 +66,6 @@ def prepare(params: HMMParams) -> Prepared:
     return Prepared(
         log_init=params.log_init,
         band=log_trans_band(params.log_trans, params.max_jump),
-        log_weights=params.log_weights,
         center=center,
         inv_chol=inv_chol,
         white_means=white_means,
@@ -75,20 +74,6 @@ def prepare(params: HMMParams) -> Prepared:
 
 
 _UNROLL_MAX_D = 8  # up to this D the whitening is unrolled into fused elementwise code
-
-
-def lse_leading(x: jax.Array) -> jax.Array:
-    """``logsumexp`` over the leading axis as elementwise ops (fast for a short axis).
-
-    Slices of a short leading axis are combined elementwise, which XLA fuses and vectorises
-    over the long trailing axes; a reduction over a short *last* axis does not vectorise.
-    All ``-inf`` gives ``-inf`` (double-where: no NaN).
-    """
-    m = jnp.max(x, axis=0)
-    finite = jnp.isfinite(m)
-    ms = jnp.where(finite, m, 0.0)
-    total = jnp.sum(jnp.exp(x - ms[None]), axis=0)
-    return jnp.where(finite, ms + jnp.log(jnp.where(finite, total, 1.0)), m)
 
 
 def _whitened_sq_norm(prep: Prepared, xc: jax.Array) -> jax.Array:
@@ -111,12 +96,7 @@ def _whitened_sq_norm(prep: Prepared, xc: jax.Array) -> jax.Array:
 def component_log_probs(prep: Prepared, obs: jax.Array) -> jax.Array:
     """``log c_im + log N(o_t; mu_im, Sigma_im)`` for every component, ``[M, T, N]``.
 
-    The mixture axis leads so that :func:`lse_leading` can reduce it cheaply.
+    The mixture axis leads so that ``_stats.lse_leading`` can reduce it cheaply.
     """
     xc = obs - prep.center[None, :]
     return jnp.moveaxis(prep.log_norm, -1, 0)[:, None, :] - 0.5 * _whitened_sq_norm(prep, xc)
-
-
-def state_log_probs(prep: Prepared, obs: jax.Array) -> jax.Array:
-    """``log b_i(o_t)`` (paper eq. 10), ``[T, N]``."""
-    return lse_leading(component_log_probs(prep, obs))

@@ -21,16 +21,17 @@ import optax
 from jax import lax
 
 from danceestim.hmm import _checks
-from danceestim.hmm.inference import _validate
+from danceestim.hmm import _kernels
+from danceestim.hmm._stats import DEFAULT_COV_FLOOR
 from danceestim.validation import check_int, check_real
-from danceestim.hmm.inference import _apply, _filter_one, training_frames
-from danceestim.hmm.learning import DEFAULT_COV_FLOOR
 from danceestim.hmm.params import HMMParams
 
-__all__ = ["fit_gradient"]
+__all__ = ["fit_gradient", "Unconstrained", "to_unconstrained", "from_unconstrained"]
 
 
-class _Raw(NamedTuple):
+class Unconstrained(NamedTuple):
+    """The unconstrained parameters :func:`fit_gradient` (and the MMI fine-tuning) optimise."""
+
     init_logits: jax.Array
     trans_logits: jax.Array
     weight_logits: jax.Array
@@ -38,7 +39,13 @@ class _Raw(NamedTuple):
     chol_raw: jax.Array
 
 
-def _to_raw(params: HMMParams, scale, cov_floor) -> _Raw:
+def to_unconstrained(params: HMMParams, scale, cov_floor) -> Unconstrained:
+    """Map one model (traceable) to the unconstrained parameters; inverse of
+    :func:`from_unconstrained` for covariances above the floor ``cov_floor * diag(scale^2)``.
+
+    Log-probabilities become logits (``-inf`` entries become 0; the template's support keeps
+    them out), the covariance less its floor becomes a lower factor with log diagonal.
+    """
     d = params.n_features
     cov = params.chol @ jnp.swapaxes(params.chol, -1, -2)
     floor = cov_floor * jnp.diag(scale**2)
@@ -56,10 +63,15 @@ def _to_raw(params: HMMParams, scale, cov_floor) -> _Raw:
     diag = jnp.diagonal(chol, axis1=-2, axis2=-1)
     raw = jnp.tril(chol, -1) + jnp.einsum("...i,ij->...ij", jnp.log(diag), jnp.eye(d, dtype=chol.dtype))
     fin = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)  # noqa: E731
-    return _Raw(fin(params.log_init), fin(params.log_trans), fin(params.log_weights), params.means, raw)
+    return Unconstrained(fin(params.log_init), fin(params.log_trans), fin(params.log_weights), params.means, raw)
 
 
-def _from_raw(raw: _Raw, template: HMMParams, scale, cov_floor) -> HMMParams:
+def from_unconstrained(raw: Unconstrained, template: HMMParams, scale, cov_floor) -> HMMParams:
+    """Map unconstrained parameters back to a valid model (traceable, differentiable).
+
+    ``template`` gives the support (entries ``-inf`` in its ``log_init``/``log_trans`` stay
+    exactly ``-inf``: the band and ``pi = (1, 0, ...)``) and ``max_jump``.
+    """
     init_mask = jnp.isfinite(template.log_init)
     trans_mask = jnp.isfinite(template.log_trans)
     log_init = jax.nn.log_softmax(jnp.where(init_mask, raw.init_logits, -jnp.inf))
@@ -82,14 +94,14 @@ def _from_raw(raw: _Raw, template: HMMParams, scale, cov_floor) -> HMMParams:
 
 def _fit_one(params: HMMParams, obs, lengths, n_steps: int, learning_rate, cov_floor):
     dtype = params.means.dtype
-    obs, lengths, mask, scale = training_frames(obs.astype(dtype), lengths)
+    obs, lengths, mask, scale = _kernels.training_frames(obs.astype(dtype), lengths)
     n_frames = jnp.sum(mask).astype(dtype)
-    raw = _to_raw(params, scale, cov_floor)
+    raw = to_unconstrained(params, scale, cov_floor)
     opt = optax.adam(learning_rate)
 
     def total_ll(r):
-        p = _from_raw(r, params, scale, cov_floor)
-        ll = jax.vmap(lambda o, l: _filter_one(p, o, l)[0])(obs, lengths)
+        p = from_unconstrained(r, params, scale, cov_floor)
+        ll = jax.vmap(lambda o, l: _kernels.filter_one(p, o, l)[0])(obs, lengths)
         return jnp.sum(ll)
 
     loss = lambda r: -total_ll(r) / n_frames  # noqa: E731
@@ -101,12 +113,12 @@ def _fit_one(params: HMMParams, obs, lengths, n_steps: int, learning_rate, cov_f
         return (optax.apply_updates(r, updates), state), -val * n_frames
 
     (raw, _), trace = lax.scan(step, (raw, opt.init(raw)), None, length=n_steps)
-    return _from_raw(raw, params, scale, cov_floor), trace
+    return from_unconstrained(raw, params, scale, cov_floor), trace
 
 
 @partial(jax.jit, static_argnames=("n_steps",))
 def _fit_gradient_jit(params, obs, lengths, n_steps, learning_rate, cov_floor):
-    return _apply(lambda p, o, l: _fit_one(p, o, l, n_steps, learning_rate, cov_floor), params, obs, lengths, seq_rank=3)
+    return _kernels.apply(lambda p, o, l: _fit_one(p, o, l, n_steps, learning_rate, cov_floor), params, obs, lengths, seq_rank=3)
 
 
 def fit_gradient(
@@ -134,7 +146,7 @@ def fit_gradient(
     check_int("n_steps", n_steps, lo=1)
     check_real("learning_rate", learning_rate, lo=0.0, lo_open=True)
     check_real("cov_floor", cov_floor, lo=0.0, lo_open=True)
-    _validate(params, obs, lengths, seq_rank=3)
+    _kernels.validate(params, obs, lengths, seq_rank=3)
     if np.shape(obs)[-3] < 1:
         raise ValueError("obs has no training sequences (V=0): fit_gradient needs at least one per model")
     new, trace = _fit_gradient_jit(params, jnp.asarray(obs), lengths, int(n_steps), learning_rate, cov_floor)

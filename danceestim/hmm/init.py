@@ -24,7 +24,7 @@ import numpy as np
 from jax import lax
 
 from danceestim.hmm import _checks
-from danceestim.hmm.learning import DEFAULT_COV_FLOOR, channel_scale, floor_covariance
+from danceestim.hmm._stats import DEFAULT_COV_FLOOR, channel_scale, floor_covariance, safe_log
 from danceestim.hmm.params import HMMParams, band_mask
 from danceestim.validation import check_float_dtype, check_int, check_real
 
@@ -38,7 +38,7 @@ def _pairwise_dist(x):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def cluster_cost(x, labels, n_clusters: int):
+def cluster_cost(x, labels):
     """Sum over clusters of the Euclidean distances between all pairs in the same cluster."""
     d = _pairwise_dist(x)
     same = labels[:, None] == labels[None, :]
@@ -138,7 +138,7 @@ def _paper_one(obs, n_mix: int, max_jump: int, cov_floor):
     n = t_max
     log_init = jnp.full((n,), -jnp.inf, dtype).at[0].set(0.0)
     trans = _uniform_band_trans(n, max_jump)
-    log_trans = jnp.asarray(np.where(trans > 0, np.log(np.where(trans > 0, trans, 1.0)), -np.inf), dtype)
+    log_trans = safe_log(jnp.asarray(trans, dtype))
     log_weights = jnp.full((n, n_mix), -jnp.log(jnp.asarray(n_mix, dtype)), dtype)
     return HMMParams(log_init, log_trans, log_weights, means, jnp.linalg.cholesky(covs), max_jump)
 
@@ -234,7 +234,7 @@ def _ltr_one(key, obs, lengths, n_states: int, n_mix: int, max_jump: int, cov_fl
     log_w, means, covs = jax.vmap(state, in_axes=(0, 1))(keys, member)
     log_init = jnp.full((n_states,), -jnp.inf, dtype).at[0].set(0.0)
     trans = _uniform_band_trans(n_states, max_jump)
-    log_trans = jnp.asarray(np.where(trans > 0, np.log(np.where(trans > 0, trans, 1.0)), -np.inf), dtype)
+    log_trans = safe_log(jnp.asarray(trans, dtype))
     return HMMParams(log_init, log_trans, log_w.astype(dtype), means, jnp.linalg.cholesky(covs), max_jump)
 
 
@@ -249,7 +249,7 @@ def _init_ltr_jit(key, obs, lengths, n_states, n_mix, max_jump, cov_floor):
 
 
 def init_left_to_right(
-    obs, lengths, n_states: int, n_mix: int, key, *, max_jump: int = 2, cov_floor: float = DEFAULT_COV_FLOOR
+    obs, lengths, n_states: int, n_mix: int, *, key, max_jump: int = 2, cov_floor: float = DEFAULT_COV_FLOOR
 ) -> HMMParams:
     """General left-to-right initial model(s) for ``N`` states on ragged data.
 

@@ -26,61 +26,12 @@ from jax import lax
 from danceestim.hmm import _checks
 from danceestim.validation import check_int, check_real
 
-from danceestim.hmm.inference import _validate
+from danceestim.hmm import _kernels
+from danceestim.hmm._stats import DEFAULT_COV_FLOOR, floor_covariance, safe_log
 from danceestim.hmm.emissions import band_to_dense, log_trans_band
-from danceestim.hmm.inference import _apply, _posteriors_band, training_frames
 from danceestim.hmm.params import HMMParams
 
-__all__ = ["baum_welch", "DEFAULT_COV_FLOOR", "floor_covariance", "channel_scale"]
-
-DEFAULT_COV_FLOOR = 1e-3
-"""Eigenvalue floor of every covariance, relative to the training data's per-channel variance."""
-
-
-def _safe_log(x):
-    return jnp.where(x > 0, jnp.log(jnp.where(x > 0, x, 1.0)), -jnp.inf)
-
-
-RESOLUTION_ULPS = 1e4
-"""A channel's scale is never taken below this many float ulps of its magnitude."""
-
-
-def channel_scale(obs, mask):
-    """Per-channel scale (> 0) of the valid frames of ``obs`` ``[V, T, D]``.
-
-    The standard deviation, but at least ``RESOLUTION_ULPS`` ulps of the channel's mean
-    magnitude: a channel that varies less than that (a near-constant sensor axis) is below
-    what the float type resolves, and a floor scaled to its spread would let EM fit
-    round-off. A channel that is exactly constant falls back to the largest other scale.
-    """
-    w = mask.astype(obs.dtype)[..., None]
-    n = jnp.maximum(jnp.sum(w), 1.0)
-    mean = jnp.sum(w * obs, axis=(0, 1)) / n
-    var = jnp.sum(w * (obs - mean[None, None, :]) ** 2, axis=(0, 1)) / n
-    eps = jnp.finfo(obs.dtype).eps
-    var = jnp.maximum(var, (RESOLUTION_ULPS * eps * jnp.abs(mean)) ** 2)
-    pos = var > 0
-    fallback = jnp.where(jnp.any(pos), jnp.max(jnp.where(pos, var, 0.0)), 1.0)
-    var = jnp.where(pos, var, fallback)
-    return jnp.sqrt(var)
-
-
-def floor_covariance(cov, scale, cov_floor):
-    """Project a symmetric ``[..., D, D]`` covariance onto ``{Sigma >= floor * diag(scale^2)}``.
-
-    Works in channel-whitened coordinates (``Sigma / (s s^T)``), where the constraint is an
-    eigenvalue lower bound: clip the eigenvalues, transform back.
-    """
-    outer = scale[:, None] * scale[None, :]
-    outer = outer.reshape((1,) * (cov.ndim - 2) + outer.shape)  # explicit batch axes
-    c = cov / outer
-    c = 0.5 * (c + jnp.swapaxes(c, -1, -2))
-    evals, evecs = jnp.linalg.eigh(c)
-    evals = jnp.maximum(evals, cov_floor)
-    c = jnp.einsum("...ij,...j,...kj->...ik", evecs, evals, evecs)
-    c = 0.5 * (c + jnp.swapaxes(c, -1, -2))
-    return c * outer
-
+__all__ = ["baum_welch"]
 
 def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_floor) -> HMMParams:
     """Exact constrained M-step from the summed sufficient statistics of V sequences."""
@@ -88,21 +39,25 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
     eps = jnp.finfo(dtype).eps
     v = obs.shape[0]
     # Initial distribution: mean posterior of the first frame.
-    log_init = _safe_log(jnp.sum(gamma[:, 0], axis=0) / v)
+    log_init = safe_log(jnp.sum(gamma[:, 0], axis=0) / v)
     log_init = jnp.where(jnp.isfinite(params.log_init), log_init, -jnp.inf)
     # Transitions on the band; rows with no mass keep their old values.
     band_old = log_trans_band(params.log_trans, params.max_jump)
     tot = jnp.sum(counts, axis=0)  # [N, J+1]
     row = jnp.sum(tot, axis=-1, keepdims=True)
-    band_new = _safe_log(tot) - jnp.log(jnp.where(row > 0, row, 1.0))  # a lone entry: exactly 0
-    band_new = jnp.where(jnp.isfinite(band_old), band_new, -jnp.inf)
+    allowed = jnp.isfinite(band_old)
+    band_new = safe_log(tot) - jnp.log(jnp.where(row > 0, row, 1.0))
+    # A row with one allowed successor (the final state's self-loop) is exactly log 1 = 0:
+    # XLA's fused log may round log(x) - log(x) to an ulp off zero.
+    lone = jnp.sum(allowed, axis=-1, keepdims=True) == 1
+    band_new = jnp.where(allowed, jnp.where(lone, 0.0, band_new), -jnp.inf)
     band = jnp.where(row > 0, band_new, band_old)
     log_trans = band_to_dense(band)
     # Mixture weights.
     nk = jnp.sum(mixture, axis=(0, 1))  # [N, M]
     occ = jnp.sum(nk, axis=-1, keepdims=True)  # [N, 1]
     visited = occ > eps * v
-    log_weights = jnp.where(visited, _safe_log(nk) - jnp.log(jnp.where(visited, occ, 1.0)), params.log_weights)
+    log_weights = jnp.where(visited, safe_log(nk) - jnp.log(jnp.where(visited, occ, 1.0)), params.log_weights)
     # Means (first pass) and covariances around the new means (second pass).
     alive = nk > eps * v  # [N, M]
     denom = jnp.where(alive, nk, 1.0)[..., None]
@@ -125,8 +80,8 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
 def _em_one(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
     """EM on one model with one training set ``obs [V, T, D]``; returns (params, loglik [n_iter])."""
     dtype = params.means.dtype
-    obs, lengths, mask, scale = training_frames(obs.astype(dtype), lengths)
-    estep = jax.vmap(_posteriors_band, in_axes=(None, 0, 0))
+    obs, lengths, mask, scale = _kernels.training_frames(obs.astype(dtype), lengths)
+    estep = jax.vmap(_kernels.posteriors_band, in_axes=(None, 0, 0))
     cov_floor = jnp.asarray(cov_floor, dtype)
     tol = jnp.asarray(-jnp.inf if tol is None else tol, dtype)
 
@@ -148,7 +103,7 @@ def _em_one(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
 
 @partial(jax.jit, static_argnames=("n_iter",))
 def _baum_welch_jit(params, obs, lengths, n_iter, tol, cov_floor):
-    return _apply(lambda p, o, l: _em_one(p, o, l, n_iter, tol, cov_floor), params, obs, lengths, seq_rank=3)
+    return _kernels.apply(lambda p, o, l: _em_one(p, o, l, n_iter, tol, cov_floor), params, obs, lengths, seq_rank=3)
 
 
 def baum_welch(
@@ -181,7 +136,7 @@ def baum_welch(
     check_real("cov_floor", cov_floor, lo=0.0, lo_open=True)
     if tol is not None:
         check_real("tol", tol, lo=0.0)
-    _validate(params, obs, lengths, seq_rank=3)
+    _kernels.validate(params, obs, lengths, seq_rank=3)
     if np.shape(obs)[-3] < 1:
         raise ValueError("obs has no training sequences (V=0): Baum-Welch needs at least one per model")
     obs = jnp.asarray(obs)

@@ -22,8 +22,10 @@ import numpy as np
 
 from danceestim.hmm import _checks
 from danceestim.hmm._checks import band_mask
+from danceestim.hmm._stats import safe_log
+from danceestim.validation import check_int
 
-__all__ = ["HMMParams", "from_probs", "to_probs", "band_mask", "EVENT_DIMS"]
+__all__ = ["HMMParams", "from_probs", "to_probs", "pad_mixtures", "band_mask", "EVENT_DIMS"]
 
 
 @jax.tree_util.register_dataclass
@@ -70,11 +72,6 @@ class HMMParams:
 EVENT_DIMS = {"log_init": 1, "log_trans": 2, "log_weights": 2, "means": 3, "chol": 4}
 
 
-def _log(p, dtype):
-    p = jnp.asarray(p, dtype)
-    return jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), -jnp.inf)
-
-
 def from_probs(pi, A, weights, means, covs, max_jump: int = 2, *, dtype=None) -> HMMParams:
     """Build parameters from plain probability arrays (hmmlearn's layout).
 
@@ -100,9 +97,9 @@ def from_probs(pi, A, weights, means, covs, max_jump: int = 2, *, dtype=None) ->
     _checks.check_prob_arrays(pi, A, weights, means, covs, max_jump)
     chol = np.linalg.cholesky(covs.astype(np.float64))
     return HMMParams(
-        log_init=_log(pi, dtype),
-        log_trans=_log(A, dtype),
-        log_weights=_log(weights, dtype),
+        log_init=safe_log(jnp.asarray(pi, dtype)),
+        log_trans=safe_log(jnp.asarray(A, dtype)),
+        log_weights=safe_log(jnp.asarray(weights, dtype)),
         means=jnp.asarray(means, dtype),
         chol=jnp.asarray(chol, dtype),
         max_jump=int(max_jump),
@@ -119,4 +116,27 @@ def to_probs(params: HMMParams) -> tuple[jax.Array, jax.Array, jax.Array, jax.Ar
         jnp.exp(params.log_weights),
         params.means,
         covs,
+    )
+
+
+def pad_mixtures(params: HMMParams, n_mix: int) -> HMMParams:
+    """The same model(s) with ``n_mix >= M`` components: the extra ones have weight exactly 0.
+
+    The padding components copy component 0's mean and factor (finite, valid). Baum-Welch
+    keeps a zero weight at zero (no responsibility ever reaches it) and scoring ignores it,
+    so models with different M can train and score together in one batch (the sweep does).
+    """
+    _checks.check_params(params)
+    extra = check_int("n_mix", n_mix, lo=params.n_mix) - params.n_mix
+    if extra == 0:
+        return params
+
+    def rep(x, axis):
+        return jnp.concatenate([x] + [jnp.take(x, jnp.array([0]), axis=axis)] * extra, axis=axis)
+
+    lw = params.log_weights
+    return params.replace(
+        log_weights=jnp.concatenate([lw, jnp.full(lw.shape[:-1] + (extra,), -jnp.inf, lw.dtype)], axis=lw.ndim - 1),
+        means=rep(params.means, params.means.ndim - 2),
+        chol=rep(params.chol, params.chol.ndim - 3),
     )
