@@ -1,17 +1,124 @@
-"""Experiment configs: frozen dataclasses with dotted overrides (``--set hmm.n_mix=3``)."""
+"""Experiment configs: frozen dataclasses with dotted overrides (``--set hmm.n_mix=3``).
+
+Every config checks itself (``validate()``: each field's type and range, and the combinations
+that would otherwise fail only after minutes of simulation: L <= N, V >= M, windows that fit
+the dances and hold T samples, ...). :func:`apply_overrides` validates the result, and
+``run_paper`` / ``run_sweep`` validate again before any simulation or compile. Every error is
+a one-line ``ValueError`` naming the key (``hmm.n_segments``, ``sim.train_trials``, ...).
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
+import types
 import typing
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from danceestim.baselines import NNConfig
 from danceestim.estimator import EstimatorConfig
+from danceestim.knowledge import measure_duration
 
 __all__ = ["SimConfig", "RulesConfig", "PaperConfig", "SweepConfig", "default_config", "default_sweep_config",
-           "apply_overrides", "to_dict"]
+           "apply_overrides", "to_dict", "MIN_TRAIN_TRIALS", "max_window_s", "sample_rate_hz"]
+
+MIN_TRAIN_TRIALS = 2
+"""Fewest training trials (V, windows per transition and subject): with one, the NN baseline's
+validation split (``nn.val_fraction`` of the samples) takes the only sample of some transitions
+out of its training split, so it never learns them; two is the smallest V at which every
+transition can be in both splits. The HMMs need V >= M on top (one window per component)."""
+
+
+def sample_rate_hz(decimate: int) -> float:
+    """Recording rate of the simulated F/T data: the physics rate over ``decimate``."""
+    from sim.model import mj_model
+
+    return 1.0 / (float(mj_model().opt.timestep) * decimate)
+
+
+def max_window_s() -> float:
+    """Longest window (``t_effective + |offset|``) that fits every step of every dance: half a
+    waltz measure at the fastest nominal tempo of the default subjects (90 bpm: 1.0 s). A
+    trial's tempo varies around the nominal one by a few bpm (``tempo_std`` <= 4), so half a
+    measure leaves ample room; the first window of a dance must end after the dance starts,
+    and a window never reaches more than half a step into the step before."""
+    import sim
+
+    return 0.5 * measure_duration(max(s.tempo_bpm for s in sim.SUBJECTS.values()))
+
+
+def _checked(prefix: str, fn: Callable[[], Any]):
+    """Run a library ``validate()``; its errors (TypeError or ValueError) become one-line
+    ValueErrors naming the key under ``prefix`` (``n_mix ...`` -> ``hmm.n_mix ...``)."""
+    try:
+        return fn()
+    except (TypeError, ValueError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"{prefix}.{msg}" if re.match(r"[a-z_]+\b", msg) else f"{prefix}: {msg}") from None
+
+
+def _int(name: str, v, lo: int | None = None, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"{name} must be an integer, got {type(v).__name__} {v!r}")
+    if lo is not None and v < lo:
+        raise ValueError(f"{name} must be >= {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise ValueError(f"{name} must be <= {hi}, got {v}")
+    return v
+
+
+def _real(name: str, v, lo: float | None = None, lo_open: bool = False, hi: float | None = None) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{name} must be a number, got {type(v).__name__} {v!r}")
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {v}")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise ValueError(f"{name} must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
+    if hi is not None and v > hi:
+        raise ValueError(f"{name} must be <= {hi:g}, got {v:g}")
+    return float(v)
+
+
+def _bool(name: str, v) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"{name} must be true or false, got {type(v).__name__} {v!r}")
+    return v
+
+
+def _values(name: str, v, check: Callable[[str, Any], Any], *, allow_empty: bool = False, key=lambda x: x) -> tuple:
+    """A tuple of distinct values, each checked (``key`` normalises before the duplicate check)."""
+    if isinstance(v, (str, bytes)) or not isinstance(v, (tuple, list)):
+        raise ValueError(f"{name} must be a tuple of values, got {type(v).__name__} {v!r}")
+    if not v and not allow_empty:
+        raise ValueError(f"{name} must not be empty")
+    out = tuple(check(name, x) for x in v)
+    seen = set()
+    for x in out:
+        if key(x) in seen:
+            raise ValueError(f"{name} has {x!r} twice")
+        seen.add(key(x))
+    return out
+
+
+def _check_window(te_key: str, t_effective: float, offset: float, t_key: str, n_segments: int, rate: float) -> None:
+    """A window of ``t_effective`` s ending ``offset`` s after a boundary fits every step and
+    holds at least one sample per segment (the Feature Extractor's requirement)."""
+    limit = max_window_s()
+    if t_effective + abs(offset) > limit + 1e-9:
+        with_offset = f" + |hmm.offset| = {t_effective + abs(offset):g} s" if offset else ""
+        raise ValueError(f"{te_key} = {t_effective:g} s{with_offset} is longer than {limit:g} s, half a waltz measure "
+                         f"at the subjects' tempo: the windows would not fit the steps")
+    samples = int(round(t_effective * rate))
+    if samples < n_segments:
+        raise ValueError(f"{te_key} = {t_effective:g} s is {samples} samples at {rate:g} Hz, fewer than "
+                         f"{t_key} = {n_segments}: every segment needs a sample (longer windows or a lower sim.decimate)")
+
+
+def _check_instant(name: str, t_instant: float, rate: float) -> None:
+    if int(round(t_instant * rate)) < 1:
+        raise ValueError(f"{name} = {t_instant:g} s is shorter than one sample at {rate:g} Hz")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,13 +127,50 @@ class SimConfig:
     train_trials: int = 15  # V: each paper sequence once per trial -> every transition V times
     test_trials: int = 15  # the paper's 15 trials of each sequence
     decimate: int = 10  # 100 Hz recording
-    chunk_size: int = 256
+    chunk_size: int = 256  # worlds per compiled MJX call (memory; does not change the data)
+
+    def validate(self) -> "SimConfig":
+        import sim
+
+        subs = _values("sim.subjects", self.subjects, lambda n, x: x if isinstance(x, str) else
+                       _raise(f"{n} must be subject names, got {type(x).__name__} {x!r}"))
+        for x in subs:
+            if x not in sim.SUBJECTS:
+                raise ValueError(f"sim.subjects: unknown subject {x!r}; known: {', '.join(sim.SUBJECTS)}")
+        _int("sim.train_trials", self.train_trials, lo=1)
+        _int("sim.test_trials", self.test_trials, lo=1)
+        _int("sim.decimate", self.decimate, lo=1)
+        _int("sim.chunk_size", self.chunk_size, lo=1)
+        return self
+
+    @property
+    def rate_hz(self) -> float:
+        return sample_rate_hz(self.decimate)
+
+
+def _raise(msg):
+    raise ValueError(msg)
 
 
 @dataclasses.dataclass(frozen=True)
 class RulesConfig:
     t_instant: float = 0.02
     coverage: float = 0.9
+
+    def validate(self) -> "RulesConfig":
+        _real("rules.t_instant", self.t_instant, lo=0.0, lo_open=True)
+        _real("rules.coverage", self.coverage, lo=0.0, lo_open=True, hi=1.0)
+        return self
+
+
+def _check_training(sim_cfg: SimConfig, n_mix: int, what: str) -> None:
+    v = sim_cfg.train_trials
+    if v < n_mix:
+        raise ValueError(f"sim.train_trials = {v} is fewer than {what} = {n_mix}: an HMM with M mixture components "
+                         f"needs V >= M training windows per transition")
+    if v < MIN_TRAIN_TRIALS:
+        raise ValueError(f"sim.train_trials = {v}: the NN baseline needs at least {MIN_TRAIN_TRIALS} "
+                         f"(its validation split would take the only sample of some transitions)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,12 +183,33 @@ class PaperConfig:
     discriminative: bool = True  # also run "hmm_mmi": the HMMs fine-tuned discriminatively
     discriminative_steps: int = 100
 
+    def validate(self) -> "PaperConfig":
+        """Every field, then the combinations (L <= N, V >= M, windows that fit the dances)."""
+        _int("seed", self.seed, lo=0)
+        self.sim.validate()
+        _checked("hmm", self.hmm.validate)
+        _checked("nn", self.nn.validate)
+        self.rules.validate()
+        _bool("discriminative", self.discriminative)
+        _int("discriminative_steps", self.discriminative_steps, lo=1 if self.discriminative else 0)
+        rate = self.sim.rate_hz
+        _check_window("hmm.t_effective", self.hmm.t_effective, self.hmm.offset, "hmm.n_segments", self.hmm.n_segments, rate)
+        _check_instant("nn.t_instant", self.nn.t_instant, rate)
+        _check_instant("rules.t_instant", self.rules.t_instant, rate)
+        _check_training(self.sim, self.hmm.n_mix, "hmm.n_mix")
+        return self
+
+
+GRID_KEYS = ("kappa", "n_last", "n_mix", "n_segments", "n_states", "t_effective")
+"""The sweep's grid: changing only these in an existing folder keeps the cells both grids share."""
+
 
 @dataclasses.dataclass(frozen=True)
 class SweepConfig:
     seed: int = 1  # not the paper's test seed: hyperparameters are chosen on other dances
     sim: SimConfig = SimConfig()
     hmm: EstimatorConfig = EstimatorConfig()
+    nn: NNConfig = NNConfig()  # the NN of the STOP/mistake trade-off (its seed + subject index)
     kappa: tuple[float, ...] = (1.0, 1.2, 1.5, 2.0, 3.0, 5.0, 10.0, 30.0, 100.0, 1000.0)
     n_last: tuple[int, ...] = (1, 2, 3, 4)
     n_mix: tuple[int, ...] = (1, 2, 3)
@@ -53,6 +218,46 @@ class SweepConfig:
     t_effective: tuple[float, ...] = (0.3, 0.6)
     population: int = 0  # > 0: also a population from sim.sample_subjects, success vs skill
     population_trials: int = 10
+
+    def groups(self) -> list[tuple[int, int]]:
+        """The trained groups as ``(T, N)`` pairs."""
+        if self.n_states:
+            return [(self.hmm.n_segments, int(n)) for n in self.n_states]
+        return [(int(t), int(t)) for t in self.n_segments]
+
+    def validate(self) -> "SweepConfig":
+        """Every field and grid value, then the combinations, before anything runs."""
+        _int("seed", self.seed, lo=0)
+        self.sim.validate()
+        _checked("hmm", self.hmm.validate)
+        _checked("nn", self.nn.validate)
+        _values("kappa", self.kappa, lambda n, x: _real(n, x, lo=1.0))
+        _values("n_last", self.n_last, lambda n, x: _int(n, x, lo=1))
+        _values("n_mix", self.n_mix, lambda n, x: _int(n, x, lo=1))
+        _values("n_segments", self.n_segments, lambda n, x: _int(n, x, lo=1))
+        _values("n_states", self.n_states, lambda n, x: _int(n, x, lo=1), allow_empty=True)
+        _values("t_effective", self.t_effective, lambda n, x: _real(n, x, lo=0.0, lo_open=True), key=lambda x: round(x, 6))
+        _int("population", self.population, lo=0)
+        _int("population_trials", self.population_trials, lo=1)
+        groups = self.groups()
+        n_max = max(n for _, n in groups)
+        too_big = [l_ for l_ in self.n_last if l_ > n_max]
+        if too_big:
+            raise ValueError(f"n_last = {too_big[0]} is larger than every N in the grid (the largest is {n_max}): "
+                             f"L counts the last of the N states")
+        _check_training(self.sim, max(self.n_mix), "the largest n_mix")
+        rate = self.sim.rate_hz
+        t_key = "hmm.n_segments" if self.n_states else "n_segments"
+        for t in sorted({t for t, _ in groups}):
+            for te in self.t_effective:
+                _check_window("t_effective", te, self.hmm.offset, t_key, t, rate)
+        _check_instant("nn.t_instant", self.nn.t_instant, rate)
+        if self.population > 0:
+            _check_window("hmm.t_effective", self.hmm.t_effective, self.hmm.offset, "hmm.n_segments", self.hmm.n_segments, rate)
+            if self.population_trials < self.hmm.n_mix:
+                raise ValueError(f"population_trials = {self.population_trials} is fewer than hmm.n_mix = "
+                                 f"{self.hmm.n_mix}: the population's HMMs need V >= M")
+        return self
 
 
 def default_config() -> PaperConfig:
@@ -63,37 +268,58 @@ def default_sweep_config() -> SweepConfig:
     return SweepConfig()
 
 
+_INT = re.compile(r"[+-]?[0-9]+")
+
+
 def _coerce(value: str, typ):
+    """The value of one field from its ``--set`` text; a ValueError says what was expected."""
     origin = typing.get_origin(typ)
     if typ is bool:
         if value.lower() in ("1", "true", "yes"):
             return True
         if value.lower() in ("0", "false", "no"):
             return False
-        raise ValueError(f"not a boolean: {value!r}")
+        raise ValueError(f"expected true or false, got {value!r}")
     if origin is tuple or typ is tuple:
         args = typing.get_args(typ)
         inner = args[0] if args else str
-        items = [v for v in value.strip("()[]").split(",") if v.strip()]
+        items = [v for v in value.strip().removeprefix("(").removesuffix(")").removeprefix("[").removesuffix("]").split(",")]
+        if len(items) == 1 and not items[0].strip():
+            return ()
+        if any(not v.strip() for v in items):
+            raise ValueError(f"expected comma-separated values, got an empty item in {value!r}")
         return tuple(_coerce(v.strip(), inner) for v in items)
-    if origin is typing.Union or str(origin) == "types.UnionType":
+    if origin is typing.Union or origin is types.UnionType:
         args = [a for a in typing.get_args(typ) if a is not type(None)]
         if value.lower() == "none":
             return None
         return _coerce(value, args[0])
-    if typ in (int, float, str):
-        return typ(value)
+    if typ is int:
+        if not _INT.fullmatch(value):
+            raise ValueError(f"expected an integer, got {value!r}")
+        return int(value)
+    if typ is float:
+        try:
+            x = float(value)
+        except ValueError:
+            raise ValueError(f"expected a number, got {value!r}") from None
+        if not math.isfinite(x):
+            raise ValueError(f"expected a finite number, got {value!r}")
+        return x
+    if typ is str:
+        return value
     raise ValueError(f"cannot set a field of type {typ}")
 
 
 def apply_overrides(cfg, overrides: Sequence[str]):
-    """Apply ``key.sub=value`` overrides to a nested frozen dataclass; unknown keys are errors."""
+    """Apply ``key.sub=value`` overrides to a nested frozen dataclass, then ``validate()`` the
+    result (all overrides first: a combination may need several of them)."""
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"override {item!r} is not of the form key=value")
         path, value = item.split("=", 1)
-        cfg = _set(cfg, path.strip().split("."), value.strip(), path)
-    return cfg
+        cfg = _set(cfg, path.strip().split("."), value.strip(), path.strip())
+    return cfg.validate() if hasattr(cfg, "validate") else cfg
 
 
 def _set(obj, parts, value, full):
@@ -113,10 +339,7 @@ def _set(obj, parts, value, full):
         if not dataclasses.is_dataclass(cur):
             raise ValueError(f"unknown config key {full!r}")
         new = _set(cur, parts[1:], value, full)
-    out = dataclasses.replace(obj, **{parts[0]: new})
-    if hasattr(out, "validate"):
-        out.validate()
-    return out
+    return dataclasses.replace(obj, **{parts[0]: new})
 
 
 def to_dict(cfg) -> dict[str, Any]:

@@ -1,4 +1,6 @@
-"""Figures (PNG): Fig. 11-like outcome grids, Fig. 12/13-like Fy overlays, sweep plots."""
+"""Figures (PNG): Fig. 11-like outcome grids, Fig. 12/13-like Fy overlays, sweep plots.
+
+Every figure is written through :mod:`danceestim.files` (whole or not at all)."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402,F401
 import numpy as np  # noqa: E402
 
+from danceestim import files  # noqa: E402
 from danceestim.data import Dataset, Transitions  # noqa: E402
 from danceestim.knowledge import PAPER_SEQUENCES, Step  # noqa: E402
 from danceestim.metrics import outcomes  # noqa: E402
@@ -18,6 +21,15 @@ from danceestim.metrics import outcomes  # noqa: E402
 _COLORS = {0: "#2a9d3a", 1: "#e9a21b", 2: "#d62828"}
 _MARKS = {0: "o", 1: "s", 2: "x"}
 _LABELS = {0: "success", 1: "STOP", 2: "mistake"}
+
+
+def _save(fig, path) -> None:
+    """Save ``fig`` as PNG atomically (a kill never leaves a truncated image) and close it."""
+    try:
+        with files.atomic_open(path, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def outcome_grid(path, subject: str, table: Transitions, decisions: dict[str, np.ndarray], sequence_of: np.ndarray):
@@ -46,8 +58,7 @@ def outcome_grid(path, subject: str, table: Transitions, decisions: dict[str, np
     fig.legend(handles=handles, loc="lower center", ncol=3)
     fig.suptitle(f"Subject {subject}: estimates per trial and transition")
     fig.tight_layout(rect=(0, 0.05, 1, 0.96))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def fy_overlay(path, data: dict[str, Dataset], before=1.0, after=0.5):
@@ -70,8 +81,7 @@ def fy_overlay(path, data: dict[str, Dataset], before=1.0, after=0.5):
         ax.set_title(f"subject {name}")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def heatmap(path, matrix, xlabels, ylabels, xname, yname, title):
@@ -89,8 +99,7 @@ def heatmap(path, matrix, xlabels, ylabels, xname, yname, title):
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, label="success rate, method 1 [%]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def tradeoff(path, curves: dict[str, tuple[np.ndarray, np.ndarray]], title):
@@ -103,8 +112,7 @@ def tradeoff(path, curves: dict[str, tuple[np.ndarray, np.ndarray]], title):
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def skill_curve(path, skill, rates: dict[str, np.ndarray]):
@@ -116,8 +124,7 @@ def skill_curve(path, skill, rates: dict[str, np.ndarray]):
     ax.set_ylabel("success rate, method 1 [%]")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def ensure_dir(path) -> pathlib.Path:

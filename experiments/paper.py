@@ -7,7 +7,11 @@ sequence: every transition is estimated from its previous step and the force dat
 estimate every transition with every method. Training and test dances use different keys.
 
 Outputs under ``out``: ``table1.{csv,md}``, ``table2.{csv,md}``, ``results.json``,
-``fig11_<subject>.png``, ``fig12_13_fy.png``, plus ``config.json`` (the resolved config).
+``fig11_<subject>.png``, ``fig12_13_fy.png``, plus ``config.json`` (the resolved config),
+``train.npz`` / ``test.npz`` (the simulated dances, cached: a rerun or a resumed run of the same
+config skips the simulation) and ``run.json`` (what determines each output, see
+:mod:`experiments.runs`). A folder holding a paper run with other settings is refused before
+anything runs (``--fresh`` starts over); ``run.lock`` keeps a second run out while one runs.
 
 ``results.json`` layout (version 1, stable)::
 
@@ -16,12 +20,12 @@ Outputs under ``out``: ``table1.{csv,md}``, ``table2.{csv,md}``, ``results.json`
                                     "successful_sequences", "rate_method1", "rate_method2"}}},
      "confusion": {subject: {method: [[5 x 6 counts: true step x decided step, last = STOP]]}},
      "nn_selected": {subject: {"width", "learning_rate", "val_loss"}},
-     "timings_s": {stage: seconds}, "figures": [file names]}
+     "timings_s": {stage: seconds}, "figures": [file names],
+     "fingerprint": of the config that made it (also in run.json)}
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import pathlib
@@ -36,40 +40,110 @@ from danceestim.baselines import NeuralNetwork, ThresholdRules
 from danceestim.estimator import StepEstimator
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import confusion, format_table, summarize
-from experiments import figures
+from danceestim import files
+from experiments import figures, runs
 from experiments.configs import PaperConfig, to_dict
 
 RESULTS_VERSION = 1
 METHOD_ORDER = ("hmm", "hmm_mmi", "nn", "rules")
+KIND = "paper"
+RESULT_FILES = ("table1.csv", "table1.md", "table2.csv", "table2.md", "results.json", "fig11_*.png", "fig12_13_fy.png")
+OUTPUTS = ("train.npz", "test.npz", "config.json") + RESULT_FILES
+"""Every file a paper run writes (``--fresh`` deletes these and nothing else)."""
 
 
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+def artefacts(cfg: PaperConfig) -> dict[str, runs.Artefact]:
+    """What determines each output: the dances their seed and ``sim`` settings, the results
+    everything but ``sim.chunk_size`` (which only sets how many dances one compiled call runs)."""
+    flat = runs.flatten(to_dict(cfg))
+    pick = lambda *keys: {k: flat[k] for k in keys}  # noqa: E731
+    arts = [
+        runs.Artefact("train.npz", ("train.npz",), pick("seed", "sim.subjects", "sim.train_trials", "sim.decimate")),
+        runs.Artefact("test.npz", ("test.npz",), pick("seed", "sim.subjects", "sim.test_trials", "sim.decimate")),
+        runs.Artefact("results", RESULT_FILES, {k: v for k, v in flat.items() if k != "sim.chunk_size"}),
+    ]
+    for a in arts:
+        a.kind = KIND
+    return {a.name: a for a in arts}
 
 
-def simulate_split(cfg: PaperConfig, progress: bool):
+def _results_fingerprint(paths, art) -> bool:
+    res = [p for p in paths if p.name == "results.json"]
+    if not res:
+        return True  # tables or figures of an interrupted write stage: run.json decides
+    try:
+        return json.loads(res[0].read_text()).get("fingerprint") == art.fingerprint
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _verifiers():
+    return {
+        "train.npz": lambda paths, a: runs.dataset_fingerprint(paths[0]) == a.fingerprint,
+        "test.npz": lambda paths, a: runs.dataset_fingerprint(paths[0]) == a.fingerprint,
+        "results": _results_fingerprint,
+    }
+
+
+def simulate_split(cfg: PaperConfig, progress: bool, out: pathlib.Path | None = None, arts: dict | None = None):
+    """Training and test dances (cached in ``out`` with their fingerprints when given)."""
     key = jax.random.key(cfg.seed)
     k_train, k_test = jax.random.split(key)
     s = cfg.sim
-    train = sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.train_trials, key=k_train, decimate=s.decimate,
-                         chunk_size=s.chunk_size, progress=progress)
-    test = sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.test_trials, key=k_test, decimate=s.decimate,
-                        chunk_size=s.chunk_size, progress=progress)
+    kw = dict(decimate=s.decimate, chunk_size=s.chunk_size, progress=progress)
+    make_train = lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.train_trials, key=k_train, **kw)  # noqa: E731
+    make_test = lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.test_trials, key=k_test, **kw)  # noqa: E731
+    if out is None:
+        train, test = make_train(), make_test()
+    else:
+        arts = artefacts(cfg) if arts is None else arts
+        train = runs.cached_dataset(out, arts["train.npz"], make_train)
+        test = runs.cached_dataset(out, arts["test.npz"], make_test)
     seeds = {"seed": cfg.seed, "train_key": train.meta["key"], "test_key": test.meta["key"]}
     return train, test, seeds
 
 
-def run_paper(cfg: PaperConfig, out, *, progress: bool = True) -> dict:
-    out = figures.ensure_dir(out)
-    _atomic_write(out / "config.json", json.dumps(to_dict(cfg), indent=2))
+def _prepare(cfg: PaperConfig, folder: pathlib.Path, display: str, fresh: bool) -> dict:
+    runs.clean_temp_files(folder, OUTPUTS + (runs.RECORD_NAME,))
+    if fresh:
+        runs.remove_outputs(folder, OUTPUTS)
+    arts = artefacts(cfg)
+    runs.check_folder(folder, KIND, arts.values(), display=display, verify=_verifiers())
+    runs.write_record(folder, KIND, arts.values())
+    files.write_json(folder / "config.json", to_dict(cfg))
+    return arts
+
+
+def saved_note(cfg: PaperConfig, out) -> str:
+    """What an interrupted paper run left in ``out`` (for the one-line interrupt message)."""
+    folder = pathlib.Path(out)
+    sims = [n for n in ("train.npz", "test.npz") if (folder / n).exists()]
+    if sims:
+        return f"simulated dances ({', '.join(sims)}) saved in {out}; training and estimation run again"
+    return f"nothing saved yet in {out}"
+
+
+def run_paper(cfg: PaperConfig, out, *, progress: bool = True, fresh: bool = False) -> dict:
+    """Run the paper's experiment into ``out`` (see the module docstring).
+
+    Raises:
+        ValueError: a bad config (before anything runs), or :class:`experiments.runs.RunError`:
+            ``out`` cannot be written, is in use by another run, or holds another run's results.
+    """
+    cfg.validate()
+    folder = runs.check_writable(out)
+    with runs.RunLock(folder, display=str(out)):
+        arts = _prepare(cfg, folder, str(out), fresh)
+        return _run(cfg, folder, arts, progress)
+
+
+def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dict:
     timings = {}
     stages = tqdm(total=4, desc="paper experiment", unit="stage", disable=not progress)
 
     t0 = time.perf_counter()
     stages.set_postfix_str("simulate")
-    train, test, seeds = simulate_split(cfg, progress)
+    train, test, seeds = simulate_split(cfg, progress, out, arts)
     timings["simulate"] = time.perf_counter() - t0
     stages.update()
 
@@ -122,15 +196,11 @@ def run_paper(cfg: PaperConfig, out, *, progress: bool = True) -> dict:
                           "rate_method2": r["rate_method2"], "sequences": r["sequences"],
                           "successful_sequences": r["successful_sequences"]})
     for fname, rows in (("table1", rows1), ("table2", rows2)):
-        with open(out / f"{fname}.csv.tmp", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        (out / f"{fname}.csv.tmp").replace(out / f"{fname}.csv")
+        files.write_csv(out / f"{fname}.csv", rows)
     md1 = format_table(rows1, list(rows1[0]))
     md2 = format_table(rows2, list(rows2[0]))
-    _atomic_write(out / "table1.md", "# Table I: estimates per subject and method\n\n" + md1 + "\n")
-    _atomic_write(out / "table2.md", "# Table II: success rates [%] (method 1: transitions, method 2: sequences)\n\n" + md2 + "\n")
+    files.write_text(out / "table1.md", "# Table I: estimates per subject and method\n\n" + md1 + "\n")
+    files.write_text(out / "table2.md", "# Table II: success rates [%] (method 1: transitions, method 2: sequences)\n\n" + md2 + "\n")
     figs = []
     seq_of = np.asarray(test.meta["sequence"])
     for name, (sub_table, dec) in per_subject_decisions.items():
@@ -145,8 +215,9 @@ def run_paper(cfg: PaperConfig, out, *, progress: bool = True) -> dict:
     stages.update()
     stages.close()
     res = {"version": RESULTS_VERSION, "config": to_dict(cfg), "seeds": seeds, "results": results,
-           "confusion": conf, "nn_selected": nn_selected, "timings_s": timings, "figures": figs}
-    _atomic_write(out / "results.json", json.dumps(res, indent=2))
+           "confusion": conf, "nn_selected": nn_selected, "timings_s": timings, "figures": figs,
+           "fingerprint": arts["results"].fingerprint}
+    files.write_json(out / "results.json", res)
     return res
 
 

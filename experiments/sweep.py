@@ -18,6 +18,15 @@ appended group by group with flush + fsync as groups finish. On restart the fini
 are read back and skipped; a group is only recomputed for its missing cells, which are then
 the only rows written: no cell is lost or written twice. Simulated data are cached in the
 output folder.
+
+Nothing stale is ever reused (see :mod:`experiments.runs`): the simulated dances carry the
+fingerprint of what made them (seed, ``sim`` settings, package and format version), every
+result row the fingerprint of its artefact plus its grid coordinates, and ``run.json``
+records what each artefact depends on. A rerun reuses only matching work; a folder holding a
+run with other settings is refused before anything runs (``--fresh`` starts over). A changed
+grid (only ``kappa``, ``n_last``, ``n_mix``, ``n_segments``, ``n_states``, ``t_effective``)
+keeps the cells both grids share and computes the rest; cells of the old grid only are
+dropped, so ``config.json`` always describes exactly the results beside it.
 """
 
 from __future__ import annotations
@@ -25,7 +34,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import itertools
-import json
 import os
 import pathlib
 import time
@@ -36,18 +44,24 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import sim
-from danceestim import hmm
+from danceestim import files, hmm
 from danceestim.data import Dataset
 from danceestim.estimator import StepEstimator, _gather_candidates, _score_tail, decide
 from danceestim.features import windows_for
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import summarize
-from experiments import figures
-from experiments.configs import SweepConfig, to_dict
+from experiments import figures, runs
+from experiments.configs import GRID_KEYS, SweepConfig, to_dict
 
+KIND = "sweep"
 FIELDS = ["subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective", "success", "stop",
           "mistake", "transitions", "sequences", "successful_sequences", "rate_method1", "rate_method2"]
 KEY_FIELDS = ("subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective")
+CELL_FIELDS = FIELDS + ["fingerprint"]  # the row's fingerprint: its run's results + its coordinates
+FIGURES = ("heat_kappa_L_*.png", "heat_M_N_*.png", "tradeoff_stop_mistake.png")
+OUTPUTS = ("train.npz", "test.npz", "cells.csv", "nn_tradeoff.csv", "population.csv", "skill.png", "summary.json",
+           "config.json") + FIGURES
+"""Every file a sweep writes (``--fresh`` deletes these and nothing else)."""
 
 
 def _cell_key(row) -> tuple:
@@ -55,31 +69,108 @@ def _cell_key(row) -> tuple:
             int(row["n_segments"]), round(float(row["t_effective"]), 6))
 
 
+def _nn_key(row) -> tuple:
+    return (str(row["subject"]), float(row["kappa"]))
+
+
 def groups_of(cfg: SweepConfig) -> list[tuple[int, int]]:
     """The trained groups as ``(T, N)`` pairs."""
+    return cfg.groups()
+
+
+def grid_keys(cfg: SweepConfig) -> list[tuple]:
+    """Every cell of the grid, in grid order (L values above a group's N are skipped)."""
+    return [
+        _cell_key({"subject": n, "kappa": k, "n_last": l_, "n_mix": m, "n_states": ns, "n_segments": t, "t_effective": te})
+        for n, k, l_, m, (t, ns), te in itertools.product(cfg.sim.subjects, cfg.kappa, cfg.n_last, cfg.n_mix, cfg.groups(), cfg.t_effective)
+        if l_ <= ns
+    ]
+
+
+def grid_of(cfg: SweepConfig) -> dict:
+    """The grid part of the config (``run.json``): what may change between reruns in one folder."""
+    g = {k: list(getattr(cfg, k)) for k in GRID_KEYS}
     if cfg.n_states:
-        return [(cfg.hmm.n_segments, int(n)) for n in cfg.n_states]
-    return [(int(t), int(t)) for t in cfg.n_segments]
+        g["hmm.n_segments"] = cfg.hmm.n_segments  # the fixed T of every group
+    return g
 
 
+# ---------------------------------------------------------------------------- fingerprints
+def artefacts(cfg: SweepConfig) -> dict[str, runs.Artefact]:
+    """What determines each cached or resumable output of this sweep (grid coordinates are per row)."""
+    flat = runs.flatten(to_dict(cfg))
+    pick = lambda *keys: {k: flat[k] for k in keys}  # noqa: E731
+    sim_keys = ("seed", "sim.subjects", "sim.train_trials", "sim.test_trials", "sim.decimate")
+    hmm_keys = tuple(k for k in flat if k.startswith("hmm."))
+    nn_keys = tuple(k for k in flat if k.startswith("nn."))
+    arts = [
+        runs.Artefact("train.npz", ("train.npz",), pick("seed", "sim.subjects", "sim.train_trials", "sim.decimate")),
+        runs.Artefact("test.npz", ("test.npz",), pick("seed", "sim.subjects", "sim.test_trials", "sim.decimate")),
+        runs.Artefact("cells.csv", ("cells.csv",), pick(*sim_keys, "hmm.cov_floor", "hmm.n_iter", "hmm.offset", "hmm.seed")),
+        runs.Artefact("nn_tradeoff.csv", ("nn_tradeoff.csv",), pick(*sim_keys, *nn_keys)),
+        runs.Artefact("population.csv", ("population.csv", "skill.png"),
+                      pick("seed", "sim.decimate", "population", "population_trials", *hmm_keys), produced=cfg.population > 0),
+    ]
+    for a in arts:
+        a.kind = KIND
+    return {a.name: a for a in arts}
+
+
+def read_rows(path: pathlib.Path) -> tuple[list[str], list[dict], bool]:
+    """``(header, rows, torn)`` of a CSV; a torn last line (interrupted append) is left out."""
+    text = path.read_text()
+    torn = bool(text) and not text.endswith("\n")
+    if torn:
+        text = text[: text.rfind("\n") + 1]
+    reader = csv.DictReader(text.splitlines())
+    rows = list(reader)
+    return list(reader.fieldnames or []), rows, torn
+
+
+def _rows_verify(path: pathlib.Path, fields: list[str], fp: str, key) -> bool:
+    try:
+        header, rows, _ = read_rows(path)
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return False
+    if header != fields:
+        return False
+    try:
+        return all(r.get("fingerprint") == runs.row_fingerprint(fp, key(r)) for r in rows)
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
+def _verifiers(cfg: SweepConfig):
+    return {
+        "train.npz": lambda paths, a: runs.dataset_fingerprint(paths[0]) == a.fingerprint,
+        "test.npz": lambda paths, a: runs.dataset_fingerprint(paths[0]) == a.fingerprint,
+        "cells.csv": lambda paths, a: _rows_verify(paths[0], CELL_FIELDS, a.fingerprint, _cell_key),
+        "nn_tradeoff.csv": lambda paths, a: _rows_verify(paths[0], NN_FIELDS, a.fingerprint, _nn_key),
+        "population.csv": lambda paths, a: all(p.name != "population.csv" or _rows_verify(
+            p, POPULATION_FIELDS, a.fingerprint, _pop_key) for p in paths),
+    }
+
+
+# ---------------------------------------------------------------------------- cells.csv
 def read_done(path: pathlib.Path) -> set:
     """Keys of finished cells; a torn last line (interrupted write) is dropped from the file."""
     if not path.exists():
         return set()
-    text = path.read_text()
-    if text and not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]
-        path.write_text(text)
-    rows = list(csv.DictReader(text.splitlines()))
+    header, rows, torn = read_rows(path)
+    if torn:
+        files.write_csv(path, rows, header)
     return {_cell_key(r) for r in rows}
 
 
 class CellWriter:
+    """Appends rows to ``cells.csv``, each batch flushed and fsynced (a kill tears at most the
+    last line, which :func:`read_done` drops)."""
+
     def __init__(self, path: pathlib.Path):
         self.path = path
         new = not path.exists() or path.stat().st_size == 0
         self.fh = open(path, "a", newline="")
-        self.w = csv.DictWriter(self.fh, fieldnames=FIELDS)
+        self.w = csv.DictWriter(self.fh, fieldnames=CELL_FIELDS)
         if new:
             self.w.writeheader()
             self._sync()
@@ -95,14 +186,11 @@ class CellWriter:
     def close(self):
         self.fh.close()
 
+    def __enter__(self):
+        return self
 
-def _cached_simulation(out: pathlib.Path, name: str, make) -> Dataset:
-    path = out / f"{name}.npz"
-    if path.exists():
-        return Dataset.load(path)
-    ds = make()
-    ds.save(path)
-    return ds
+    def __exit__(self, *exc):
+        self.close()
 
 
 def pad_mixtures(params: hmm.HMMParams, m_max: int) -> hmm.HMMParams:
@@ -141,7 +229,7 @@ def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, n_states: int
         if n_states == n_segments:
             p = hmm.init_paper(data, m, cov_floor=cfg.hmm.cov_floor)
         else:
-            p = hmm.init_left_to_right(data, None, n_states, m, jax.random.fold_in(jax.random.key(cfg.hmm.seed), m),
+            p = hmm.init_left_to_right(data, None, n_states, m, key=jax.random.fold_in(jax.random.key(cfg.hmm.seed), m),
                                        cov_floor=cfg.hmm.cov_floor)
         inits.append(pad_mixtures(p, m_max))
     p0 = jax.tree.map(lambda *x: jnp.stack(x, axis=1), *inits)  # [n_teff, n_M, S, 12]
@@ -160,7 +248,7 @@ def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, 
     ls = [l for l in cfg.n_last if l <= n_states]
     rows = []
     for i, te in enumerate(cfg.t_effective):
-        w = windows_for(test, table, t_effective=te, n_segments=n_segments)
+        w = windows_for(test, table, t_effective=te, n_segments=n_segments, offset=cfg.hmm.offset)  # as trained
         tail = _score_tail(params[i], jnp.asarray(w))  # [B, n_M, S, 12, N]
         pos = np.searchsorted(np.asarray(subs), table.subject)
         tail = tail[jnp.arange(len(w)), :, jnp.asarray(pos)]  # [B, n_M, 12, N]
@@ -181,94 +269,186 @@ def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, 
     return rows
 
 
-def run_sweep(cfg: SweepConfig, out, *, progress: bool = True) -> dict:
-    out = figures.ensure_dir(out)
-    (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool) -> dict:
+    """Under the lock, before any work: refuse a folder holding another run, drop what the
+    current grid does not have, record the run (``run.json``, ``config.json``)."""
+    runs.clean_temp_files(folder, OUTPUTS + (runs.RECORD_NAME,))
+    if fresh:
+        runs.remove_outputs(folder, OUTPUTS)
+    arts = artefacts(cfg)
+    rec = runs.check_folder(folder, KIND, arts.values(), display=display, verify=_verifiers(cfg))
+    keys = set(grid_keys(cfg))
+    cells_path = folder / "cells.csv"
+    if cells_path.exists():
+        header, rows, torn = read_rows(cells_path)
+        kept, seen = [], set()
+        for r in rows:
+            k = _cell_key(r)
+            if k in keys and k not in seen:
+                kept.append(r)
+                seen.add(k)
+        if torn or len(kept) != len(rows):
+            files.write_csv(cells_path, kept, CELL_FIELDS)
+    grid = grid_of(cfg)
+    if rec is not None and rec.get("grid") != grid:  # summary and figures of the old grid
+        for p in runs._matching(folder, FIGURES + ("summary.json",)):
+            p.unlink()
+    runs.write_record(folder, KIND, arts.values(), grid=grid)
+    files.write_json(folder / "config.json", to_dict(cfg))
+    return arts
+
+
+def run_sweep(cfg: SweepConfig, out, *, progress: bool = True, fresh: bool = False) -> dict:
+    """Run (or resume) the sweep into ``out``; see the module docstring.
+
+    Raises:
+        ValueError: a bad config (before anything runs), or :class:`experiments.runs.RunError`:
+            ``out`` cannot be written, is in use by another run, or holds another run's results.
+    """
+    cfg.validate()
+    folder = runs.check_writable(out)
+    with runs.RunLock(folder, display=str(out)):
+        arts = _prepare(cfg, folder, str(out), fresh)
+        return _run(cfg, folder, arts, progress)
+
+
+def _run(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: bool) -> dict:
     t_start = time.perf_counter()
     key = jax.random.key(cfg.seed)
     k_train, k_test, k_pop = jax.random.split(key, 3)
     s = cfg.sim
-    train = _cached_simulation(out, "train", lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.train_trials, key=k_train, decimate=s.decimate, progress=progress))
-    test = _cached_simulation(out, "test", lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.test_trials, key=k_test, decimate=s.decimate, progress=progress))
+    sim_kw = dict(decimate=s.decimate, chunk_size=s.chunk_size, progress=progress)
+    train = runs.cached_dataset(out, arts["train.npz"], lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.train_trials, key=k_train, **sim_kw))
+    test = runs.cached_dataset(out, arts["test.npz"], lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.test_trials, key=k_test, **sim_kw))
     t_sim = time.perf_counter() - t_start
     cells_path = out / "cells.csv"
-    done = read_done(cells_path)
-    all_keys = {
-        _cell_key({"subject": n, "kappa": k, "n_last": l_, "n_mix": m, "n_states": ns, "n_segments": t, "t_effective": te})
-        for n, k, l_, m, (t, ns), te in itertools.product(train.subject_names, cfg.kappa, cfg.n_last, cfg.n_mix, groups_of(cfg), cfg.t_effective)
-        if l_ <= ns
-    }
-    writer = CellWriter(cells_path)
+    cells_fp = arts["cells.csv"].fingerprint
+    all_keys = set(grid_keys(cfg))
+    done = read_done(cells_path) & all_keys
+    reused = len(done)
     groups = groups_of(cfg)
     n_compiled = 0
     bar = tqdm(groups, desc="sweep groups (T, N)", disable=not progress)
-    for t, ns in bar:
-        todo = {k for k in all_keys - done if k[4] == ns and k[5] == t}
-        if not todo:
-            continue
-        params, subs = train_group(cfg, train, t, ns)
-        rows = score_group(cfg, test, params, subs, t, train.subject_names, todo, ns)
-        writer.write(rows)
-        done |= {_cell_key(r) for r in rows}
-        n_compiled += len(cfg.n_mix) + 2  # init_paper per M, one baum_welch, one scoring pass
-    writer.close()
-    summary = {"cells": len(all_keys), "cells_done": len(done & all_keys), "groups": len(groups),
-               "compiled_programs_this_run": n_compiled, "simulate_s": t_sim,
+    with CellWriter(cells_path) as writer:
+        for t, ns in bar:
+            todo = {k for k in all_keys - done if k[4] == ns and k[5] == t}
+            if not todo:
+                continue
+            params, subs = train_group(cfg, train, t, ns)
+            rows = score_group(cfg, test, params, subs, t, train.subject_names, todo, ns)
+            for r in rows:
+                r["fingerprint"] = runs.row_fingerprint(cells_fp, _cell_key(r))
+            writer.write(rows)
+            done |= {_cell_key(r) for r in rows}
+            n_compiled += len(cfg.n_mix) + 2  # init_paper per M, one baum_welch, one scoring pass
+    summary = {"cells": len(all_keys), "cells_done": len(done & all_keys), "cells_reused": reused,
+               "groups": len(groups), "compiled_programs_this_run": n_compiled, "simulate_s": t_sim,
                "grid_total_s": time.perf_counter() - t_start}  # simulation + every grid cell
     if cfg.population > 0:
-        summary["population"] = run_population(cfg, out, k_pop, progress)
-    nn_tradeoff(cfg, train, test, out)
+        summary["population"] = run_population(cfg, out, k_pop, progress, arts["population.csv"])
+    nn_tradeoff(cfg, train, test, out, arts["nn_tradeoff.csv"])
     make_sweep_figures(cfg, out)
     summary["total_s"] = time.perf_counter() - t_start
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    files.write_json(out / "summary.json", summary)
     return summary
 
 
-def run_population(cfg: SweepConfig, out: pathlib.Path, key, progress: bool) -> dict:
-    """Success rate against skill for a sampled population, at the config's hyperparameters."""
-    k_sub, k_train, k_test = jax.random.split(key, 3)
-    skills = np.linspace(0.0, 1.0, cfg.population)
-    pop = sim.sample_subjects(k_sub, cfg.population, skill=skills)
-    n = cfg.population_trials
-    train = sim.simulate(pop, PAPER_SEQUENCES, n, key=k_train, decimate=cfg.sim.decimate, progress=progress)
-    test = sim.simulate(pop, PAPER_SEQUENCES, n, key=k_test, decimate=cfg.sim.decimate, progress=progress)
-    est = StepEstimator(cfg.hmm).fit(train, by_subject=True)
-    table = test.transitions()
-    dec = est.predict(test, table)
-    rows = []
-    for i, subj in enumerate(pop):
-        sel = table.subject == i
-        r = summarize(dec[sel], table.select(sel))
-        rows.append({"subject": subj.name, "skill": float(skills[i]), **r})
-    with open(out / "population.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    figures.skill_curve(out / "skill.png", skills, {"hmm": np.array([r["rate_method1"] for r in rows])})
-    return {"subjects": len(rows), "mean_rate_method1": float(np.mean([r["rate_method1"] for r in rows]))}
+def saved_note(cfg: SweepConfig, out) -> str:
+    """What an interrupted sweep left in ``out`` (for the one-line interrupt message)."""
+    folder = pathlib.Path(out)
+    keys = grid_keys(cfg)
+    try:
+        done = {_cell_key(r) for r in read_rows(folder / "cells.csv")[1]} & set(keys)
+    except (OSError, ValueError, KeyError, TypeError, csv.Error):
+        done = set()
+    if done:
+        groups = cfg.groups()
+        full = sum(all(k in done for k in keys if (k[5], k[4]) == g) for g in groups)
+        return f"{full} of {len(groups)} groups ({len(done)} of {len(keys)} cells) saved in {out}"
+    sims = [n for n in ("train.npz", "test.npz") if (folder / n).exists()]
+    if sims:
+        return f"simulated dances ({', '.join(sims)}) saved in {out}, no cells yet"
+    return f"nothing saved yet in {out}"
 
 
-def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Path) -> None:
-    """The NN baseline's STOP/mistake trade-off over the same kappa values (``nn_tradeoff.csv``)."""
-    path = out / "nn_tradeoff.csv"
-    if path.exists():
-        return
+POPULATION_FIELDS = ["subject", "skill", "success", "stop", "mistake", "transitions", "sequences",
+                     "successful_sequences", "rate_method1", "rate_method2", "fingerprint"]
+
+
+def _pop_key(row) -> tuple:
+    return (str(row["subject"]), round(float(row["skill"]), 9))
+
+
+def run_population(cfg: SweepConfig, out: pathlib.Path, key, progress: bool, art: runs.Artefact | None = None) -> dict:
+    """Success rate against skill for a sampled population, at the config's hyperparameters
+    (``population.csv``, reused when it carries this run's fingerprint)."""
+    art = artefacts(cfg)["population.csv"] if art is None else art
+    path = out / "population.csv"
+    rows = read_rows(path)[1] if path.exists() else []
+    if len(rows) != cfg.population or not _rows_verify(path, POPULATION_FIELDS, art.fingerprint, _pop_key):
+        k_sub, k_train, k_test = jax.random.split(key, 3)
+        skills = np.linspace(0.0, 1.0, cfg.population)
+        pop = sim.sample_subjects(k_sub, cfg.population, skill=skills)
+        n = cfg.population_trials
+        kw = dict(decimate=cfg.sim.decimate, chunk_size=cfg.sim.chunk_size, progress=progress)
+        train = sim.simulate(pop, PAPER_SEQUENCES, n, key=k_train, **kw)
+        test = sim.simulate(pop, PAPER_SEQUENCES, n, key=k_test, **kw)
+        est = StepEstimator(cfg.hmm).fit(train, by_subject=True)
+        table = test.transitions()
+        dec = est.predict(test, table)
+        rows = []
+        for i, subj in enumerate(pop):
+            sel = table.subject == i
+            r = {"subject": subj.name, "skill": float(skills[i]), **summarize(dec[sel], table.select(sel))}
+            r["fingerprint"] = runs.row_fingerprint(art.fingerprint, _pop_key(r))
+            rows.append(r)
+        files.write_csv(path, rows, POPULATION_FIELDS)
+    skills = np.array([float(r["skill"]) for r in rows])
+    rates = np.array([float(r["rate_method1"]) for r in rows])
+    figures.skill_curve(out / "skill.png", skills, {"hmm": rates})
+    return {"subjects": len(rows), "mean_rate_method1": float(np.mean(rates))}
+
+
+NN_FIELDS = ["subject", "method", "kappa", "success", "stop", "mistake", "transitions", "sequences",
+             "successful_sequences", "rate_method1", "rate_method2", "fingerprint"]
+
+
+def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Path, art: runs.Artefact | None = None) -> None:
+    """The NN baseline's STOP/mistake trade-off over the same kappa values (``nn_tradeoff.csv``).
+
+    One NN per subject; the file is rewritten (atomically) after each subject, so an interrupt
+    loses at most the subject in progress. Rows of the current kappa grid are reused."""
     from danceestim.baselines import NeuralNetwork
 
+    art = artefacts(cfg)["nn_tradeoff.csv"] if art is None else art
+    path = out / "nn_tradeoff.csv"
+    kappas = [float(k) for k in cfg.kappa]
+    old = {}
+    if path.exists() and _rows_verify(path, NN_FIELDS, art.fingerprint, _nn_key):
+        old = {_nn_key(r): r for r in read_rows(path)[1]}
+    by_subject = {name: [old.get((name, k)) for k in kappas] for name in train.subject_names}
+    changed = path.exists() and len(old) != sum(r is not None for rs in by_subject.values() for r in rs)
     table = test.transitions()
-    rows = []
     for s, name in enumerate(train.subject_names):
-        nn = NeuralNetwork(seed=s).fit(train.select(train.subject == s))
+        if all(r is not None for r in by_subject[name]):
+            continue
+        nn = NeuralNetwork(dataclasses.replace(cfg.nn, seed=cfg.nn.seed + s)).fit(train.select(train.subject == s))
         sel = table.subject == s
         sub = table.select(sel)
-        for k in cfg.kappa:
-            rows.append({"subject": name, "method": "nn", "kappa": float(k), **summarize(nn.predict(test, sub, kappa=k), sub)})
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    tmp.replace(path)
+        rows = []
+        for k in kappas:
+            r = {"subject": name, "method": "nn", "kappa": k, **summarize(nn.predict(test, sub, kappa=k), sub)}
+            r["fingerprint"] = runs.row_fingerprint(art.fingerprint, _nn_key(r))
+            rows.append(r)
+        by_subject[name] = rows
+        _write_nn(path, by_subject)
+        changed = False
+    if changed or not path.exists():
+        _write_nn(path, by_subject)
+
+
+def _write_nn(path: pathlib.Path, by_subject: dict) -> None:
+    files.write_csv(path, [r for rs in by_subject.values() for r in rs if r is not None], NN_FIELDS)
 
 
 def load_cells(path) -> list[dict]:
@@ -277,11 +457,14 @@ def load_cells(path) -> list[dict]:
 
 
 def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:
-    rows = load_cells(out / "cells.csv")
+    """Heat maps and the trade-off plot from the cells of the current grid only."""
+    out = pathlib.Path(out)
+    keys = set(grid_keys(cfg))
+    rows = [r for r in load_cells(out / "cells.csv") if _cell_key(r) in keys] if (out / "cells.csv").exists() else []
     if not rows:
         return
     num = lambda r, k: float(r[k])  # noqa: E731
-    subjects = sorted({r["subject"] for r in rows})
+    subjects = [s for s in cfg.sim.subjects if any(r["subject"] == s for r in rows)]
     groups = groups_of(cfg)
     ref = (cfg.hmm.n_segments, cfg.hmm.states)
     t_ref, n_ref = ref if ref in groups else groups[-1]
@@ -290,6 +473,10 @@ def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:
     l_ref = cfg.hmm.n_last if cfg.hmm.n_last in cfg.n_last else cfg.n_last[0]
     k_ref = cfg.hmm.kappa if cfg.hmm.kappa in cfg.kappa else cfg.kappa[0]
     n_axis = [ns for _, ns in groups]
+    l_idx = {int(l_): i for i, l_ in enumerate(cfg.n_last)}
+    k_idx = {float(k): i for i, k in enumerate(cfg.kappa)}
+    m_idx = {int(m): i for i, m in enumerate(cfg.n_mix)}
+    n_idx = {int(n): i for i, n in enumerate(n_axis)}
 
     def at(r, t=None, n=None, m=None, te=None, l_=None, k=None):
         return ((t is None or int(r["n_segments"]) == t) and (n is None or int(r["n_states"]) == n)
@@ -302,13 +489,13 @@ def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:
         mat = np.full((len(cfg.n_last), len(cfg.kappa)), np.nan)
         for r in sr:
             if at(r, t=t_ref, n=n_ref, m=m_ref, te=te_ref):
-                mat[cfg.n_last.index(int(r["n_last"])), list(cfg.kappa).index(num(r, "kappa"))] = num(r, "rate_method1")
+                mat[l_idx[int(r["n_last"])], k_idx[num(r, "kappa")]] = num(r, "rate_method1")
         figures.heatmap(out / f"heat_kappa_L_{subj}.png", mat, [f"{k:g}" for k in cfg.kappa], [str(l) for l in cfg.n_last],
                         "kappa", "L", f"subject {subj}: M={m_ref}, T={t_ref}, N={n_ref}, T_eff={te_ref}s")
         mat = np.full((len(n_axis), len(cfg.n_mix)), np.nan)
         for r in sr:
-            if at(r, l_=l_ref, k=k_ref, te=te_ref) and int(r["n_states"]) in n_axis:
-                mat[n_axis.index(int(r["n_states"])), cfg.n_mix.index(int(r["n_mix"]))] = num(r, "rate_method1")
+            if at(r, l_=l_ref, k=k_ref, te=te_ref) and int(r["n_states"]) in n_idx:
+                mat[n_idx[int(r["n_states"])], m_idx[int(r["n_mix"])]] = num(r, "rate_method1")
         figures.heatmap(out / f"heat_M_N_{subj}.png", mat, [str(m) for m in cfg.n_mix], [str(n) for n in n_axis],
                         "M", "N" + (" = T" if not cfg.n_states else f" (T={cfg.hmm.n_segments})"),
                         f"subject {subj}: kappa={k_ref:g}, L={l_ref}, T_eff={te_ref}s")
@@ -319,7 +506,7 @@ def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:
         n = np.array([num(r, "transitions") for r in sr])
         curves[f"{subj} (hmm)"] = (100 * np.array([num(r, "stop") for r in sr]) / n, 100 * np.array([num(r, "mistake") for r in sr]) / n)
     if (out / "nn_tradeoff.csv").exists():
-        nn_rows = load_cells(out / "nn_tradeoff.csv")
+        nn_rows = [r for r in load_cells(out / "nn_tradeoff.csv") if float(r["kappa"]) in k_idx]
         for subj in subjects:
             sr = sorted([r for r in nn_rows if r["subject"] == subj], key=lambda r: num(r, "kappa"))
             n = np.array([num(r, "transitions") for r in sr])

@@ -1,0 +1,414 @@
+"""Output folders of the experiments: one run at a time, no stale results mixed with new ones.
+
+* :func:`check_writable`: the folder exists (or is created) and takes a file, checked before
+  any work starts; otherwise a one-line :class:`RunError` naming the path and the reason.
+* :class:`RunLock`: ``run.lock`` in the folder, created with ``O_CREAT | O_EXCL`` (two starting
+  runs can never both get it) holding the owner's pid, host, process start time and a token. A
+  second run into a folder in use is refused (:class:`FolderBusy`); a lock whose process is
+  gone (``os.kill(pid, 0)`` fails, or the pid now belongs to a younger process) is taken over.
+  Checking and taking over happen under an ``flock`` of the folder, so two runs that both find
+  a stale lock cannot both take it. Released on exit, exceptions and Ctrl-C included.
+* Fingerprints: every cached or resumable artefact (simulated dances, result rows) carries
+  ``digest`` of what determines it (:class:`Artefact` ``parts``: the parts of the resolved
+  config it depends on, the seed, :data:`RUN_FORMAT` and ``danceestim.__version__``). Work is
+  reused only when its fingerprint matches the current run's. ``run.json`` records every
+  artefact's parts, so a mismatch can say what differs (:func:`check_folder`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime
+import fnmatch
+import hashlib
+import json
+import os
+import pathlib
+import re
+import secrets
+import socket
+import time
+from typing import Any, Iterable, Mapping
+
+from danceestim import files
+
+__all__ = ["RUN_FORMAT", "RunError", "FolderBusy", "Artefact", "RunLock", "check_writable", "check_folder",
+           "write_record", "digest", "fingerprint", "flatten", "remove_outputs", "clean_temp_files"]
+
+RUN_FORMAT = 1  # of run.json, the fingerprints and the result files' layout
+LOCK_NAME = "run.lock"
+RECORD_NAME = "run.json"
+_FRESH_HINT = "use --fresh to start over in that folder, or choose another --out"
+
+
+class RunError(ValueError):
+    """A run cannot start here (one-line message; the CLI exits with status 2)."""
+
+
+class FolderBusy(RunError):
+    """The output folder is in use by another run."""
+
+
+def package_version() -> str:
+    import danceestim
+
+    return danceestim.__version__
+
+
+def digest(obj: Any) -> str:
+    """A short stable hash of a JSON-serialisable object (keys sorted)."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
+    """``{"sim": {"seed": 1}}`` -> ``{"sim.seed": 1}`` (tuples become lists, as in JSON)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.loads(json.dumps(v))
+    return out
+
+
+@dataclasses.dataclass
+class Artefact:
+    """One cached or resumable output of a run (or a group of files written together).
+
+    ``parts``: everything that determines it, flat ``{"seed": 0, "sim.train_trials": 15, ...}``;
+    ``files``: its names (glob patterns allowed) in the output folder; ``produced``: whether the
+    current run makes it (a folder holding one that the run would not make holds another run).
+    """
+
+    name: str
+    files: tuple[str, ...]
+    parts: dict[str, Any]
+    produced: bool = True
+    kind: str = ""
+
+    @property
+    def fingerprint(self) -> str:
+        return fingerprint(self.kind, self.name, self.parts)
+
+    def present(self, folder: pathlib.Path) -> list[pathlib.Path]:
+        return _matching(folder, self.files)
+
+
+def fingerprint(kind: str, name: str, parts: Mapping[str, Any]) -> str:
+    return digest({"format": RUN_FORMAT, "danceestim": package_version(), "kind": kind, "artefact": name,
+                   "parts": dict(parts)})
+
+
+def row_fingerprint(artefact_fp: str, coords: Iterable) -> str:
+    """The fingerprint of one result row: its artefact's plus the row's grid coordinates."""
+    return digest([artefact_fp, list(coords)])
+
+
+def _matching(folder: pathlib.Path, patterns: Iterable[str]) -> list[pathlib.Path]:
+    try:
+        names = sorted(os.listdir(folder))
+    except FileNotFoundError:
+        return []
+    return [folder / n for n in names if any(fnmatch.fnmatchcase(n, p) for p in patterns)
+            and not n.startswith(".") and (folder / n).is_file()]
+
+
+# ---------------------------------------------------------------------------- writability
+def check_writable(out) -> pathlib.Path:
+    """Create ``out`` if needed and write (then remove) a probe file in it; else a RunError."""
+    path = pathlib.Path(out)
+    if path.exists() and not path.is_dir():
+        raise RunError(f"cannot write results to {out}: it exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunError(f"cannot create the output folder {out}: {exc.strerror or exc}") from None
+    probe = path / f".probe.{os.getpid()}.{secrets.token_hex(4)}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        try:
+            os.write(fd, b"probe\n")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+            probe.unlink()
+    except OSError as exc:
+        raise RunError(f"cannot write results to {out}: {exc.strerror or exc}") from None
+    return path
+
+
+# ---------------------------------------------------------------------------- the lock
+def _proc_stat(pid: int) -> tuple[str, int] | None:
+    """(state, start time in clock ticks) of a process from /proc; None where unavailable."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return fields[0], int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _alive(info: Mapping) -> bool | None:
+    """Whether the lock's owner still runs: True, False, or None (another host: unknown)."""
+    if info.get("host") != socket.gethostname():
+        return None
+    pid = info.get("pid")
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # exists, owned by another user
+    stat = _proc_stat(pid)
+    if stat is not None:
+        state, start = stat
+        if state in ("Z", "X"):  # exited, not yet reaped
+            return False
+        if info.get("start") is not None and start != info["start"]:
+            return False  # the pid was reused by a younger process
+    return True
+
+
+@contextlib.contextmanager
+def _folder_guard(folder: pathlib.Path):
+    """An exclusive ``flock`` of the folder while the lock is checked or taken over (best effort:
+    where ``flock`` is unsupported, the ``O_EXCL`` create alone still admits one run)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        yield
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            pass
+        yield
+    finally:
+        os.close(fd)  # closing releases the flock
+
+
+class RunLock:
+    """``with RunLock(folder): ...``: this process is the only run writing into ``folder``."""
+
+    SETUP_GRACE_S = 10.0  # an empty lock younger than this is another run between create and write
+
+    def __init__(self, folder, *, display: str | None = None):
+        self.folder = pathlib.Path(folder)
+        self.path = self.folder / LOCK_NAME
+        self.display = str(folder) if display is None else display
+        self.token: str | None = None
+
+    def _read(self) -> dict | None:
+        try:
+            info = json.loads(self.path.read_text())
+            return info if isinstance(info, dict) else None
+        except (OSError, ValueError):
+            return None
+
+    def _busy(self, info: Mapping | None, why: str = "") -> FolderBusy:
+        if info is None:
+            return FolderBusy(f"{self.display} is in use by another run (its lock {self.path} is being written): "
+                              "wait for it to finish or choose another --out")
+        who = f"pid {info.get('pid')} on {info.get('host')}, since {info.get('since', '?')}"
+        extra = f"; if that run is gone, delete {self.path}" if why == "remote" else ""
+        return FolderBusy(f"{self.display} is in use by another run ({who}): wait for it to finish or choose "
+                          f"another --out{extra}")
+
+    def acquire(self) -> "RunLock":
+        if self.token is not None:
+            raise RuntimeError("RunLock is not re-entrant")
+        token = secrets.token_hex(8)
+        stat = _proc_stat(os.getpid())
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "start": None if stat is None else stat[1],
+                "token": token, "since": datetime.datetime.now().isoformat(timespec="seconds")}
+        with _folder_guard(self.folder):
+            for _ in range(5):
+                try:
+                    fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                except FileExistsError:
+                    held = self._read()
+                    if held is None:
+                        try:
+                            age = time.time() - self.path.stat().st_mtime
+                        except FileNotFoundError:
+                            continue
+                        if age < self.SETUP_GRACE_S:
+                            raise self._busy(None) from None
+                    else:
+                        alive = _alive(held)
+                        if alive is None:
+                            raise self._busy(held, "remote") from None
+                        if alive:
+                            raise self._busy(held) from None
+                    # stale: its process is gone; take it over (unless it changed meanwhile)
+                    if self._read() == held:
+                        with contextlib.suppress(FileNotFoundError):
+                            self.path.unlink()
+                    continue
+                try:
+                    os.write(fd, (json.dumps(info) + "\n").encode())
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+                files.fsync_dir(self.folder)
+                self.token = token
+                return self
+        raise self._busy(self._read())
+
+    def release(self) -> None:
+        if self.token is None:
+            return
+        held = self._read()
+        if held is not None and held.get("token") == self.token:
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+                files.fsync_dir(self.folder)
+        self.token = None
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+# ---------------------------------------------------------------------------- cleanup
+_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[0-9a-f]+\.tmp$")
+_PROBE = re.compile(r"^\.(?P<name>probe)\.(?P<pid>\d+)\.[0-9a-f]+$")
+
+
+def clean_temp_files(folder: pathlib.Path, patterns: Iterable[str]) -> None:
+    """Remove temp files (``danceestim.files`` naming) of our outputs, and write probes, whose
+    writer is gone (killed mid-write)."""
+    patterns = tuple(patterns) + ("probe",)
+    host = socket.gethostname()
+    for n in os.listdir(folder):
+        m = _TEMP.match(n) or _PROBE.match(n)
+        if m and any(fnmatch.fnmatchcase(m["name"], p) for p in patterns):
+            pid = int(m["pid"])
+            if pid != os.getpid() and _alive({"pid": pid, "host": host}) is False:
+                with contextlib.suppress(OSError):
+                    (folder / n).unlink()
+
+
+def remove_outputs(folder: pathlib.Path, patterns: Iterable[str]) -> None:
+    """``--fresh``: delete this kind of run's outputs (never any other file in the folder)."""
+    for p in _matching(folder, tuple(patterns) + (RECORD_NAME,)):
+        p.unlink()
+    files.fsync_dir(folder)
+
+
+# ---------------------------------------------------------------------------- run records
+def read_record(folder: pathlib.Path) -> dict | None:
+    try:
+        rec = json.loads((folder / RECORD_NAME).read_text())
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
+def write_record(folder: pathlib.Path, kind: str, artefacts: Iterable[Artefact], **extra) -> None:
+    rec = {"format": RUN_FORMAT, "kind": kind, "danceestim": package_version(),
+           "artefacts": {a.name: {"parts": a.parts, "fingerprint": a.fingerprint} for a in artefacts}, **extra}
+    files.write_json(folder / RECORD_NAME, rec)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, list):
+        return ",".join(_fmt(x) for x in v) or "()"
+    return "none" if v is None else str(v)
+
+
+def describe_difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[str, str]:
+    keys = [k for k in dict.fromkeys([*old, *new]) if old.get(k, "<unset>") != new.get(k, "<unset>")]
+    show = lambda d: ", ".join(f"{k}={_fmt(d[k]) if k in d else '<unset>'}" for k in keys)  # noqa: E731
+    return show(old), show(new)
+
+
+def stale_error(display: str, old: Mapping[str, Any], new: Mapping[str, Any]) -> RunError:
+    before, now = describe_difference(old, new)
+    return RunError(f"{display} holds a run with {before}; this run has {now}: {_FRESH_HINT}")
+
+
+def check_folder(folder: pathlib.Path, kind: str, artefacts: Iterable[Artefact], *, display: str,
+                 verify: Mapping[str, Any] | None = None) -> dict | None:
+    """Refuse (RunError) if the folder holds outputs of another run; returns the old record.
+
+    An artefact on disk is reused when the current run makes it, the file carries the current
+    fingerprint (``verify[name](paths, artefact) -> bool``, where the artefact has one) and
+    ``run.json`` records the same fingerprint for it (or has no entry for it: data copied in
+    from another folder, recognised by the fingerprint it carries). Anything else conflicts:
+    the message lists what differs between ``run.json``'s record and the current run.
+    """
+    verify = dict(verify or {})
+    rec = read_record(folder)
+    if rec is not None and rec.get("kind") != kind:
+        raise RunError(f"{display} holds a danceestim {rec.get('kind')} run; this is a {kind} run: {_FRESH_HINT}")
+    stamp = lambda r: {"format": r.get("format"), "danceestim": r.get("danceestim")}  # noqa: E731
+    old_parts: dict[str, Any] = {}
+    new_parts: dict[str, Any] = {}
+    unexplained = []
+    for a in artefacts:
+        paths = a.present(folder)
+        if not paths:
+            continue
+        stored = (rec.get("artefacts") or {}).get(a.name) if rec else None
+        carries = verify.get(a.name)
+        file_ok = carries is None or carries(paths, a)
+        if a.produced and file_ok:
+            if stored is None and carries is not None:
+                continue
+            if stored is not None and stored.get("fingerprint") == a.fingerprint:
+                continue
+        if stored is not None and (stored.get("fingerprint") != a.fingerprint or not a.produced):
+            old_parts.update({**stored.get("parts", {}), **stamp(rec)})
+            new_parts.update({**a.parts, "format": RUN_FORMAT, "danceestim": package_version()})
+        else:
+            unexplained.append(paths[0].name)
+    if old_parts and describe_difference(old_parts, new_parts)[0]:
+        raise stale_error(display, old_parts, new_parts)
+    if unexplained or old_parts:
+        names = ", ".join(unexplained) or "its files"
+        raise RunError(f"{display} holds results of another run or an older version ({names}: fingerprint or "
+                       f"run record {RECORD_NAME} missing or different): {_FRESH_HINT}")
+    return rec
+
+
+# ---------------------------------------------------------------------------- cached datasets
+def dataset_fingerprint(path: pathlib.Path) -> str | None:
+    """The fingerprint a cached dataset carries (``meta["fingerprint"]``); None if it has none."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["header"])).get("meta", {})
+    except Exception:  # unreadable or not ours: never reused
+        return None
+    return meta.get("fingerprint") if isinstance(meta, dict) else None
+
+
+def cached_dataset(out: pathlib.Path, art: Artefact, make):
+    """The dataset in ``out/<art.name>`` if it carries ``art``'s fingerprint, else ``make()``
+    saved there with it (atomically: a kill leaves the whole file or none)."""
+    from danceestim.data import Dataset
+
+    path = out / art.name
+    if path.exists():
+        ds = Dataset.load(path)
+        if ds.meta.get("fingerprint") == art.fingerprint:  # checked before the run started; again here
+            return ds
+        raise RunError(f"{path} was made by another run (its fingerprint differs): {_FRESH_HINT}")
+    ds = make()
+    ds = dataclasses.replace(ds, meta={**ds.meta, "fingerprint": art.fingerprint})
+    ds.save(path)
+    return ds

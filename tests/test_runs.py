@@ -1,0 +1,396 @@
+"""Runs that never mix old and new work, reject bad input before working, survive faults.
+
+The end-to-end tests run the CLI in subprocesses (``python -m experiments.cli``) on a minimal
+sweep, with a persistent JAX compilation cache (in pytest's cache folder) so that only the
+first process of a session pays the compiles. Every result is compared with one
+uninterrupted reference run (module fixture).
+"""
+
+import csv
+import dataclasses
+import json
+import os
+import pathlib
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from experiments import cli, configs, paper, runs, sweep
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+MINI = ["--set", "sim.subjects=A", "--set", "sim.train_trials=2", "--set", "sim.test_trials=1", "--set", "sim.chunk_size=2",
+        "--set", "hmm.n_iter=2", "--set", "kappa=1,2", "--set", "n_last=1,2", "--set", "n_mix=1",
+        "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--set", "nn.epochs=40", "--set", "nn.widths=8",
+        "--set", "nn.learning_rates=0.01", "--no-progress"]
+TIMEOUT = 600
+
+
+@pytest.fixture(scope="module")
+def env(request, tmp_path_factory):
+    try:
+        cache = request.config.cache.mkdir("jax_compilation_cache")
+    except AttributeError:  # cache provider disabled
+        cache = tmp_path_factory.mktemp("jax_compilation_cache")
+    e = dict(os.environ)
+    e["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=2 "
+                      "--xla_cpu_enable_concurrency_optimized_scheduler=false")  # what the CLI and danceestim set
+    e.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+             JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1")
+    return e
+
+
+def _cmd(args):
+    return [sys.executable, "-m", "experiments.cli", *map(str, args)]
+
+
+def _run(env, args) -> subprocess.CompletedProcess:
+    return subprocess.run(_cmd(args), env=env, cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT)
+
+
+def _start(env, args) -> subprocess.Popen:
+    return subprocess.Popen(_cmd(args), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(path: pathlib.Path, proc: subprocess.Popen, timeout=TIMEOUT) -> None:
+    t0 = time.monotonic()
+    while not path.exists():
+        assert proc.poll() is None, f"the run ended before {path.name} appeared: {proc.communicate()}"
+        assert time.monotonic() - t0 < timeout, f"{path} never appeared"
+        time.sleep(0.05)
+
+
+def _lines(path: pathlib.Path) -> list[str]:
+    return path.read_text().splitlines()[1:]
+
+
+def _snapshot(folder: pathlib.Path) -> dict:
+    """Every file's bytes, except the lock (a refused run may clear a dead run's lock)."""
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.name != runs.LOCK_NAME}
+
+
+def _one_line(text: str) -> str:
+    lines = text.strip().splitlines()
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def reference(env, tmp_path_factory) -> pathlib.Path:
+    out = tmp_path_factory.mktemp("reference") / "sweep"
+    r = _run(env, ["sweep", "--out", out] + MINI)
+    assert r.returncode == 0, r.stderr
+    assert len(_lines(out / "cells.csv")) == 2 * 2 * 2  # kappa x L x T, one subject, M, T_eff
+    return out
+
+
+def _assert_same_results(out: pathlib.Path, ref: pathlib.Path) -> None:
+    cells = _lines(out / "cells.csv")
+    assert len(cells) == len(set(cells))  # no cell written twice
+    assert set(cells) == set(_lines(ref / "cells.csv"))  # no cell lost, same numbers
+    assert (out / "nn_tradeoff.csv").read_text() == (ref / "nn_tradeoff.csv").read_text()
+    for name in ("train.npz", "test.npz"):
+        assert runs.dataset_fingerprint(out / name) == runs.dataset_fingerprint(ref / name)
+    assert json.loads((out / "config.json").read_text()) == json.loads((ref / "config.json").read_text())
+    assert not (out / runs.LOCK_NAME).exists()
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
+# ---------------------------------------------------------------------------- faults
+@pytest.mark.slow
+def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(env, reference, tmp_path):
+    out = tmp_path / "sweep"
+    rng = np.random.default_rng(20240611)
+    for delay in rng.uniform(1.0, 12.0, size=3):
+        proc = _start(env, ["sweep", "--out", out] + MINI)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)  # no cleanup at all: a power cut for the files
+        proc.communicate(timeout=TIMEOUT)
+    r = _run(env, ["sweep", "--out", out] + MINI)  # resumes: takes over the dead run's lock
+    assert r.returncode == 0, r.stderr
+    _assert_same_results(out, reference)
+
+
+@pytest.mark.slow
+def test_ctrl_c_one_line_exit_130_and_resume(env, reference, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    args = ["sweep", "--out", out] + MINI
+    proc = _start(env, args)
+    try:
+        _wait_for(out / "train.npz", proc)
+        # a second run into the folder in use is refused, before any work
+        assert cli.main(["sweep", "--out", str(out)] + MINI) == 2
+        err = _one_line(capsys.readouterr().err)
+        assert "in use by another run" in err and f"pid {proc.pid}" in err
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, stderr
+    line = _one_line(stderr)
+    assert line.startswith("interrupted: ") and f"saved in {out}" in line
+    assert line.endswith("resume with: danceestim " + " ".join(map(str, args)))
+    assert not (out / runs.LOCK_NAME).exists()  # released on Ctrl-C
+    r = _run(env, args)
+    assert r.returncode == 0, r.stderr
+    _assert_same_results(out, reference)
+
+
+@pytest.mark.slow
+def test_stale_run_refused_then_fresh(env, reference, tmp_path, capsys):
+    # the reported case: a run that died half-way (seed 7, 3 trials) left a dance cache behind
+    out = tmp_path / "sweep"
+    other = ["sweep", "--out", out, "--seed", "7"] + MINI + ["--set", "sim.train_trials=3"]
+    proc = _start(env, other)
+    _wait_for(out / "train.npz", proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=TIMEOUT)
+    before = _snapshot(out)
+    assert cli.main(["sweep", "--out", str(out)] + MINI) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert f"{out} holds a run with seed=7, sim.train_trials=3; this run has seed=1, sim.train_trials=2" in err
+    assert "--fresh" in err
+    assert _snapshot(out) == before  # nothing changed on disk
+    # a complete run with other settings: refused too, untouched
+    done = tmp_path / "done"
+    shutil.copytree(reference, done)
+    before = _snapshot(done)
+    for extra, differs in ((["--seed", "7"], "seed=1; this run has seed=7"),
+                           (["--set", "sim.train_trials=3"], "sim.train_trials=2; this run has sim.train_trials=3"),
+                           (["--set", "hmm.n_iter=3"], "hmm.n_iter=2; this run has hmm.n_iter=3")):
+        assert cli.main(["sweep", "--out", str(done)] + MINI + extra) == 2
+        assert differs in _one_line(capsys.readouterr().err)
+        assert _snapshot(done) == before
+    # --fresh starts over; the result is the same as in a fresh folder
+    r = _run(env, ["sweep", "--out", out, "--fresh"] + MINI)
+    assert r.returncode == 0, r.stderr
+    _assert_same_results(out, reference)
+
+
+@pytest.mark.slow
+def test_changed_grid_keeps_shared_cells(env, reference, tmp_path):
+    out = tmp_path / "sweep"
+    shutil.copytree(reference, out)
+    grid = MINI + ["--set", "kappa=1,3", "--set", "n_segments=4"]  # kappa 2 and T = 5 gone, kappa 3 new
+    r = _run(env, ["sweep", "--out", out] + grid)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cells"] == summary["cells_done"] == 4 and summary["cells_reused"] == 2
+    rows = list(csv.DictReader((out / "cells.csv").open()))
+    assert {(r["kappa"], r["n_last"], r["n_segments"]) for r in rows} == {(k, l_, "4") for k in ("1.0", "3.0") for l_ in "12"}
+    shared = {line for line in _lines(reference / "cells.csv") if line.startswith("A,1.0,") and ",4,4,0.3," in line}
+    assert len(shared) == 2 and shared <= set(_lines(out / "cells.csv"))  # kept as they were
+    nn = list(csv.DictReader((out / "nn_tradeoff.csv").open()))
+    assert [r["kappa"] for r in nn] == ["1.0", "3.0"]
+    assert json.loads((out / "config.json").read_text())["kappa"] == [1.0, 3.0]
+    for f in ("heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"):
+        assert (out / f).stat().st_size > 0
+
+
+# ---------------------------------------------------------------------------- the lock
+_HOLDER = ("import sys, time\n"
+           "from experiments.runs import RunLock, FolderBusy\n"
+           "while not __import__('os').path.exists(sys.argv[2]): time.sleep(0.01)\n"
+           "try:\n"
+           "    RunLock(sys.argv[1]).acquire()\n"
+           "except FolderBusy:\n"
+           "    print('busy', flush=True); sys.exit(0)\n"
+           "print('locked', flush=True)\n"
+           "time.sleep(float(sys.argv[3]))\n")
+
+
+def _holders(env, folder, go, n, hold_s):
+    return [subprocess.Popen([sys.executable, "-c", _HOLDER, str(folder), str(go), str(hold_s)], env=env, cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(n)]
+
+
+def test_lock_one_run_per_folder(env, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    go = tmp_path / "go"
+    procs = _holders(env, out, go, 4, 60)
+    try:
+        time.sleep(0.5)
+        go.touch()  # all four try at once: exactly one gets the lock
+        first = [p.stdout.readline().strip() for p in procs]
+        assert sorted(first) == ["busy", "busy", "busy", "locked"], [p.stderr.read() for p in procs]
+        holder = procs[first.index("locked")]
+        for args in (["sweep", "--out", str(out)] + MINI, ["paper", "--out", str(out), "--no-progress"]):
+            assert cli.main(args) == 2
+            err = _one_line(capsys.readouterr().err)
+            assert f"{out} is in use by another run (pid {holder.pid} on {socket.gethostname()}" in err
+        assert sorted(p.name for p in out.iterdir()) == [runs.LOCK_NAME]  # nothing else written
+    finally:
+        for p in procs:
+            p.kill()
+            p.communicate()
+    # the holder was killed: its lock is stale and is taken over
+    assert (out / runs.LOCK_NAME).exists()
+    with runs.RunLock(out) as lock:
+        assert json.loads((out / runs.LOCK_NAME).read_text())["pid"] == os.getpid()
+        with pytest.raises(runs.FolderBusy, match="in use by another run"):
+            runs.RunLock(out).acquire()
+        assert lock.token
+    assert not (out / runs.LOCK_NAME).exists()
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_lock_stale_foreign_and_garbled(tmp_path):
+    path = tmp_path / runs.LOCK_NAME
+    host = socket.gethostname()
+    path.write_text(json.dumps({"pid": _dead_pid(), "host": host, "token": "x"}))
+    with runs.RunLock(tmp_path):  # dead pid: taken over
+        assert json.loads(path.read_text())["token"] != "x"
+    assert not path.exists()
+    # a live pid that now belongs to a younger process (pid reuse) is stale too
+    stat = runs._proc_stat(os.getpid())
+    if stat is not None:
+        path.write_text(json.dumps({"pid": os.getpid(), "host": host, "start": stat[1] - 1, "token": "x"}))
+        with runs.RunLock(tmp_path):
+            pass
+        assert not path.exists()
+    # another host: cannot tell, refused with a hint
+    path.write_text(json.dumps({"pid": 1, "host": host + "-elsewhere", "token": "x"}))
+    with pytest.raises(runs.FolderBusy, match=f"if that run is gone, delete {path}"):
+        runs.RunLock(tmp_path).acquire()
+    # a lock being written right now (empty) is respected; an old empty one is not
+    path.write_text("")
+    with pytest.raises(runs.FolderBusy):
+        runs.RunLock(tmp_path).acquire()
+    old = time.time() - 60
+    os.utime(path, (old, old))
+    with runs.RunLock(tmp_path):
+        pass
+    assert not path.exists()
+
+
+def test_exception_releases_lock(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        with runs.RunLock(tmp_path):
+            raise KeyboardInterrupt
+    assert not (tmp_path / runs.LOCK_NAME).exists()
+
+
+# ---------------------------------------------------------------------------- bad input, before any work
+@pytest.mark.parametrize("args, message", [
+    (["sweep", "--set", "sim.test_trials=0"], "sim.test_trials must be >= 1, got 0"),
+    (["paper", "--set", "sim.test_trials=0"], "sim.test_trials must be >= 1, got 0"),
+    (["sweep", "--set", "kappa=0.5,2"], "kappa must be >= 1, got 0.5"),
+    (["sweep", "--set", "sim.train_trials=2", "--set", "n_mix=1,3"], "sim.train_trials = 2 is fewer than the largest n_mix = 3"),
+    (["paper", "--set", "sim.train_trials=1", "--set", "hmm.n_mix=1"], "the NN baseline needs at least 2"),
+    (["sweep", "--set", "n_last=0"], "n_last must be >= 1, got 0"),
+    (["sweep", "--set", "n_last=1,11"], "n_last = 11 is larger than every N in the grid (the largest is 10)"),
+    (["paper", "--set", "hmm.n_last=9"], "hmm.n_last must be in 1..8, got 9"),
+    (["sweep", "--set", "hmm.n_segments=2.5"], "bad value for 'hmm.n_segments': expected an integer, got '2.5'"),
+    (["sweep", "--set", "n_mix='2'"], "bad value for 'n_mix': expected an integer, got \"'2'\""),
+    (["paper", "--set", "discriminative=maybe"], "bad value for 'discriminative': expected true or false, got 'maybe'"),
+    (["paper", "--set", "hmm.kappa=inf"], "bad value for 'hmm.kappa': expected a finite number, got 'inf'"),
+    (["sweep", "--set", "t_effective=0.3,1.5"], "t_effective = 1.5 s is longer than 1 s"),
+    (["paper", "--set", "hmm.t_effective=0.8", "--set", "hmm.offset=-0.3"], "the windows would not fit the steps"),
+    (["sweep", "--set", "sim.decimate=200"], "every segment needs a sample"),
+    (["sweep", "--set", "t_effective=0"], "t_effective must be > 0, got 0"),
+    (["sweep", "--set", "kappa=1,2,1"], "kappa has 1.0 twice"),
+    (["sweep", "--set", "sim.subjects=A,A"], "sim.subjects has 'A' twice"),
+    (["sweep", "--set", "sim.subjects="], "sim.subjects must not be empty"),
+    (["sweep", "--set", "sim.subjects=Z"], "sim.subjects: unknown subject 'Z'; known: A, B, C"),
+    (["sweep", "--set", "sim.decimate=0"], "sim.decimate must be >= 1"),
+    (["sweep", "--set", "sim.chunk_size=0"], "sim.chunk_size must be >= 1"),
+    (["sweep", "--set", "population=-1"], "population must be >= 0"),
+    (["sweep", "--seed", "-1"], "seed must be >= 0"),
+    (["paper", "--set", "nn.val_fraction=1"], "nn.val_fraction must be < 1"),
+    (["paper", "--set", "discriminative_steps=0"], "discriminative_steps must be >= 1"),
+    (["sweep", "--show-config", "--set", "sim.train_trials=2", "--set", "n_mix=3"], "fewer than the largest n_mix = 3"),
+    (["paper", "--show-config", "--set", "hmm.n_segments=3"], "hmm.n_last must be in 1..3, got 4"),
+])
+def test_bad_settings_one_line_exit_2_before_any_work(tmp_path, capsys, args, message):
+    out = tmp_path / "out"
+    assert cli.main(args[:1] + ["--out", str(out)] + args[1:]) == 2
+    captured = capsys.readouterr()
+    assert message in _one_line(captured.err) and captured.out == ""
+    assert not out.exists()  # nothing simulated, nothing written
+
+
+def test_combination_of_several_overrides_is_valid():
+    # each override alone would break L <= N; together they are fine (validated once, at the end)
+    cfg = configs.apply_overrides(configs.default_config(), ["hmm.n_segments=3", "hmm.n_last=2"])
+    assert (cfg.hmm.n_segments, cfg.hmm.n_last) == (3, 2)
+    cfg = configs.apply_overrides(configs.default_sweep_config(), ["n_states=3,4", "hmm.n_states=none"])
+    assert cfg.n_states == (3, 4) and cfg.hmm.n_states is None
+
+
+def test_run_functions_validate_first(tmp_path):
+    bad = dataclasses.replace(configs.default_sweep_config(), n_mix=("2",))
+    with pytest.raises(ValueError, match=r"n_mix must be an integer, got str '2'"):
+        sweep.run_sweep(bad, tmp_path / "s", progress=False)
+    bad = dataclasses.replace(configs.default_config(), sim=configs.SimConfig(test_trials=0))
+    with pytest.raises(ValueError, match="sim.test_trials must be >= 1"):
+        paper.run_paper(bad, tmp_path / "p", progress=False)
+    bad = dataclasses.replace(configs.default_config(), discriminative=1)
+    with pytest.raises(ValueError, match="discriminative must be true or false"):
+        bad.validate()
+    assert not (tmp_path / "s").exists() and not (tmp_path / "p").exists()
+
+
+def test_unwritable_out_one_line_exit_2(tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a folder")
+    for out, reason in ((a_file, "it exists and is not a folder"), (a_file / "sub", "Not a directory"),
+                        (a_file / "sub" / "deeper", "Not a directory")):
+        for command in ("sweep", "paper"):
+            assert cli.main([command, "--out", str(out), "--no-progress"]) == 2
+            err = _one_line(capsys.readouterr().err)
+            assert str(out) in err and reason in err
+    assert a_file.read_text() == "not a folder"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+# ---------------------------------------------------------------------------- fingerprints (no heavy work)
+def test_paper_folder_refuses_other_config_and_fresh_clears_it(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "paper"
+    cfg = configs.apply_overrides(configs.default_config(), ["seed=3"])
+    out.mkdir()
+    arts = paper._prepare(cfg, out, str(out), fresh=False)  # as a run does before working
+    (out / "results.json").write_text(json.dumps({"fingerprint": arts["results"].fingerprint}))
+    (out / "fig11_A.png").write_bytes(b"png")
+    (out / "notes.txt").write_text("mine")
+    before = _snapshot(out)
+    assert cli.main(["paper", "--out", str(out), "--seed", "4", "--no-progress"]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert f"{out} holds a run with seed=3; this run has seed=4" in err and "--fresh" in err
+    assert cli.main(["sweep", "--out", str(out), "--no-progress"]) == 2
+    assert "holds a danceestim paper run; this is a sweep run" in _one_line(capsys.readouterr().err)
+    assert _snapshot(out) == before
+    # the same config resumes (runs again); --fresh with another one starts over
+    seen = []
+    monkeypatch.setattr(paper, "_run", lambda c, folder, a, progress: seen.append(sorted(p.name for p in folder.iterdir())) or {})
+    monkeypatch.setattr(paper, "print_summary", lambda res: None)
+    assert cli.main(["paper", "--out", str(out), "--seed", "3", "--no-progress"]) == 0
+    assert "results.json" in seen[-1]
+    assert cli.main(["paper", "--out", str(out), "--seed", "4", "--fresh", "--no-progress"]) == 0
+    assert seen[-1] == sorted(["config.json", "notes.txt", runs.LOCK_NAME, "run.json"])  # only our files went
+    assert json.loads((out / "config.json").read_text())["seed"] == 4
+    assert not (out / runs.LOCK_NAME).exists()
+
+
+def test_folder_without_record_or_fingerprint_is_refused(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "cells.csv").write_text(",".join(sweep.FIELDS) + "\nA,1.0,1,1,4,4,0.3,12,0,0,12,2,2,100.0,100.0\n")
+    before = _snapshot(out)
+    assert cli.main(["sweep", "--out", str(out)] + MINI) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert "holds results of another run or an older version (cells.csv" in err and "--fresh" in err
+    assert _snapshot(out) == before
