@@ -18,8 +18,9 @@ import time
 
 # Two host devices (one per core) so the MJX rollout can shard_map over them; must be set
 # before JAX starts.
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count()}").strip()
+from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
+
+configure_xla(host_devices=os.cpu_count())
 
 import _common  # noqa: E402  (from this folder, before it leaves the path)
 

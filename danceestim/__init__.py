@@ -5,19 +5,19 @@ waltz steps and transition rules, the Feature Extractor, the Calculator (continu
 left-to-right GMM-HMMs, :mod:`danceestim.hmm`) and the Evaluator (kappa / STOP).
 
 This package never imports mujoco; the simulator lives in the separate ``sim`` package.
+
+Importing it changes no global state (no environment variables, no JAX flags). Applications
+set XLA flags before JAX starts; the CLI, the benchmarks and the tests set two:
+``--xla_force_host_platform_device_count=<cores>`` (the simulator splits worlds over host
+devices) and ``--xla_cpu_enable_concurrency_optimized_scheduler=false``, a precaution against
+a deadlock (all threads idle in futex) seen with jax 0.10 on small CPU machines when EM is
+vmapped over many models. Library users on small CPU machines may set the latter too::
+
+    XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false python my_study.py
 """
 
-import os as _os
-
-# jax 0.10.x on small CPU machines can deadlock (all threads idle in futex) when EM is vmapped
-# over several models; the concurrency-optimised scheduler was the trigger where it was seen.
-# Applied only if jax has not been initialised yet and the user did not choose otherwise.
-_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
-if "xla_cpu_enable_concurrency_optimized_scheduler" not in _os.environ.get("XLA_FLAGS", ""):
-    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
-
-from danceestim import hmm  # noqa: E402
-from danceestim.knowledge import (  # noqa: E402
+from danceestim import hmm
+from danceestim.knowledge import (
     N_TRANSITIONS,
     PAPER_SEQUENCES,
     STOP,

@@ -24,14 +24,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jaxtyping import Array, Float, Int
 
 from danceestim.data import Dataset, Transitions, check_table
-from danceestim.estimator import check_kappa, decide
+from danceestim.evaluator import check_kappa, decide
 from danceestim.features import extract_instant
 from danceestim.knowledge import Step, candidate_table, successors
+from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int, check_real
 
-__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig", "METHODS"]
+__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig", "NNState", "nn_inputs", "nn_log_probs", "nn_decide"]
 
 
 def _check_dataset(name: str, dataset) -> Dataset:
@@ -174,7 +176,57 @@ def _train(key, x, y, mask, xv, yv, maskv, lr, epochs, width):
     return best, best_loss
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NNState:
+    """A fitted network, as a pytree: MLP weights, input standardisation, the STOP threshold.
+
+    Attributes:
+        params: MLP weights (``w1 b1 w2 b2 w3 b3``).
+        mean, std: ``[F]`` standardisation of the inputs (F/T channels, then the one-hot
+            previous step, which stays as is: mean 0, std 1).
+        kappa: the Evaluator's threshold on the network's probabilities (scalar).
+        val_loss: the chosen network's validation loss (scalar).
+        width, learning_rate: the chosen hyperparameters (static metadata).
+    """
+
+    params: dict
+    mean: Float[Array, " F"]
+    std: Float[Array, " F"]
+    kappa: Float[Array, ""]
+    val_loss: Float[Array, ""]
+    width: int = dataclasses.field(metadata=dict(static=True))
+    learning_rate: float = dataclasses.field(metadata=dict(static=True))
+
+
+def nn_inputs(instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batch"]) -> Float[Array, "*batch F"]:
+    """The network's input: the instantaneous F/T vector and the previous step one-hot."""
+    instant = jnp.asarray(instant, jnp.float32)
+    return jnp.concatenate([instant, jax.nn.one_hot(jnp.asarray(prev), len(Step), dtype=instant.dtype)], -1)
+
+
+def nn_log_probs(state: NNState, instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batch"]) -> Float[Array, "*batch K"]:
+    """Log-probabilities of ``prev``'s candidates (``-inf`` padding); pure and traceable."""
+    _, next_step, valid = candidate_table()
+    prev = jnp.asarray(prev)
+    x = nn_inputs(instant, prev)
+    xs = (x - jnp.broadcast_to(state.mean, x.shape)) / jnp.broadcast_to(state.std, x.shape)
+    logits = _mlp(state.params, xs.reshape(-1, xs.shape[-1])).reshape(xs.shape[:-1] + (len(Step),))
+    cand = jnp.take_along_axis(logits, jnp.asarray(next_step)[prev], -1)
+    return jax.nn.log_softmax(jnp.where(jnp.asarray(valid)[prev], cand, -jnp.inf), axis=-1)
+
+
+def nn_decide(state: NNState, instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batch"],
+              kappa: Float[ArrayLike, ""] | float | None = None) -> Int[Array, "*batch"]:
+    """The NN method's decision (Step value or -1 STOP); ``kappa`` defaults to the fitted one."""
+    k = state.kappa if kappa is None else jnp.asarray(kappa, jnp.float32)
+    return decide(nn_log_probs(state, instant, prev), prev, jnp.log(k))
+
+
 class NeuralNetwork:
+    """The NN baseline: a thin convenience over :class:`NNState`, :func:`nn_log_probs` and
+    :func:`nn_decide`; ``fit`` runs the width x learning-rate search and the kappa choice."""
+
     name = "nn"
 
     def __init__(self, config: NNConfig | None = None, **overrides):
@@ -185,12 +237,17 @@ class NeuralNetwork:
         if unknown:
             raise TypeError(f"NeuralNetwork: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         self.config = dataclasses.replace(config or NNConfig(), **overrides).validate()
-        self.params = None
-        self.kappa = self.config.kappa
+        self.state: NNState | None = None
 
-    def _inputs(self, dataset, table):
-        x = extract_instant(dataset, table, t_instant=self.config.t_instant)
-        return np.concatenate([x, np.eye(len(Step), dtype=np.float32)[table.prev]], 1)
+    # read-only views of the fitted state (names outside scripts use)
+    params = property(lambda self: None if self.state is None else self.state.params)
+    kappa = property(lambda self: self.config.kappa if self.state is None else float(self.state.kappa))
+    width = property(lambda self: None if self.state is None else self.state.width)
+    learning_rate = property(lambda self: None if self.state is None else self.state.learning_rate)
+    val_loss = property(lambda self: None if self.state is None else float(self.state.val_loss))
+
+    def _instant(self, dataset, table):
+        return extract_instant(dataset, table, t_instant=self.config.t_instant)
 
     def fit(self, dataset: Dataset) -> "NeuralNetwork":
         c = self.config
@@ -201,15 +258,15 @@ class NeuralNetwork:
                 f"NeuralNetwork.fit: {len(table)} transition(s) are too few to split with "
                 f"val_fraction={c.val_fraction} (need at least one training and one validation sample)"
             )
-        x = self._inputs(dataset, table)
-        self.mean, self.std = x.mean(0), x.std(0) + 1e-6
-        self.mean[-len(Step):], self.std[-len(Step):] = 0.0, 1.0  # one-hot stays as is
-        xs = (x - self.mean) / self.std
+        x = np.asarray(nn_inputs(self._instant(dataset, table), table.prev))
+        mean, std = x.mean(0), x.std(0) + 1e-6
+        mean[-len(Step):], std[-len(Step):] = 0.0, 1.0  # one-hot stays as is
+        xs = (x - mean) / std
         _, next_step, valid = candidate_table()
         mask = np.zeros((len(table), len(Step)), bool)
-        rows = np.arange(len(table))[:, None]
+        rows = np.arange(len(table))
         for k in range(next_step.shape[1]):  # allowed successors only (padding columns skipped)
-            mask[rows[:, 0], next_step[table.prev, k]] |= valid[table.prev, k]
+            mask[rows, next_step[table.prev, k]] |= valid[table.prev, k]
         rng = np.random.default_rng(c.seed)
         perm = rng.permutation(len(table))
         va, tr = perm[:n_val], perm[n_val:]
@@ -221,50 +278,35 @@ class NeuralNetwork:
                 p, vl = _train(sub, xs[tr], table.next[tr], mask[tr], xs[va], table.next[va], mask[va], lr, c.epochs, width)
                 if best is None or float(vl) < best[0]:
                     best = (float(vl), p, width, lr)
-        self.val_loss, self.params, self.width, self.learning_rate = best
+        val_loss, params, width, lr = best
+        state = NNState(params=params, mean=jnp.asarray(mean), std=jnp.asarray(std),
+                        kappa=jnp.float32(1.0 if c.kappa is None else c.kappa), val_loss=jnp.float32(val_loss),
+                        width=int(width), learning_rate=float(lr))
         if c.kappa is None:
             # The STOP threshold on this network's own probabilities, chosen like its width and
             # learning rate: best validation success (ties: the larger, safer kappa).
-            lp = self._log_probs_std(xs[va], table.prev[va])
+            inst_va = self._instant(dataset, table)[va]
             best_k, best_rate = None, -1.0
             for k in sorted(c.kappa_grid):
-                dec = np.asarray(decide(jnp.asarray(lp, jnp.float32), jnp.asarray(table.prev[va]), jnp.float32(np.log(k))))
+                dec = np.asarray(nn_decide(state, inst_va, table.prev[va], k))
                 rate = float(np.mean(dec == table.next[va]))
                 if rate >= best_rate:
                     best_k, best_rate = k, rate
-            self.kappa = float(best_k)
-        else:
-            self.kappa = float(c.kappa)
+            state = dataclasses.replace(state, kappa=jnp.float32(best_k))
+        self.state = state
         return self
 
-    def _log_probs_std(self, xs, prev):
-        _, next_step, valid = candidate_table()
-        lp = np.asarray(_mlp(self.params, jnp.asarray(xs)))
-        out = np.where(valid[prev], np.take_along_axis(lp, next_step[prev], 1), -np.inf)
-        top = out.max(1, keepdims=True)
-        return out - top - np.log(np.sum(np.exp(out - top), 1, keepdims=True))  # log softmax over candidates
+    def _check_fitted(self):
+        if self.state is None:
+            raise ValueError("NeuralNetwork is not fitted: call fit() first")
 
     def log_probs(self, dataset: Dataset, table: Transitions | None = None) -> np.ndarray:
-        if self.params is None:
-            raise ValueError("NeuralNetwork is not fitted: call fit() first")
+        self._check_fitted()
         table = _table("NeuralNetwork.log_probs", dataset, table)
-        xs = (self._inputs(dataset, table) - self.mean) / self.std
-        return self._log_probs_std(xs, table.prev)
+        return np.asarray(nn_log_probs(self.state, self._instant(dataset, table), table.prev))
 
     def predict(self, dataset: Dataset, table: Transitions | None = None, *, kappa=None) -> np.ndarray:
-        if self.params is None:
-            raise ValueError("NeuralNetwork is not fitted: call fit() first")
+        self._check_fitted()
         table = _table("NeuralNetwork.predict", dataset, table)
-        kap = check_kappa(self.kappa if kappa is None else check_real("kappa", kappa, lo=1.0))
-        lp = jnp.asarray(self.log_probs(dataset, table), jnp.float32)
-        return np.asarray(decide(lp, jnp.asarray(table.prev), jnp.float32(np.log(kap))))
-
-
-def _methods():
-    from danceestim.estimator import StepEstimator
-
-    return {"hmm": StepEstimator, "nn": NeuralNetwork, "rules": ThresholdRules}
-
-
-METHODS = _methods()
-"""Every method by name: ``METHODS[name]()`` has ``fit(dataset)`` and ``predict(dataset, table)``."""
+        kap = float(check_kappa(self.kappa if kappa is None else check_real("kappa", kappa, lo=1.0)))
+        return np.asarray(nn_decide(self.state, self._instant(dataset, table), table.prev, kap))

@@ -20,18 +20,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from danceestim.hmm import channel_scale, from_unconstrained, score_final_states, to_unconstrained
+from danceestim.calculator import tail_log_probs
+from danceestim.hmm import DEFAULT_COV_FLOOR, channel_scale, from_unconstrained, to_unconstrained
 from danceestim.knowledge import WALTZ, candidate_table
 
 __all__ = ["fine_tune"]
 
 
 def _tail_logp(params, windows, n_last):
-    """[B, 12] log P_k for windows [B, T, D] against 12 models."""
-    def one(p, o):
-        ll, lp = score_final_states(p, o)
-        return ll + jax.scipy.special.logsumexp(lp[-n_last:])
-    return jax.vmap(lambda o: jax.vmap(lambda p: one(p, o))(params))(windows)
+    """[B, 12] log P_k (eq. 13, the Calculator's kernel) for windows [B, T, D] against 12 models."""
+    return jax.vmap(lambda o: tail_log_probs(params, o)[:, n_last - 1])(windows)
 
 
 def _fine_tune_one(params, train, n_last, n_steps, lr, cov_floor, gen_weight):
@@ -79,7 +77,7 @@ def _fine_tune_jit(params, train, n_last, n_steps, lr, cov_floor, gen_weight):
 
 
 def fine_tune(params, train, *, n_last: int, n_steps: int = 100, learning_rate: float = 1e-2,
-              cov_floor: float = 1e-2, gen_weight: float = 1.0):
+              cov_floor: float = DEFAULT_COV_FLOOR, gen_weight: float = 1.0):
     """Fine-tune ``params [..., 12]`` on their training windows ``train [..., 12, V, T, D]``.
 
     Returns:

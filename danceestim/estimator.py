@@ -1,16 +1,23 @@
 """The Step Estimator (paper Fig. 4): Feature Extractor -> Calculator -> Evaluator.
 
-* Calculator: one left-to-right GMM-HMM per waltz transition (12), trained with
-  :func:`~danceestim.hmm.init_paper` + :func:`~danceestim.hmm.baum_welch` in one compiled
-  call (all transitions, and all subjects when fitted per subject). Reference probability of
-  eq. 13 in log space: ``log P_k = log P(O | lambda_k) + log sum_{l=1..L} P(q(T) = s_{N-L+l} | O)``.
-* Evaluator (eqs. 1-3) in log space: output the best candidate if
-  ``log P_kmax - log P_k2nd > log kappa``, else STOP. A previous step with a single candidate
-  would be decided by the rules alone (no waltz step has one: K is 2 or 3).
+One left-to-right GMM-HMM per waltz transition (12), trained with
+:func:`~danceestim.hmm.init_paper` + :func:`~danceestim.hmm.baum_welch` in one compiled call
+(all transitions, and all subjects when fitted per subject); the Calculator's eq. 13
+(:mod:`danceestim.calculator`) and the Evaluator's kappa rule (:mod:`danceestim.evaluator`).
 
-``kappa`` and ``L`` are applied after scoring: one scoring pass gives the final-state
-posterior over all N states, from which every L follows (a reverse cumulative logsumexp), so
-changing them needs no retraining and scoring a grid of them costs one pass.
+Fitted state is data: :class:`EstimatorState` is a frozen, registered pytree (models, subject
+ids, training traces; the config as static metadata). The functions are functions:
+
+* :func:`training_set` ``(config, dataset) -> windows [(S,) 12, V, T, D]`` (the one place
+  that stacks training windows per transition and per subject);
+* :func:`fit` ``(config, windows, *, subjects=None) -> EstimatorState``;
+* :func:`estimate` ``(state, prev, window, *, kappa, n_last, subject=None) -> decision``, pure
+  and traceable for one window, kappa and L as data (``jit``, ``vmap`` over windows, use inside
+  a ``lax.scan``); :func:`subject_models` picks a subject's 12 models.
+
+:class:`StepEstimator` is the convenience over them: ``fit(dataset)``, batched and validated
+``estimate``/``reference_log_probs`` over grids of kappa x L from one scoring pass, ``predict``,
+``save``/``load`` (the whole state round-trips).
 """
 
 from __future__ import annotations
@@ -20,17 +27,37 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, Int
 
 from danceestim import hmm
-from danceestim.hmm import _checks as hmm_checks
+from danceestim.calculator import bucket_size, candidate_log_probs, reference_log_probs, tails_for_windows
 from danceestim.data import Dataset, FormatError, Transitions, load_npz, save_npz
+from danceestim.discriminative import fine_tune
+from danceestim.evaluator import check_kappa, check_l, decide, evaluate
 from danceestim.features import windows_for
-from danceestim.knowledge import N_TRANSITIONS, STOP, WALTZ, Step, candidate_table
-from danceestim.validation import check_float_dtype, check_int, check_int_array, check_real, is_concrete
+from danceestim.hmm import _checks as hmm_checks
+from danceestim.knowledge import N_TRANSITIONS, WALTZ, Step
+from danceestim.shapes import ArrayLike
+from danceestim.validation import check_float_dtype, check_int, check_int_array, check_real
 
-__all__ = ["EstimatorConfig", "StepEstimator", "evaluate", "decide", "FORMAT_VERSION"]
+__all__ = [
+    "EstimatorConfig",
+    "EstimatorState",
+    "StepEstimator",
+    "training_set",
+    "fit",
+    "estimate",
+    "subject_models",
+    "subject_positions",
+    "evaluate",
+    "decide",
+    "check_kappa",
+    "check_l",
+    "FORMAT_VERSION",
+]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the whole fitted state (training traces too)
+PARAM_LEAVES = ("log_init", "log_trans", "log_weights", "means", "chol")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,7 +71,7 @@ class EstimatorConfig:
     offset: float = 0.0  # window end relative to the boundary (s)
     kappa: float = 2.0
     n_last: int = 4  # L
-    cov_floor: float = 1e-2
+    cov_floor: float = hmm.DEFAULT_COV_FLOOR
     n_iter: int = 20
     seed: int = 0  # only for init_left_to_right when N != T
     discriminative_steps: int = 0  # > 0: MMI-style fine-tuning after Baum-Welch (beyond the paper)
@@ -74,91 +101,139 @@ class EstimatorConfig:
         return self.n_segments if self.n_states is None else self.n_states
 
 
-def check_kappa(kappa) -> np.ndarray:
-    """kappa (scalar or 1-D grid) as float64; each a real number >= 1."""
-    if isinstance(kappa, (str, bytes)) or np.asarray(kappa).dtype.kind not in "iuf":
-        raise TypeError(f"kappa must be a real number >= 1 or an array of them, got {kappa!r}")
-    k = np.asarray(kappa, np.float64)
-    if k.ndim > 1 or k.size == 0:
-        raise ValueError(f"kappa must be a scalar or a non-empty 1-D grid, got shape {k.shape}")
-    if not np.all(np.isfinite(k)) or np.any(k < 1):
-        raise ValueError(f"kappa must be >= 1 (a ratio of the two best probabilities), got {kappa}")
-    return k
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class EstimatorState:
+    """The fitted HMM Step Estimator, as a pytree (arrays are leaves, the config is static).
+
+    Attributes:
+        params: the transition models, batch ``[12]`` (pooled) or ``[S, 12]`` (per subject),
+            in ``WALTZ`` order.
+        subjects: ``[S]`` sorted subject ids of the ``S`` axis, or ``None`` (pooled).
+        train_loglik: ``[..., 12, n_iter]`` Baum-Welch training log-likelihood trace.
+        discriminative_loss: ``[..., steps]`` MMI fine-tuning loss trace, or ``None``.
+        config: the :class:`EstimatorConfig` it was fitted with (static metadata).
+    """
+
+    params: hmm.HMMParams
+    subjects: Int[Array, " S"] | None
+    train_loglik: Float[Array, "..."]
+    discriminative_loss: Float[Array, "..."] | None
+    config: EstimatorConfig = dataclasses.field(metadata=dict(static=True))
 
 
-def check_l(n_last, n_states) -> np.ndarray:
-    """L (scalar or 1-D grid) as int64; each an integer in 1..N."""
-    l_ = np.asarray(n_last)
-    if l_.dtype.kind not in "iu":
-        raise TypeError(f"L (n_last) must be an integer in 1..N={n_states} or an array of them, got {n_last!r}")
-    if l_.ndim > 1 or l_.size == 0 or np.any(l_ < 1) or np.any(l_ > n_states):
-        raise ValueError(f"L must be an integer in 1..N={n_states}, got {n_last}")
-    return l_.astype(np.int64)
+def training_set(config: EstimatorConfig, dataset: Dataset, table: Transitions | None = None, *,
+                 by_subject: bool = False) -> tuple[np.ndarray, tuple[int, ...] | None]:
+    """Training windows of every transition: ``([12, V, T, D] or [S, 12, V, T, D], subjects)``.
+
+    V is the smallest count over the transitions (and subjects); each transition needs at
+    least M windows. ``subjects`` is the sorted tuple of subject ids (``None`` when pooled).
+    """
+    table = dataset.transitions() if table is None else table
+    obs = windows_for(dataset, table, t_effective=config.t_effective, n_segments=config.n_segments,
+                      offset=config.offset)
+
+    def per_transition(sel, who):
+        idx = [np.flatnonzero(sel & (table.prev == t.prev) & (table.next == t.next)) for t in WALTZ]
+        missing = [str(t) for t, i in zip(WALTZ, idx) if len(i) == 0]
+        if missing:
+            raise ValueError(f"no training windows{who} for transitions {', '.join(missing)}")
+        v = min(len(i) for i in idx)
+        if v < config.n_mix:
+            raise ValueError(f"need at least M={config.n_mix} training windows per transition{who}, smallest has {v}")
+        return idx, v
+
+    if not by_subject:
+        idx, v = per_transition(np.ones(len(table), bool), "")
+        return np.stack([obs[i[:v]] for i in idx]), None
+    subjects = tuple(int(s) for s in np.unique(table.subject))
+    sets = [per_transition(table.subject == s, f" of subject {s}") for s in subjects]
+    v = min(v_ for _, v_ in sets)
+    return np.stack([np.stack([obs[i[:v]] for i in idx]) for idx, _ in sets]), subjects
 
 
-def evaluate(log_p, valid, log_kappa):
-    """Evaluator (eqs. 1-3) on candidate log reference probabilities.
+def fit(config: EstimatorConfig, windows: Float[ArrayLike, "*S 12 V T D"], *,
+        subjects: tuple[int, ...] | None = None) -> EstimatorState:
+    """Train the 12 transition models (of every subject) from ready windows, in one call each
+    for initialisation, Baum-Welch and (if configured) MMI fine-tuning.
 
     Args:
-        log_p: ``[..., K]`` log P_k (``-inf`` allowed).
-        valid: ``[..., K]`` which candidates exist.
-        log_kappa: scalar or broadcastable threshold ``log kappa >= 0``.
-
-    Returns:
-        ``[...]`` int32: index of the chosen candidate, or ``-1`` for STOP. A lone valid
-        candidate is chosen by the rules alone; all-``-inf`` scores are a STOP.
+        config: hyperparameters (validated).
+        windows: ``[12, V, T, D]`` pooled, or ``[S, 12, V, T, D]`` per subject.
+        subjects: the ``S`` subject ids (sorted, unique); default ``0..S-1`` for 5-D windows.
     """
-    if is_concrete(log_p) and np.any(np.isnan(np.asarray(log_p))):
-        raise ValueError("log_p contains NaN (reference log-probabilities are finite or -inf)")
-    log_p = jnp.where(valid, log_p, -jnp.inf)
-    order = jnp.argsort(-log_p, axis=-1)
-    top = jnp.take_along_axis(log_p, order[..., :1], -1)[..., 0]
-    second = jnp.take_along_axis(log_p, order[..., 1:2], -1)[..., 0] if log_p.shape[-1] > 1 else jnp.full_like(top, -jnp.inf)
-    n_valid = jnp.sum(valid, axis=-1)
-    finite_top = jnp.isfinite(top)
-    # margin: +inf if the runner-up is impossible; guarded so -inf - -inf never appears.
-    margin = jnp.where(jnp.isfinite(second), top - jnp.where(jnp.isfinite(second), second, 0.0), jnp.inf)
-    confident = finite_top & (margin > log_kappa)
-    choose = (n_valid == 1) | confident
-    return jnp.where(choose & (n_valid > 0), order[..., 0], -1).astype(jnp.int32)
+    c = config.validate()
+    check_float_dtype("training windows", windows)
+    shape = np.shape(windows)
+    if len(shape) not in (4, 5) or shape[-4] != N_TRANSITIONS or shape[-2] != c.n_segments:
+        raise ValueError(f"training windows must be [(S,) 12, V, T={c.n_segments}, D], got {tuple(shape)}")
+    hmm_checks.check_obs_values(windows, None, np.float32, what="training windows")
+    train = np.asarray(windows, np.float32)
+    if len(shape) == 5:
+        subjects = tuple(range(shape[0])) if subjects is None else tuple(subjects)
+        for s_ in subjects:
+            check_int("subject id", s_, lo=0)
+        if len(subjects) != shape[0] or list(subjects) != sorted(set(subjects)):
+            raise ValueError(f"subjects must be {shape[0]} sorted unique ids, got {subjects}")
+    elif subjects is not None:
+        raise ValueError("subjects given but the windows are pooled ([12, V, T, D])")
+    if c.states == c.n_segments:
+        p0 = hmm.init_paper(train, c.n_mix, cov_floor=c.cov_floor)
+    else:
+        p0 = hmm.init_left_to_right(train, None, c.states, c.n_mix, key=jax.random.key(c.seed), cov_floor=c.cov_floor)
+    params, ll = hmm.baum_welch(p0, train, n_iter=c.n_iter, cov_floor=c.cov_floor)
+    loss = None
+    if c.discriminative_steps > 0:
+        params, loss = fine_tune(params, train, n_last=c.n_last, n_steps=c.discriminative_steps,
+                                 learning_rate=c.discriminative_lr, cov_floor=c.cov_floor,
+                                 gen_weight=c.discriminative_gen_weight)
+    subj = None if subjects is None else jnp.asarray(subjects, jnp.int32)
+    return EstimatorState(params=params, subjects=subj, train_loglik=ll, discriminative_loss=loss, config=c)
 
 
-def decide(log_p, prev, log_kappa):
-    """Evaluator over previous steps: ``log_p [B, K_max]`` in candidate order -> next step or -1."""
-    _, next_step, valid = candidate_table()
-    prev = jnp.asarray(prev)
-    log_p = jnp.asarray(log_p)
-    cand_valid = jnp.broadcast_to(jnp.asarray(valid)[prev], log_p.shape)  # leading axes: L grid
-    cand_step = jnp.broadcast_to(jnp.asarray(next_step)[prev], log_p.shape)
-    choice = evaluate(log_p, cand_valid, log_kappa)
-    steps = jnp.take_along_axis(cand_step, jnp.maximum(choice, 0)[..., None], -1)[..., 0]
-    return jnp.where(choice >= 0, steps, int(STOP))
+def subject_positions(subjects: Int[ArrayLike, " S"], subject: Int[ArrayLike, "..."]) -> Int[Array, "..."]:
+    """Position of each ``subject`` id on the sorted ``subjects`` axis (traceable; the one
+    per-subject pick of the estimator, the sweep and the online estimator)."""
+    return jnp.searchsorted(jnp.asarray(subjects), jnp.asarray(subject))
+
+
+def subject_models(state: EstimatorState, subject: Int[ArrayLike, ""] | int | None = None) -> hmm.HMMParams:
+    """The 12 models a window of ``subject`` is scored against (batch ``[12]``); traceable."""
+    if state.subjects is None:
+        return state.params
+    pos = subject_positions(state.subjects, subject)
+    return jax.tree.map(lambda x: x[pos], state.params)
+
+
+def estimate(state: EstimatorState, prev: Int[ArrayLike, ""] | int, window: Float[Array, "T D"], *,
+             kappa: Float[ArrayLike, ""] | float, n_last: Int[ArrayLike, ""] | int,
+             subject: Int[ArrayLike, ""] | int | None = None) -> Int[Array, ""]:
+    """Decide one window: the next step (a Step value) or -1 (STOP). Pure and traceable.
+
+    ``kappa`` and ``n_last`` are data (one compiled program serves any); inputs are not
+    validated (``StepEstimator.estimate`` validates batches; the online estimator its stream).
+    """
+    lp = reference_log_probs(subject_models(state, subject), prev, window, n_last)
+    return decide(lp, prev, jnp.log(jnp.asarray(kappa, lp.dtype)))
 
 
 @jax.jit
-def _score_tail(params, windows):
-    """log P(O|lambda_k) + log sum of the last l final-state posteriors, for every l: [B, 12, N]."""
-    expand = windows.reshape(windows.shape[:1] + (1,) * len(params.batch_shape) + windows.shape[1:])
-    ll, log_post = hmm.inference._final_log_post_jit(params, expand, None)
-    # reverse cumulative logsumexp: tail[..., l-1] = log sum_{i >= N-l} post_i
-    rev = jnp.flip(log_post, -1)
-    tail = jax.lax.cumlogsumexp(rev, axis=rev.ndim - 1)
-    return ll[..., None] + tail
-
-
-def _gather_candidates(tail_l, prev):
-    """``tail_l [B, 12]`` -> ``[B, K_max]`` in each previous step's candidate order."""
-    model_idx, _, valid = candidate_table()
-    idx = jnp.asarray(model_idx)[prev]
-    out = jnp.take_along_axis(tail_l, idx, axis=-1)
-    return jnp.where(jnp.asarray(valid)[prev], out, -jnp.inf)
+def _decide_grid(tails, prev, n_last, log_kappa):
+    """``tails [B, 12, N]``, ``prev [B]``, L grid ``[nL]``, ``log kappa [nk]`` -> ``[nL, nk, B]``
+    decisions and ``[nL, B, K]`` reference log-probabilities."""
+    lp = jax.vmap(lambda l_: jax.vmap(candidate_log_probs, (0, 0, None))(tails, prev, l_))(n_last)
+    dec = jax.vmap(lambda k: decide(lp, prev[None], k), out_axes=1)(log_kappa)
+    return dec, lp
 
 
 class StepEstimator:
-    """The paper's HMM step estimator.
+    """The paper's HMM step estimator: a thin, validating convenience over
+    :func:`training_set`, :func:`fit` and :func:`estimate`.
 
     ``fit(dataset)`` trains the 12 transition models (pooled over subjects, or one set per
-    subject with ``by_subject=True``); ``estimate(prev, windows)`` decides the next steps.
+    subject with ``by_subject=True``); ``estimate(prev, windows)`` decides the next steps. The
+    fitted state is :attr:`state` (an :class:`EstimatorState`); ``params``, ``subjects``,
+    ``train_loglik`` and ``discriminative_loss`` read it.
     """
 
     name = "hmm"
@@ -166,72 +241,76 @@ class StepEstimator:
     def __init__(self, config: EstimatorConfig | None = None, **overrides):
         cfg = config or EstimatorConfig()
         self.config = dataclasses.replace(cfg, **overrides).validate()
-        self.params: hmm.HMMParams | None = None
-        self.subjects: tuple[int, ...] | None = None  # subject ids when fitted per subject
-        self.train_loglik: np.ndarray | None = None
+        self.state: EstimatorState | None = None
+
+    @classmethod
+    def from_state(cls, state: EstimatorState) -> "StepEstimator":
+        est = cls(state.config)
+        est.state = state
+        est._check_ready()
+        return est
+
+    # ------------------------------------------------------------------ fitted state
+    @property
+    def params(self) -> hmm.HMMParams | None:
+        return None if self.state is None else self.state.params
+
+    @params.setter
+    def params(self, value) -> None:  # replacing the models keeps the rest; checked on use
+        if self.state is None:
+            self.state = EstimatorState(value, None, jnp.zeros((0,)), None, self.config)
+        else:
+            self.state = dataclasses.replace(self.state, params=value)
+
+    @property
+    def subjects(self) -> tuple[int, ...] | None:
+        if self.state is None or self.state.subjects is None:
+            return None
+        return tuple(int(s) for s in np.asarray(self.state.subjects))
+
+    @subjects.setter
+    def subjects(self, value) -> None:
+        subj = None if value is None else jnp.asarray(value, jnp.int32)
+        if self.state is None:
+            self.state = EstimatorState(None, subj, jnp.zeros((0,)), None, self.config)
+        else:
+            self.state = dataclasses.replace(self.state, subjects=subj)
+
+    @property
+    def train_loglik(self) -> np.ndarray | None:
+        return None if self.state is None else np.asarray(self.state.train_loglik)
+
+    @property
+    def discriminative_loss(self) -> np.ndarray | None:
+        if self.state is None or self.state.discriminative_loss is None:
+            return None
+        return np.asarray(self.state.discriminative_loss)
 
     # ------------------------------------------------------------------ training
     def windows(self, dataset: Dataset, table: Transitions) -> np.ndarray:
+        """Feature Extractor with this config: ``[B, T, D]`` windows of the table's transitions."""
         c = self.config
         return windows_for(dataset, table, t_effective=c.t_effective, n_segments=c.n_segments, offset=c.offset)
 
     def training_set(self, dataset: Dataset, table: Transitions | None = None) -> np.ndarray:
-        """``[12, V, T, D]`` training windows, V = the smallest count over transitions."""
-        table = dataset.transitions() if table is None else table
-        obs = self.windows(dataset, table)
-        idx = [np.flatnonzero((table.prev == t.prev) & (table.next == t.next)) for t in WALTZ]
-        v = min(len(i) for i in idx)
-        missing = [str(t) for t, i in zip(WALTZ, idx) if len(i) == 0]
-        if missing:
-            raise ValueError(f"no training windows for transitions {', '.join(missing)}")
-        if v < self.config.n_mix:
-            raise ValueError(f"need at least M={self.config.n_mix} training windows per transition, smallest has {v}")
-        return np.stack([obs[i[:v]] for i in idx])
+        """``[12, V, T, D]`` pooled training windows (see :func:`training_set`)."""
+        return training_set(self.config, dataset, table)[0]
 
     def fit(self, dataset: Dataset, *, by_subject: bool = False) -> "StepEstimator":
-        table = dataset.transitions()
-        if by_subject:
-            subs = tuple(int(s) for s in np.unique(table.subject))
-            sets = [self.training_set(dataset, table.select(table.subject == s)) for s in subs]
-            v = min(s.shape[1] for s in sets)
-            train = np.stack([s[:, :v] for s in sets])  # [S, 12, V, T, D]
-            self.subjects = subs
-        else:
-            train = self.training_set(dataset, table)
-            self.subjects = None
-        self.fit_windows(train)
+        train, subjects = training_set(self.config, dataset, by_subject=by_subject)
+        self.state = fit(self.config, train, subjects=subjects)
         return self
 
-    def fit_windows(self, train) -> "StepEstimator":
-        """Train from ready windows ``[..., 12, V, T, D]`` (one compiled call for all)."""
-        c = self.config
-        check_float_dtype("training windows", train)
-        hmm_checks.check_obs_values(train, None, np.float32, what="training windows")
-        train = np.asarray(train, np.float32)
-        if train.ndim < 4 or train.shape[-4] != N_TRANSITIONS or train.shape[-2] != c.n_segments:
-            raise ValueError(f"training windows must be [..., 12, V, T={c.n_segments}, D], got {train.shape}")
-        if c.n_states is None or c.n_states == c.n_segments:
-            p0 = hmm.init_paper(train, c.n_mix, cov_floor=c.cov_floor)
-        else:
-            p0 = hmm.init_left_to_right(train, None, c.n_states, c.n_mix, key=jax.random.key(c.seed), cov_floor=c.cov_floor)
-        params, ll = hmm.baum_welch(p0, train, n_iter=c.n_iter, cov_floor=c.cov_floor)
-        self.params, self.train_loglik = params, np.asarray(ll)
-        self.discriminative_loss = None
-        if c.discriminative_steps > 0:
-            from danceestim.discriminative import fine_tune
-
-            self.params, loss = fine_tune(
-                params, train, n_last=c.n_last, n_steps=c.discriminative_steps, learning_rate=c.discriminative_lr,
-                cov_floor=c.cov_floor, gen_weight=c.discriminative_gen_weight,
-            )
-            self.discriminative_loss = np.asarray(loss)
+    def fit_windows(self, train, *, subjects: tuple[int, ...] | None = None) -> "StepEstimator":
+        """Train from ready windows ``[(S,) 12, V, T, D]`` (one compiled call for all)."""
+        self.state = fit(self.config, train, subjects=subjects)
         return self
 
     # ------------------------------------------------------------------ scoring
     def _check_ready(self):
         """The fitted state is usable: models exist and match the config (also after a user
         replaced ``params`` or loaded a file)."""
-        if self.params is None:
+        if self.state is None or self.state.params is None:
             raise ValueError("this StepEstimator is not fitted: call fit() or load() first")
         hmm_checks.check_params(self.params, what="StepEstimator.params")
         want = (N_TRANSITIONS,) if self.subjects is None else (len(self.subjects), N_TRANSITIONS)
@@ -282,15 +361,24 @@ class StepEstimator:
                 raise ValueError(f"no models for subject(s) {sorted(unknown)}; fitted: {list(self.subjects)}")
         return prev, windows, subject
 
-    def _tail(self, windows, subject):
-        """[B, 12, N] for each window against its own (subject's) models."""
-        tail = _score_tail(self.params, jnp.asarray(windows))
-        hmm_checks.check_scores_finite(tail[..., -1], what="windows")  # L = N: the log-likelihood itself
-        if self.subjects is None:
-            return tail
-        # params [S, 12]: tail is [B, S, 12, N]; pick each window's subject.
-        pos = np.searchsorted(np.asarray(self.subjects), subject)
-        return tail[jnp.arange(tail.shape[0]), jnp.asarray(pos)]
+    def _tails(self, windows, subject):
+        """``[B, 12, N]``: each window against its own (subject's) models, B padded to a bucket."""
+        pos = None if self.state.subjects is None else np.asarray(subject_positions(self.state.subjects, subject))
+        tails = tails_for_windows(self.params, windows, pos)
+        hmm_checks.check_scores_finite(tails[..., -1], what="windows")  # L = N: the log-likelihood itself
+        return tails
+
+    def _grid(self, prev, windows, subject, kappa, n_last):
+        """``(decisions [nL, nk, B], log P_k [nL, B, K])`` from one scoring pass."""
+        b = len(windows)
+        ls = np.atleast_1d(check_l(self.config.n_last if n_last is None else n_last, self.params.n_states))
+        kap = np.atleast_1d(check_kappa(self.config.kappa if kappa is None else kappa))
+        tails = self._tails(windows, subject)
+        width = bucket_size(b)  # pad B: a new number of windows in the bucket does not recompile
+        tails = jnp.concatenate([tails, jnp.zeros((width - b,) + tails.shape[1:], tails.dtype)])
+        prev_p = jnp.asarray(np.concatenate([prev, np.zeros(width - b, np.int64)]), jnp.int32)
+        dec, lp = _decide_grid(tails, prev_p, jnp.asarray(ls, jnp.int32), jnp.asarray(np.log(kap), tails.dtype))
+        return np.asarray(dec[..., :b]), np.asarray(lp[:, :b])
 
     def reference_log_probs(self, prev, windows, *, n_last=None, subject=None) -> np.ndarray:
         """log P_k (eq. 13) of every candidate of ``prev``: ``[B, K_max]`` (``-inf`` = none).
@@ -299,30 +387,23 @@ class StepEstimator:
         """
         self._check_ready()
         prev, windows, subject = self._check_inputs(prev, windows, subject)
-        return self._reference_log_probs(prev, windows, n_last, subject)
-
-    def _reference_log_probs(self, prev, windows, n_last, subject):
-        """:meth:`reference_log_probs` on inputs already checked by ``_check_inputs``."""
-        ls = check_l(self.config.n_last if n_last is None else n_last, self.params.n_states)
-        tail = self._tail(windows, subject)
-        out = jnp.stack([_gather_candidates(tail[..., int(l) - 1], jnp.asarray(prev)) for l in np.atleast_1d(ls)])
-        return np.asarray(out if np.ndim(ls) else out[0])
+        _, lp = self._grid(prev, windows, subject, None, n_last)
+        return lp if np.ndim(self.config.n_last if n_last is None else n_last) else lp[0]
 
     def estimate(self, prev, windows, *, kappa=None, n_last=None, subject=None) -> np.ndarray:
         """Decide the next step of each window: Step values, or -1 (STOP). ``[B]``.
 
-        ``kappa`` / ``n_last`` may be arrays: the result is then ``[len(L), len(kappa), B]``.
+        ``kappa`` / ``n_last`` may be arrays: the result is then ``[len(L), len(kappa), B]``
+        (a scalar one drops its axis). One scoring pass serves the whole grid.
         """
         self._check_ready()
-        prev_arr, windows, subject = self._check_inputs(prev, windows, subject)
-        kap = check_kappa(self.config.kappa if kappa is None else kappa)
-        lp = self._reference_log_probs(prev_arr, windows, n_last, subject)
-        lk = jnp.asarray(np.log(kap), jnp.float32)
-        if np.ndim(kap):
-            out = jax.vmap(lambda k: decide(lp, prev_arr, k), out_axes=-2)(lk)  # [..., nk, B]
-        else:
-            out = decide(lp, prev_arr, lk)
-        return np.asarray(out)
+        prev, windows, subject = self._check_inputs(prev, windows, subject)
+        dec, _ = self._grid(prev, windows, subject, kappa, n_last)
+        if not np.ndim(self.config.kappa if kappa is None else kappa):
+            dec = dec[:, 0]
+        if not np.ndim(self.config.n_last if n_last is None else n_last):
+            dec = dec[0]
+        return dec
 
     def predict(self, dataset: Dataset, table: Transitions | None = None, **kw) -> np.ndarray:
         """Decisions for every transition of ``dataset`` (the methods' common interface)."""
@@ -332,11 +413,15 @@ class StepEstimator:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path) -> None:
-        """Write the fitted estimator (config, subjects, models) to an npz file, atomically."""
+        """Write the whole fitted state (config, subjects, models, training traces), atomically."""
         self._check_ready()
-        header = dict(version=FORMAT_VERSION, config=dataclasses.asdict(self.config),
-                      subjects=None if self.subjects is None else list(self.subjects), max_jump=self.params.max_jump)
+        st = self.state
+        header = dict(version=FORMAT_VERSION, config=dataclasses.asdict(self.config), subjects=self.subjects,
+                      max_jump=self.params.max_jump)
         arrays = {name: np.asarray(getattr(self.params, name)) for name in PARAM_LEAVES}
+        arrays["train_loglik"] = np.asarray(st.train_loglik)
+        if st.discriminative_loss is not None:
+            arrays["discriminative_loss"] = np.asarray(st.discriminative_loss)
         save_npz(path, header, arrays, kind="estimator")
 
     @classmethod
@@ -346,7 +431,7 @@ class StepEstimator:
         The config, the subject ids and the models are validated as if they had been passed in
         by hand (finite, normalised, band respected, 12 models per subject, N matching).
         """
-        header, z = load_npz(path, FORMAT_VERSION, "estimator", required=PARAM_LEAVES)
+        header, z = load_npz(path, FORMAT_VERSION, "estimator", required=PARAM_LEAVES + ("train_loglik",))
         try:
             cfg = header["config"]
             if not isinstance(cfg, dict):
@@ -364,9 +449,14 @@ class StepEstimator:
                     check_int("subject id", s_, lo=0)
                 if len(set(subjects)) != len(subjects) or subjects != sorted(subjects):
                     raise ValueError(f"subjects must be sorted unique ids, got {subjects}")
-            est.params = hmm.HMMParams(**{k: jnp.asarray(z[k]) for k in PARAM_LEAVES},
-                                       max_jump=check_int("max_jump", header["max_jump"], lo=0))
-            est.subjects = None if subjects is None else tuple(int(s_) for s_ in subjects)
+            params = hmm.HMMParams(**{k: jnp.asarray(z[k]) for k in PARAM_LEAVES},
+                                   max_jump=check_int("max_jump", header["max_jump"], lo=0))
+            est.state = EstimatorState(
+                params=params, subjects=None if subjects is None else jnp.asarray(subjects, jnp.int32),
+                train_loglik=jnp.asarray(z["train_loglik"]),
+                discriminative_loss=jnp.asarray(z["discriminative_loss"]) if "discriminative_loss" in z else None,
+                config=est.config,
+            )
             est._check_ready()
         except FormatError:
             raise
@@ -375,4 +465,3 @@ class StepEstimator:
         return est
 
 
-PARAM_LEAVES = ("log_init", "log_trans", "log_weights", "means", "chol")

@@ -17,10 +17,9 @@ from __future__ import annotations
 import os
 import sys
 
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={min(os.cpu_count() or 1, 8)}"
-    ).strip()
+from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
+
+configure_xla(host_devices=min(os.cpu_count() or 1, 8))
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -57,6 +56,20 @@ class _Terminated(BaseException):
 
 def _on_sigterm(signum, frame):
     raise _Terminated()
+
+
+def _redeliver_swallowed_interrupts(previous):
+    """A ``sys.unraisablehook`` for the run: a Ctrl-C (or SIGTERM) that lands inside a garbage
+    collector callback (JAX has one) is printed and ignored by Python, and the run would go on.
+    This delivers it again instead, so it raises in the run's own code."""
+
+    def hook(hook_args) -> None:
+        if hook_args.exc_type is not None and issubclass(hook_args.exc_type, (KeyboardInterrupt, _Terminated)):
+            signal.raise_signal(signal.SIGTERM if issubclass(hook_args.exc_type, _Terminated) else signal.SIGINT)
+            return
+        previous(hook_args)
+
+    return hook
 
 
 def _error(command: str, msg) -> None:
@@ -102,6 +115,8 @@ def main(argv=None) -> int:
     in_main = threading.current_thread() is threading.main_thread()
     old_int = signal.getsignal(signal.SIGINT)
     old_term = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
+    old_hook = sys.unraisablehook
+    sys.unraisablehook = _redeliver_swallowed_interrupts(old_hook)
     progress = not args.no_progress
     try:
         if args.command == "paper":
@@ -127,6 +142,7 @@ def main(argv=None) -> int:
         _error(args.command, f"{exc}; what was saved is kept, resume with: {resume}")
         return 1
     finally:
+        sys.unraisablehook = old_hook
         if in_main:
             signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
             signal.signal(signal.SIGINT, old_int if old_int is not None else signal.default_int_handler)

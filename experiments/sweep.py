@@ -46,7 +46,8 @@ from tqdm.auto import tqdm
 import sim
 from danceestim import files, hmm
 from danceestim.data import Dataset
-from danceestim.estimator import StepEstimator, _gather_candidates, _score_tail, decide
+from danceestim.calculator import candidate_log_probs, tails_for_windows
+from danceestim.estimator import StepEstimator, decide, subject_positions, training_set
 from danceestim.features import windows_for
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import summarize
@@ -193,33 +194,17 @@ class CellWriter:
         self.close()
 
 
-def pad_mixtures(params: hmm.HMMParams, m_max: int) -> hmm.HMMParams:
-    """Add zero-weight components so every model has ``m_max`` (the same model)."""
-    extra = m_max - params.n_mix
-    if extra == 0:
-        return params
-    rep = lambda x, axis: jnp.concatenate([x] + [jnp.take(x, jnp.array([0]), axis=axis)] * extra, axis=axis)  # noqa: E731
-    ax_w = params.log_weights.ndim - 1
-    return params.replace(
-        log_weights=jnp.concatenate([params.log_weights, jnp.full(params.log_weights.shape[:-1] + (extra,), -jnp.inf, params.log_weights.dtype)], axis=ax_w),
-        means=rep(params.means, params.means.ndim - 2),
-        chol=rep(params.chol, params.chol.ndim - 3),
-    )
-
-
 def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, n_states: int | None = None):
     """Train every (T_effective, M) for one (T, N), all subjects, in one baum_welch call.
 
     Returns ``params`` with batch ``[n_teff, n_M, S, 12]`` and the subject ids.
     """
     table = train.transitions()
-    subs = tuple(int(s) for s in np.unique(table.subject))
     per_teff = []
     for te in cfg.t_effective:
-        est = StepEstimator(dataclasses.replace(cfg.hmm, n_segments=n_segments, n_states=None, t_effective=te))
-        sets = [est.training_set(train, table.select(table.subject == s)) for s in subs]
-        v = min(x.shape[1] for x in sets)
-        per_teff.append(np.stack([x[:, :v] for x in sets]))  # [S, 12, V, T, D]
+        c = dataclasses.replace(cfg.hmm, n_segments=n_segments, n_states=None, t_effective=te)
+        x, subs = training_set(c, train, table, by_subject=True)  # [S, 12, V, T, D]
+        per_teff.append(x)
     v = min(x.shape[2] for x in per_teff)
     data = np.stack([x[:, :, :v] for x in per_teff])  # [n_teff, S, 12, V, T, D]
     m_max = max(cfg.n_mix)
@@ -231,7 +216,7 @@ def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, n_states: int
         else:
             p = hmm.init_left_to_right(data, None, n_states, m, key=jax.random.fold_in(jax.random.key(cfg.hmm.seed), m),
                                        cov_floor=cfg.hmm.cov_floor)
-        inits.append(pad_mixtures(p, m_max))
+        inits.append(hmm.pad_mixtures(p, m_max))
     p0 = jax.tree.map(lambda *x: jnp.stack(x, axis=1), *inits)  # [n_teff, n_M, S, 12]
     obs = np.broadcast_to(data[:, None], (data.shape[0], len(cfg.n_mix)) + data.shape[1:])
     params, _ = hmm.baum_welch(p0, obs, n_iter=cfg.hmm.n_iter, cov_floor=cfg.hmm.cov_floor)
@@ -249,12 +234,12 @@ def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, 
     rows = []
     for i, te in enumerate(cfg.t_effective):
         w = windows_for(test, table, t_effective=te, n_segments=n_segments, offset=cfg.hmm.offset)  # as trained
-        tail = _score_tail(params[i], jnp.asarray(w))  # [B, n_M, S, 12, N]
-        pos = np.searchsorted(np.asarray(subs), table.subject)
-        tail = tail[jnp.arange(len(w)), :, jnp.asarray(pos)]  # [B, n_M, 12, N]
+        pos = np.asarray(subject_positions(np.asarray(subs), table.subject))
+        tail = tails_for_windows(params[i], w, pos)  # [B, n_M, 12, N]: each window, its own subject
+        prev = jnp.asarray(table.prev)
         for j, m in enumerate(cfg.n_mix):
             for l_ in ls:
-                lp = _gather_candidates(tail[:, j, :, l_ - 1], jnp.asarray(table.prev))
+                lp = jax.vmap(candidate_log_probs, (0, 0, None))(tail[:, j], prev, l_)
                 dec = np.asarray(jax.vmap(lambda k: decide(lp, jnp.asarray(table.prev), k))(log_k))  # [n_kappa, B]
                 for ki, kap in enumerate(kappas):
                     for s in subs:

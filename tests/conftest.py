@@ -1,6 +1,8 @@
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+from danceestim.runtime import configure_xla  # noqa: E402
+
+configure_xla()  # the deadlock precaution; one host device (the tests' timings don't matter)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -189,7 +189,7 @@ def test_discriminative_fine_tuning_improves_its_objective():
 
 
 def test_methods_by_name_share_the_interface():
-    from danceestim.baselines import METHODS
+    from danceestim.methods import METHODS
 
     rng = np.random.default_rng(4)
     train = synthetic_dataset(rng, n_trials=5)
