@@ -103,14 +103,29 @@ def _assert_same_results(out: pathlib.Path, ref: pathlib.Path) -> None:
 
 
 # ---------------------------------------------------------------------------- faults
+def _n_cells(out: pathlib.Path) -> int:
+    try:
+        return (out / "cells.csv").read_text().count("\n")
+    except FileNotFoundError:
+        return 0
+
+
 @pytest.mark.slow
 def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(env, reference, tmp_path):
+    """Three SIGKILLs (no cleanup at all: a power cut for the files), each a seeded random delay
+    after this process reached a later stage, so they land in different stages whatever the
+    machine's speed: simulating, scoring the groups, the NN trade-off and the figures."""
     out = tmp_path / "sweep"
     rng = np.random.default_rng(20240611)
-    for delay in rng.uniform(1.0, 12.0, size=3):
+    stages = (lambda n0: (out / "run.json").exists(), lambda n0: (out / "train.npz").exists(),
+              lambda n0: _n_cells(out) > n0)
+    for reached in stages:
+        n0 = _n_cells(out)
         proc = _start(env, ["sweep", "--out", out] + MINI)
-        time.sleep(delay)
-        proc.send_signal(signal.SIGKILL)  # no cleanup at all: a power cut for the files
+        while not reached(n0) and proc.poll() is None:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 1.5))
+        proc.send_signal(signal.SIGKILL)
         proc.communicate(timeout=TIMEOUT)
     r = _run(env, ["sweep", "--out", out] + MINI)  # resumes: takes over the dead run's lock
     assert r.returncode == 0, r.stderr
@@ -184,11 +199,11 @@ def test_changed_grid_keeps_shared_cells(env, reference, tmp_path):
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cells"] == summary["cells_done"] == 4 and summary["cells_reused"] == 2
-    rows = list(csv.DictReader((out / "cells.csv").open()))
+    rows = list(csv.DictReader((out / "cells.csv").read_text().splitlines()))
     assert {(r["kappa"], r["n_last"], r["n_segments"]) for r in rows} == {(k, l_, "4") for k in ("1.0", "3.0") for l_ in "12"}
     shared = {line for line in _lines(reference / "cells.csv") if line.startswith("A,1.0,") and ",4,4,0.3," in line}
     assert len(shared) == 2 and shared <= set(_lines(out / "cells.csv"))  # kept as they were
-    nn = list(csv.DictReader((out / "nn_tradeoff.csv").open()))
+    nn = list(csv.DictReader((out / "nn_tradeoff.csv").read_text().splitlines()))
     assert [r["kappa"] for r in nn] == ["1.0", "3.0"]
     assert json.loads((out / "config.json").read_text())["kappa"] == [1.0, 3.0]
     for f in ("heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"):
