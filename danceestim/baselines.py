@@ -18,6 +18,7 @@ Both share :class:`~danceestim.estimator.StepEstimator`'s ``fit(dataset)`` / ``p
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 from functools import partial
 
 import jax
@@ -190,11 +191,12 @@ class NNState:
         width, learning_rate: the chosen hyperparameters (static metadata).
     """
 
-    params: dict
-    mean: Float[Array, " F"]
-    std: Float[Array, " F"]
-    kappa: Float[Array, ""]
-    val_loss: Float[Array, ""]
+    # Leaves are typed Any: JAX's tree utilities put non-array values in them (shapes above).
+    params: Any
+    mean: Any
+    std: Any
+    kappa: Any
+    val_loss: Any
     width: int = dataclasses.field(metadata=dict(static=True))
     learning_rate: float = dataclasses.field(metadata=dict(static=True))
 

@@ -23,11 +23,12 @@ ids, training traces; the config as static metadata). The functions are function
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float, Int, Shaped
 
 from danceestim import hmm
 from danceestim.calculator import bucket_size, candidate_log_probs, reference_log_probs, tails_for_windows
@@ -115,10 +116,11 @@ class EstimatorState:
         config: the :class:`EstimatorConfig` it was fitted with (static metadata).
     """
 
-    params: hmm.HMMParams
-    subjects: Int[Array, " S"] | None
-    train_loglik: Float[Array, "..."]
-    discriminative_loss: Float[Array, "..."] | None
+    # Leaves are typed Any: JAX's tree utilities put non-array values in them (shapes above).
+    params: Any
+    subjects: Any
+    train_loglik: Any
+    discriminative_loss: Any
     config: EstimatorConfig = dataclasses.field(metadata=dict(static=True))
 
 
@@ -287,12 +289,12 @@ class StepEstimator:
         return np.asarray(self.state.discriminative_loss)
 
     # ------------------------------------------------------------------ training
-    def windows(self, dataset: Dataset, table: Transitions) -> np.ndarray:
+    def windows(self, dataset: Dataset, table: Transitions) -> Float[np.ndarray, "B T D"]:
         """Feature Extractor with this config: ``[B, T, D]`` windows of the table's transitions."""
         c = self.config
         return windows_for(dataset, table, t_effective=c.t_effective, n_segments=c.n_segments, offset=c.offset)
 
-    def training_set(self, dataset: Dataset, table: Transitions | None = None) -> np.ndarray:
+    def training_set(self, dataset: Dataset, table: Transitions | None = None) -> Float[np.ndarray, "12 V T D"]:
         """``[12, V, T, D]`` pooled training windows (see :func:`training_set`)."""
         return training_set(self.config, dataset, table)[0]
 
@@ -301,7 +303,8 @@ class StepEstimator:
         self.state = fit(self.config, train, subjects=subjects)
         return self
 
-    def fit_windows(self, train, *, subjects: tuple[int, ...] | None = None) -> "StepEstimator":
+    def fit_windows(self, train: Float[ArrayLike, "*S 12 V T D"], *,
+                    subjects: tuple[int, ...] | None = None) -> "StepEstimator":
         """Train from ready windows ``[(S,) 12, V, T, D]`` (one compiled call for all)."""
         self.state = fit(self.config, train, subjects=subjects)
         return self
@@ -380,7 +383,8 @@ class StepEstimator:
         dec, lp = _decide_grid(tails, prev_p, jnp.asarray(ls, jnp.int32), jnp.asarray(np.log(kap), tails.dtype))
         return np.asarray(dec[..., :b]), np.asarray(lp[:, :b])
 
-    def reference_log_probs(self, prev, windows, *, n_last=None, subject=None) -> np.ndarray:
+    def reference_log_probs(self, prev: Any, windows: Shaped[ArrayLike, "B T D"], *, n_last: Any = None,
+                            subject: Any = None) -> Float[np.ndarray, "*nL B K"]:
         """log P_k (eq. 13) of every candidate of ``prev``: ``[B, K_max]`` (``-inf`` = none).
 
         With ``n_last`` an array of L values, returns ``[len(L), B, K_max]`` from one pass.
@@ -390,7 +394,8 @@ class StepEstimator:
         _, lp = self._grid(prev, windows, subject, None, n_last)
         return lp if np.ndim(self.config.n_last if n_last is None else n_last) else lp[0]
 
-    def estimate(self, prev, windows, *, kappa=None, n_last=None, subject=None) -> np.ndarray:
+    def estimate(self, prev: Any, windows: Shaped[ArrayLike, "B T D"], *, kappa: Any = None, n_last: Any = None,
+                 subject: Any = None) -> Int[np.ndarray, "*grid B"]:
         """Decide the next step of each window: Step values, or -1 (STOP). ``[B]``.
 
         ``kappa`` / ``n_last`` may be arrays: the result is then ``[len(L), len(kappa), B]``

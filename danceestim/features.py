@@ -17,7 +17,9 @@ truncated); ``t_effective``, ``rate_hz`` must be finite and positive, ``offset``
 from __future__ import annotations
 
 import numpy as np
+from jaxtyping import Float, Int, Shaped
 
+from danceestim.shapes import ArrayLike
 from danceestim.data import Dataset, Transitions, _asarray, check_table, int_ids
 from danceestim.validation import check_float_dtype, check_int, check_real
 
@@ -26,7 +28,7 @@ __all__ = ["segment_edges", "extract_windows", "extract_instant", "windows_for"]
 _MAX_SAMPLES = 2**53  # sample counts and shifts beyond this are not exact in float64
 
 
-def segment_edges(t_effective: float, n_segments: int, rate_hz: float) -> np.ndarray:
+def segment_edges(t_effective: float, n_segments: int, rate_hz: float) -> Int[np.ndarray, " edges"]:
     """Sample offsets ``[T + 1]`` of the segment edges relative to the window start."""
     t_effective = check_real("t_effective", t_effective, lo=0.0, lo_open=True)
     n_segments = check_int("n_segments", n_segments, lo=1)
@@ -44,7 +46,17 @@ def segment_edges(t_effective: float, n_segments: int, rate_hz: float) -> np.nda
     return edges
 
 
-def extract_windows(forces, n_samples, rollout, boundary, *, t_effective, n_segments, rate_hz, offset=0.0):
+def extract_windows(
+    forces: Shaped[ArrayLike, "R F D"],
+    n_samples: Shaped[ArrayLike, " R"],
+    rollout: Shaped[ArrayLike, " B"],
+    boundary: Shaped[ArrayLike, " B"],
+    *,
+    t_effective: float,
+    n_segments: int,
+    rate_hz: float,
+    offset: float = 0.0,
+) -> Float[np.ndarray, "B T D"]:
     """Observation sequences for windows ending at ``boundary + offset``.
 
     Args:
@@ -110,7 +122,9 @@ def _check_dataset(dataset, table):
     return check_table(table, dataset)
 
 
-def windows_for(dataset: Dataset, table: Transitions, *, t_effective, n_segments, offset=0.0):
+def windows_for(
+    dataset: Dataset, table: Transitions, *, t_effective: float, n_segments: int, offset: float = 0.0
+) -> Float[np.ndarray, "B T D"]:
     """:func:`extract_windows` at every transition of ``table`` (rows of ``dataset``)."""
     table = _check_dataset(dataset, table)
     return extract_windows(
@@ -119,7 +133,9 @@ def windows_for(dataset: Dataset, table: Transitions, *, t_effective, n_segments
     )
 
 
-def extract_instant(dataset: Dataset, table: Transitions, *, t_instant=0.02, offset=0.0):
+def extract_instant(
+    dataset: Dataset, table: Transitions, *, t_instant: float = 0.02, offset: float = 0.0
+) -> Float[np.ndarray, "B D"]:
     """The "instantaneous" force/moment at the transition: mean over ``t_instant`` s ``[B, D]``."""
     t_instant = check_real("t_instant", t_instant, lo=0.0, lo_open=True)
     length = t_instant * float(dataset.rate_hz) if isinstance(dataset, Dataset) else None

@@ -16,7 +16,8 @@ import json
 import os
 import pathlib
 import secrets
-from typing import IO, Any, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from typing import IO, Any
 
 __all__ = ["atomic_open", "write_text", "write_bytes", "write_json", "write_csv", "fsync_dir"]
 

@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import enum
 import functools
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -42,10 +43,10 @@ import numpy as np
 __all__ = [
     "Step",
     "STOP",
+    "Decision",
     "Outcome",
     "WALTZ",
     "Transition",
-    "TRANSITIONS",
     "N_TRANSITIONS",
     "successors",
     "transition_index",
@@ -104,14 +105,30 @@ _FULL_NAMES = {
 }
 
 
-class Outcome(enum.IntEnum):
-    """What the Evaluator outputs besides a step: STOP (it cannot decide)."""
+class Decision(enum.IntEnum):
+    """The Evaluator's outputs besides a step, as encoded in decision arrays (steps are 0..4)."""
 
-    STOP = -1
+    STOP = -1  # it cannot decide (paper eq. 3): the robot stops dancing
+    NOT_REACHED = -2  # closed loop: the dance ended before this transition
 
 
-STOP = Outcome.STOP
+STOP = Decision.STOP
 """The Evaluator's "cannot decide" output (paper eq. 3). Encoded as ``-1`` in arrays."""
+
+
+class Outcome(enum.IntEnum):
+    """What a decision turned out to be, against the step the leader led (Tables I and II).
+
+    The one encoding of outcomes: metrics count them, figures colour them by these values.
+    """
+
+    SUCCESS = 0
+    STOP = 1
+    MISTAKE = 2
+
+    @property
+    def label(self) -> str:
+        return "STOP" if self is Outcome.STOP else self.name.lower()
 
 
 class Transition(NamedTuple):
@@ -133,7 +150,6 @@ WALTZ: tuple[Transition, ...] = tuple(
         ("ST", "CCL"), ("ST", "RT"),
     )
 )
-TRANSITIONS = WALTZ
 N_TRANSITIONS = len(WALTZ)
 _TRANSITION_INDEX = {t: i for i, t in enumerate(WALTZ)}
 

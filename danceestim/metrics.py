@@ -5,12 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from danceestim.data import Transitions, check_table, int_ids
-from danceestim.knowledge import STOP, Step
+from danceestim.knowledge import STOP, Outcome, Step
 
-__all__ = ["SUCCESS", "STOP_OUTCOME", "MISTAKE", "outcomes", "summarize", "confusion", "format_table"]
-
-SUCCESS, STOP_OUTCOME, MISTAKE = 0, 1, 2
-OUTCOME_NAMES = ("success", "stop", "mistake")
+__all__ = ["Outcome", "outcomes", "summarize", "confusion", "format_table"]
 
 
 def _check(decisions, truth) -> tuple[np.ndarray, np.ndarray]:
@@ -23,13 +20,13 @@ def _check(decisions, truth) -> tuple[np.ndarray, np.ndarray]:
 
 
 def outcomes(decisions, truth) -> np.ndarray:
-    """Per decision: 0 success, 1 STOP, 2 mistake.
+    """Per decision its :class:`~danceestim.knowledge.Outcome`: 0 success, 1 STOP, 2 mistake.
 
     ``decisions`` are integer Step values or -1 (STOP), ``truth`` integer Step values, of the
     same shape; anything else is a ``TypeError``/``ValueError`` naming the argument.
     """
     d, t = _check(decisions, truth)
-    return np.where(d == t, SUCCESS, np.where(d == int(STOP), STOP_OUTCOME, MISTAKE)).astype(np.int8)
+    return np.where(d == t, Outcome.SUCCESS, np.where(d == int(STOP), Outcome.STOP, Outcome.MISTAKE)).astype(np.int8)
 
 
 def summarize(decisions, table: Transitions) -> dict:
@@ -44,16 +41,16 @@ def summarize(decisions, table: Transitions) -> dict:
         raise ValueError(f"decisions must have shape [{len(table)}] (one per transition of table), got {d.shape}")
     o = outcomes(d, table.next)
     dances = np.unique(table.rollout)
-    seq_ok = np.array([np.all(o[table.rollout == r] == SUCCESS) for r in dances])
+    seq_ok = np.array([np.all(o[table.rollout == r] == Outcome.SUCCESS) for r in dances])
     n = len(o)
     return {
-        "success": int(np.sum(o == SUCCESS)),
-        "stop": int(np.sum(o == STOP_OUTCOME)),
-        "mistake": int(np.sum(o == MISTAKE)),
+        "success": int(np.sum(o == Outcome.SUCCESS)),
+        "stop": int(np.sum(o == Outcome.STOP)),
+        "mistake": int(np.sum(o == Outcome.MISTAKE)),
         "transitions": n,
         "sequences": int(len(dances)),
         "successful_sequences": int(seq_ok.sum()),
-        "rate_method1": 100.0 * float(np.mean(o == SUCCESS)) if n else float("nan"),
+        "rate_method1": 100.0 * float(np.mean(o == Outcome.SUCCESS)) if n else float("nan"),
         "rate_method2": 100.0 * float(np.mean(seq_ok)) if len(dances) else float("nan"),
     }
 

@@ -18,3 +18,22 @@ jax.config.update("jax_numpy_dtype_promotion", "standard")
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture
+def user_errors():
+    """Run a test as a user would: without jaxtyping's runtime shape checks.
+
+    The suite runs with ``--jaxtyping-packages=danceestim,sim,beartype.beartype`` (pyproject),
+    so every annotation is checked on every call and a wrong shape fails a test. Bad-input
+    tests pin the errors *users* see (our own ``ValueError``/``TypeError`` naming the
+    argument), which the annotation checks would otherwise pre-empt; they use this fixture.
+    """
+    import jaxtyping
+
+    before = jaxtyping.config.jaxtyping_disable
+    jaxtyping.config.update("jaxtyping_disable", True)
+    try:
+        yield
+    finally:
+        jaxtyping.config.update("jaxtyping_disable", before)

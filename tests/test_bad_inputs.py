@@ -19,6 +19,8 @@ from danceestim.estimator import EstimatorConfig, StepEstimator, decide, evaluat
 from helpers import random_model
 from test_estimator import synthetic_dataset
 
+pytestmark = pytest.mark.usefixtures("user_errors")  # the errors users see (conftest)
+
 N, M, D, T = 3, 2, 2, 4
 SETTINGS = dict(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 

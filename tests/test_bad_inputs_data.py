@@ -26,6 +26,8 @@ from danceestim.features import extract_instant, extract_windows, segment_edges,
 from danceestim.metrics import confusion, outcomes, summarize
 from test_estimator import synthetic_dataset
 
+pytestmark = pytest.mark.usefixtures("user_errors")  # the errors users see (conftest)
+
 SET = settings(max_examples=30, deadline=None)
 FEW = settings(max_examples=15, deadline=None)
 

@@ -125,6 +125,7 @@ def test_end_to_end_all_methods_succeed(trained):
     assert np.all(np.diff(stops, axis=1) >= 0)  # a larger kappa never stops less
 
 
+@pytest.mark.usefixtures("user_errors")
 def test_per_subject_fit_and_save_load(tmp_path):
     rng = np.random.default_rng(2)
     data = synthetic_dataset(rng, n_trials=5, n_subjects=2)
@@ -142,6 +143,7 @@ def test_per_subject_fit_and_save_load(tmp_path):
         est.estimate(table.prev, est.windows(data, table), subject=7)
 
 
+@pytest.mark.usefixtures("user_errors")
 def test_metrics_and_bad_inputs(trained):
     est, _, test = trained
     table = test.transitions()

@@ -121,6 +121,7 @@ def test_float64_when_enabled(rng):
         np.testing.assert_allclose(ll, ll_ref, rtol=1e-12)
 
 
+@pytest.mark.usefixtures("user_errors")
 @pytest.mark.parametrize(
     "change, match",
     [
@@ -137,6 +138,7 @@ def test_bad_inputs(rng, change, match):
         hmm.log_likelihood(p2, x2)
 
 
+@pytest.mark.usefixtures("user_errors")
 def test_bad_lengths_and_probs(rng):
     model = random_model(rng, 3, 2, 2)
     params = hmm.from_probs(*model)
@@ -157,3 +159,14 @@ def test_bad_lengths_and_probs(rng):
         hmm.from_probs(pi, a, w, mu, cov * 0.0)
     with pytest.raises(ValueError, match="do not broadcast"):
         hmm.log_likelihood(hmm.from_probs(*[np.stack([z, z]) for z in model]), rng.normal(size=(3, 4, 2)))
+
+
+def test_shape_annotations_are_checked_in_the_suite(rng):
+    """The suite runs every danceestim function under jaxtyping + beartype (pyproject)."""
+    if not hasattr(hmm.log_likelihood, "__wrapped__"):
+        pytest.skip("run without --jaxtyping-packages")
+    import jaxtyping
+
+    params = hmm.from_probs(*random_model(rng, 3, 2, 2))
+    with pytest.raises(jaxtyping.TypeCheckError, match="obs"):
+        hmm.log_likelihood(params, rng.normal(size=(2,)))  # rank 1: not [*batch, T, D]

@@ -256,6 +256,7 @@ def test_tol_freezes_converged_models(rng):
     assert ll[-1] == ll[-2]  # frozen once converged
 
 
+@pytest.mark.usefixtures("user_errors")
 def test_learning_bad_inputs(rng):
     obs = rng.normal(size=(4, 5, 2))
     p0 = hmm.init_paper(obs, 2)

@@ -10,7 +10,8 @@ model's parameters shared by the W windows rather than copied W times.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import numpy as np

@@ -7,8 +7,12 @@ relative to, the exact constrained covariance projection, one safe log and one l
 
 from __future__ import annotations
 
-import jax
+from collections.abc import Sequence
+
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from danceestim.shapes import ArrayLike
 
 __all__ = ["DEFAULT_COV_FLOOR", "RESOLUTION_ULPS", "safe_log", "lse_leading", "channel_scale", "floor_covariance"]
 
@@ -31,7 +35,7 @@ def safe_log(x):
     return jnp.where(pos, jnp.log(jnp.where(pos, x, 1.0)), -jnp.inf)
 
 
-def lse_leading(x: jax.Array) -> jax.Array:
+def lse_leading(x: Float[Array, "K *rest"] | Sequence[Float[Array, "*rest"]]) -> Float[Array, "*rest"]:
     """``logsumexp`` over the leading axis as elementwise ops (fast for a short axis).
 
     Slices of a short leading axis are combined elementwise, which XLA fuses and vectorises
@@ -46,7 +50,7 @@ def lse_leading(x: jax.Array) -> jax.Array:
     return jnp.where(finite, ms + jnp.log(jnp.where(finite, total, 1.0)), m)
 
 
-def channel_scale(obs, mask):
+def channel_scale(obs: Float[Array, "V T D"], mask: Bool[Array, "V T"]) -> Float[Array, " D"]:
     """Per-channel scale (> 0) of the valid frames of ``obs`` ``[V, T, D]`` (``mask [V, T]``).
 
     The standard deviation, but at least ``RESOLUTION_ULPS`` ulps of the channel's mean
@@ -66,7 +70,9 @@ def channel_scale(obs, mask):
     return jnp.sqrt(var)
 
 
-def floor_covariance(cov, scale, cov_floor):
+def floor_covariance(
+    cov: Float[Array, "*batch D D"], scale: Float[Array, " D"], cov_floor: Float[ArrayLike, ""] | float
+) -> Float[Array, "*batch D D"]:
     """Project a symmetric ``[..., D, D]`` covariance onto ``{Sigma >= floor * diag(scale^2)}``.
 
     Works in channel-whitened coordinates (``Sigma / (s s^T)``), where the constraint is an

@@ -20,7 +20,10 @@ import numpy as np
 import optax
 from jax import lax
 
+from jaxtyping import Array, Float, Shaped
+
 from danceestim.hmm import _checks
+from danceestim.shapes import ArrayLike
 from danceestim.hmm import _kernels
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR
 from danceestim.validation import check_int, check_real
@@ -39,7 +42,7 @@ class Unconstrained(NamedTuple):
     chol_raw: jax.Array
 
 
-def to_unconstrained(params: HMMParams, scale, cov_floor) -> Unconstrained:
+def to_unconstrained(params: HMMParams, scale: Float[Array, " D"], cov_floor: Float[ArrayLike, ""] | float) -> Unconstrained:
     """Map one model (traceable) to the unconstrained parameters; inverse of
     :func:`from_unconstrained` for covariances above the floor ``cov_floor * diag(scale^2)``.
 
@@ -66,7 +69,9 @@ def to_unconstrained(params: HMMParams, scale, cov_floor) -> Unconstrained:
     return Unconstrained(fin(params.log_init), fin(params.log_trans), fin(params.log_weights), params.means, raw)
 
 
-def from_unconstrained(raw: Unconstrained, template: HMMParams, scale, cov_floor) -> HMMParams:
+def from_unconstrained(
+    raw: Unconstrained, template: HMMParams, scale: Float[Array, " D"], cov_floor: Float[ArrayLike, ""] | float
+) -> HMMParams:
     """Map unconstrained parameters back to a valid model (traceable, differentiable).
 
     ``template`` gives the support (entries ``-inf`` in its ``log_init``/``log_trans`` stay
@@ -123,13 +128,13 @@ def _fit_gradient_jit(params, obs, lengths, n_steps, learning_rate, cov_floor):
 
 def fit_gradient(
     params: HMMParams,
-    obs,
-    lengths=None,
+    obs: Shaped[ArrayLike, "*batch V T D"],
+    lengths: Shaped[ArrayLike, "*#batch V"] | None = None,
     *,
     n_steps: int = 500,
     learning_rate: float = 0.03,
     cov_floor: float = DEFAULT_COV_FLOOR,
-) -> tuple[HMMParams, jax.Array]:
+) -> tuple[HMMParams, Float[Array, "... n_steps"]]:
     """Maximise the training log-likelihood by Adam (optax), batched like :func:`baum_welch`.
 
     Args:

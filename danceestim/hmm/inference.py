@@ -89,7 +89,9 @@ def _posteriors_jit(params, obs, lengths):
     return _kernels.apply(_posteriors_one, params, obs, lengths)
 
 
-def log_likelihood(params: HMMParams, obs, lengths=None) -> jax.Array:
+def log_likelihood(
+    params: HMMParams, obs: Shaped[ArrayLike, "*batch T D"], lengths: Shaped[ArrayLike, "*#batch"] | None = None
+) -> Float[Array, "..."]:
     """Log-likelihood ``log P(O | lambda)`` by the forward algorithm (log space).
 
     Args:
@@ -106,7 +108,9 @@ def log_likelihood(params: HMMParams, obs, lengths=None) -> jax.Array:
     return ll
 
 
-def final_state_log_posterior(params: HMMParams, obs, lengths=None) -> tuple[jax.Array, jax.Array]:
+def final_state_log_posterior(
+    params: HMMParams, obs: Shaped[ArrayLike, "*batch T D"], lengths: Shaped[ArrayLike, "*#batch"] | None = None
+) -> tuple[Float[Array, "..."], Float[Array, "... N"]]:
     """Log-likelihood and ``log P(q(T) = s_i | O, lambda)`` for every state, from one forward pass.
 
     Returns:
@@ -119,7 +123,9 @@ def final_state_log_posterior(params: HMMParams, obs, lengths=None) -> tuple[jax
     return ll, log_post
 
 
-def final_state_posterior(params: HMMParams, obs, lengths=None) -> jax.Array:
+def final_state_posterior(
+    params: HMMParams, obs: Shaped[ArrayLike, "*batch T D"], lengths: Shaped[ArrayLike, "*#batch"] | None = None
+) -> Float[Array, "... N"]:
     """``P(q(T) = s_i | O, lambda)`` for every state ``i``: ``[*broadcast(P, S), N]``.
 
     The paper's eq. 13 sums the last ``L`` entries; all of them come from one forward pass.
@@ -128,7 +134,9 @@ def final_state_posterior(params: HMMParams, obs, lengths=None) -> jax.Array:
     return jnp.exp(log_post)
 
 
-def posteriors(params: HMMParams, obs, lengths=None) -> Posteriors:
+def posteriors(
+    params: HMMParams, obs: Shaped[ArrayLike, "*batch T D"], lengths: Shaped[ArrayLike, "*#batch"] | None = None
+) -> Posteriors:
     """Forward-backward posteriors: state and mixture responsibilities, transition counts."""
     _kernels.validate(params, obs, lengths)
     post = _posteriors_jit(params, obs, lengths)

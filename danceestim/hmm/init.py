@@ -23,7 +23,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from jaxtyping import Array, Float, Int, Key, Shaped, UInt32
+
 from danceestim.hmm import _checks
+from danceestim.shapes import ArrayLike
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, channel_scale, floor_covariance, safe_log
 from danceestim.hmm.params import HMMParams, band_mask
 from danceestim.validation import check_float_dtype, check_int, check_real
@@ -38,7 +41,7 @@ def _pairwise_dist(x):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def cluster_cost(x, labels):
+def cluster_cost(x: Float[Array, "V D"], labels: Int[Array, " V"]) -> Float[Array, ""]:
     """Sum over clusters of the Euclidean distances between all pairs in the same cluster."""
     d = _pairwise_dist(x)
     same = labels[:, None] == labels[None, :]
@@ -83,7 +86,7 @@ def _local_search(d, labels, n_clusters: int, max_iter: int):
     return lab
 
 
-def equal_size_clusters(x, n_clusters: int, *, max_iter: int | None = None):
+def equal_size_clusters(x: Float[Array, "V D"], n_clusters: int, *, max_iter: int | None = None) -> Int[Array, " V"]:
     """Equal-size clustering of ``x [V, D]`` minimising summed within-cluster distances.
 
     Traceable; ``vmap`` it for batches. Returns int32 labels ``[V]`` in ``0..n_clusters-1``.
@@ -165,7 +168,9 @@ def _check_common(obs, n_mix, max_jump, cov_floor):
         raise ValueError(f"obs has an empty batch axis: {shape}")
 
 
-def init_paper(obs, n_mix: int, *, max_jump: int = 2, cov_floor: float = DEFAULT_COV_FLOOR) -> HMMParams:
+def init_paper(
+    obs: Shaped[ArrayLike, "*batch V T D"], n_mix: int, *, max_jump: int = 2, cov_floor: float = DEFAULT_COV_FLOOR
+) -> HMMParams:
     """The paper's initial model(s) from training sequences ``obs [*S, V, T, D]`` (N = T).
 
     Args:
@@ -249,7 +254,14 @@ def _init_ltr_jit(key, obs, lengths, n_states, n_mix, max_jump, cov_floor):
 
 
 def init_left_to_right(
-    obs, lengths, n_states: int, n_mix: int, *, key, max_jump: int = 2, cov_floor: float = DEFAULT_COV_FLOOR
+    obs: Shaped[ArrayLike, "*batch V T D"],
+    lengths: Shaped[ArrayLike, "*#batch V"] | None,
+    n_states: int,
+    n_mix: int,
+    *,
+    key: Key[Array, ""] | UInt32[Array, "2"],
+    max_jump: int = 2,
+    cov_floor: float = DEFAULT_COV_FLOOR,
 ) -> HMMParams:
     """General left-to-right initial model(s) for ``N`` states on ragged data.
 

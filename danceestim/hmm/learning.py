@@ -26,7 +26,10 @@ from jax import lax
 from danceestim.hmm import _checks
 from danceestim.validation import check_int, check_real
 
+from jaxtyping import Array, Float, Shaped
+
 from danceestim.hmm import _kernels
+from danceestim.shapes import ArrayLike
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, floor_covariance, safe_log
 from danceestim.hmm.emissions import band_to_dense, log_trans_band
 from danceestim.hmm.params import HMMParams
@@ -108,13 +111,13 @@ def _baum_welch_jit(params, obs, lengths, n_iter, tol, cov_floor):
 
 def baum_welch(
     params: HMMParams,
-    obs,
-    lengths=None,
+    obs: Shaped[ArrayLike, "*batch V T D"],
+    lengths: Shaped[ArrayLike, "*#batch V"] | None = None,
     *,
     n_iter: int,
     tol: float | None = None,
     cov_floor: float = DEFAULT_COV_FLOOR,
-) -> tuple[HMMParams, jax.Array]:
+) -> tuple[HMMParams, Float[Array, "... n_iter"]]:
     """Re-estimate all parameters by Baum-Welch from V training sequences.
 
     Args:

@@ -15,12 +15,16 @@ part of the model class and the shapes the inference kernels compile for.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtyping import Array, Float, Shaped
+
 from danceestim.hmm import _checks
+from danceestim.shapes import ArrayLike
 from danceestim.hmm._checks import band_mask
 from danceestim.hmm._stats import safe_log
 from danceestim.validation import check_int
@@ -28,16 +32,24 @@ from danceestim.validation import check_int
 __all__ = ["HMMParams", "from_probs", "to_probs", "pad_mixtures", "band_mask", "EVENT_DIMS"]
 
 
+Leaf = Any  # an array in a fitted model; any value inside JAX's tree utilities
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class HMMParams:
-    """A (batch of) left-to-right GMM-HMM(s). All probabilities are stored in log space."""
+    """A (batch of) left-to-right GMM-HMM(s). All probabilities are stored in log space.
 
-    log_init: jax.Array
-    log_trans: jax.Array
-    log_weights: jax.Array
-    means: jax.Array
-    chol: jax.Array
+    Leaves (shapes in the module docstring: ``[*P, N]``, ``[*P, N, N]``, ``[*P, N, M]``,
+    ``[*P, N, M, D]``, ``[*P, N, M, D, D]``) are typed ``Leaf``: JAX's own tree utilities
+    (``vmap`` axis specs, ``tree.map`` to ranks) put non-array values in them.
+    """
+
+    log_init: Leaf
+    log_trans: Leaf
+    log_weights: Leaf
+    means: Leaf
+    chol: Leaf
     max_jump: int = dataclasses.field(default=2, metadata=dict(static=True))
 
     @property
@@ -72,7 +84,16 @@ class HMMParams:
 EVENT_DIMS = {"log_init": 1, "log_trans": 2, "log_weights": 2, "means": 3, "chol": 4}
 
 
-def from_probs(pi, A, weights, means, covs, max_jump: int = 2, *, dtype=None) -> HMMParams:
+def from_probs(
+    pi: Shaped[ArrayLike, "*P N"],
+    A: Shaped[ArrayLike, "*P N N"],
+    weights: Shaped[ArrayLike, "*P N M"],
+    means: Shaped[ArrayLike, "*P N M D"],
+    covs: Shaped[ArrayLike, "*P N M D D"],
+    max_jump: int = 2,
+    *,
+    dtype=None,
+) -> HMMParams:
     """Build parameters from plain probability arrays (hmmlearn's layout).
 
     Args:
@@ -106,7 +127,9 @@ def from_probs(pi, A, weights, means, covs, max_jump: int = 2, *, dtype=None) ->
     )
 
 
-def to_probs(params: HMMParams) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
+def to_probs(params: HMMParams) -> tuple[
+    Float[Array, "*P N"], Float[Array, "*P N N"], Float[Array, "*P N M"], Float[Array, "*P N M D"], Float[Array, "*P N M D D"]
+]:
     """Inverse of :func:`from_probs`: ``(pi, A, weights, means, covs)`` as probabilities."""
     _checks.check_params(params)
     covs = params.chol @ jnp.swapaxes(params.chol, -1, -2)
