@@ -26,11 +26,11 @@ from numpy.lib import format as npy_format
 from danceestim.errors import FormatError, MissingFileError
 from danceestim.files import atomic_open
 from danceestim.knowledge import Step, check_sequence, successors
-from danceestim.validation import check_float_dtype, check_int, check_int_array, check_real
+from danceestim.validation import as_array, check_float_dtype, check_int, check_int_array, check_real, int_ids
 
 __all__ = [
     "Dataset", "Transitions", "FORMAT_VERSION", "CHANNELS", "KINDS", "FormatError", "MissingFileError",
-    "save_npz", "load_npz", "check_table", "int_ids",
+    "save_npz", "load_npz", "check_table",
 ]
 
 FORMAT_VERSION = 1
@@ -41,29 +41,6 @@ KINDS = ("dataset", "estimator")
 DATASET_ARRAYS = ("forces", "n_samples", "steps", "boundaries", "subject", "trial")
 _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a local file header / an empty archive
 _MAX_HEADER = 10_000_000  # bytes of JSON header we are willing to parse
-
-
-def int_ids(name: str, x, *, lo: int | None = None, hi: int | None = None, ndim: int | None = None) -> np.ndarray:
-    """``x`` as a host array of integers in ``[lo, hi]`` (see :func:`~danceestim.validation.check_int_array`:
-    bools and floats are a ``TypeError``, even integral ones); an *empty* list/array of any real
-    dtype is taken as an empty integer array (``np.asarray([])`` is float64)."""
-    try:
-        a = np.asarray(x)
-    except (ValueError, TypeError) as exc:
-        raise TypeError(f"{name} must be an integer array, got {type(x).__name__} ({exc})") from None
-    if a.size == 0 and a.dtype.kind in "fiu":
-        a = a.astype(np.int64)
-    a = check_int_array(name, a, lo=lo, hi=hi)
-    if ndim is not None and a.ndim != ndim:
-        raise ValueError(f"{name} must be {ndim}-dimensional, got shape {a.shape}")
-    return a
-
-
-def _asarray(name: str, x) -> np.ndarray:
-    try:
-        return np.asarray(x)
-    except (ValueError, TypeError) as exc:  # ragged nested lists ...
-        raise TypeError(f"{name} must be an array, got {type(x).__name__} ({exc})") from None
 
 
 # ----------------------------------------------------------------------------- files
@@ -104,7 +81,7 @@ def save_npz(path, header: dict, arrays: dict, *, kind: str | None = None, compr
     for name, a in arrays.items():
         if not isinstance(name, str) or not name.isidentifier() or name == "header":
             raise ValueError(f"array member names must be identifiers other than 'header', got {name!r}")
-        a = _asarray(f"arrays[{name!r}]", a)
+        a = as_array(f"arrays[{name!r}]", a)
         if a.dtype.hasobject:
             raise TypeError(f"arrays[{name!r}] holds Python objects; only numeric/string arrays can be saved")
         out[name] = a
@@ -359,7 +336,7 @@ class Dataset:
         except (TypeError, ValueError, RecursionError) as exc:
             raise TypeError(f"meta must be JSON-serialisable (it is saved as JSON): {exc}") from None
 
-        f = _asarray("forces", self.forces)
+        f = as_array("forces", self.forces)
         check_float_dtype("forces", f)
         if f.ndim != 3 or f.shape[-1] != len(CHANNELS):
             raise ValueError(f"forces must have shape [R, S, 6], got {f.shape}")

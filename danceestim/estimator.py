@@ -36,7 +36,6 @@ from danceestim.data import Dataset, FormatError, Transitions, load_npz, save_np
 from danceestim.discriminative import fine_tune
 from danceestim.evaluator import check_kappa, check_l, decide, evaluate
 from danceestim.features import windows_for
-from danceestim.hmm import _checks as hmm_checks
 from danceestim.knowledge import N_TRANSITIONS, WALTZ, Step
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_float_dtype, check_int, check_int_array, check_real
@@ -169,7 +168,7 @@ def fit(config: EstimatorConfig, windows: Float[ArrayLike, "*S 12 V T D"], *,
     shape = np.shape(windows)
     if len(shape) not in (4, 5) or shape[-4] != N_TRANSITIONS or shape[-2] != c.n_segments:
         raise ValueError(f"training windows must be [(S,) 12, V, T={c.n_segments}, D], got {tuple(shape)}")
-    hmm_checks.check_obs_values(windows, None, np.float32, what="training windows")
+    hmm.check_obs_values(windows, None, np.float32, what="training windows")
     train = np.asarray(windows, np.float32)
     if len(shape) == 5:
         subjects = tuple(range(shape[0])) if subjects is None else tuple(subjects)
@@ -315,7 +314,7 @@ class StepEstimator:
         replaced ``params`` or loaded a file)."""
         if self.state is None or self.state.params is None:
             raise ValueError("this StepEstimator is not fitted: call fit() or load() first")
-        hmm_checks.check_params(self.params, what="StepEstimator.params")
+        hmm.check_params(self.params, what="StepEstimator.params")
         want = (N_TRANSITIONS,) if self.subjects is None else (len(self.subjects), N_TRANSITIONS)
         if self.params.batch_shape != want:
             who = "pooled" if self.subjects is None else f"fitted per subject ({len(self.subjects)} subjects)"
@@ -336,7 +335,7 @@ class StepEstimator:
                 f"windows must have shape [B, T={c.n_segments}, D={self.params.n_features}], got {tuple(shape)}"
             )
         check_float_dtype("windows", windows)
-        hmm_checks.check_obs_values(windows, None, self.params.dtype, what="windows")
+        hmm.check_obs_values(windows, None, self.params.dtype, what="windows")
         windows = np.asarray(windows, np.float32)
         b = shape[0]
         if np.asarray(prev).dtype.kind in "OUS":
@@ -368,7 +367,7 @@ class StepEstimator:
         """``[B, 12, N]``: each window against its own (subject's) models, B padded to a bucket."""
         pos = None if self.state.subjects is None else np.asarray(subject_positions(self.state.subjects, subject))
         tails = tails_for_windows(self.params, windows, pos)
-        hmm_checks.check_scores_finite(tails[..., -1], what="windows")  # L = N: the log-likelihood itself
+        hmm.check_scores_finite(tails[..., -1], what="windows")  # L = N: the log-likelihood itself
         return tails
 
     def _grid(self, prev, windows, subject, kappa, n_last):

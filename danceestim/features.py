@@ -20,8 +20,8 @@ import numpy as np
 from jaxtyping import Float, Int, Shaped
 
 from danceestim.shapes import ArrayLike
-from danceestim.data import Dataset, Transitions, _asarray, check_table, int_ids
-from danceestim.validation import check_float_dtype, check_int, check_real
+from danceestim.data import Dataset, Transitions, check_table
+from danceestim.validation import as_array, check_float_dtype, check_int, check_real, int_ids
 
 __all__ = ["segment_edges", "extract_windows", "extract_instant", "windows_for"]
 
@@ -72,7 +72,7 @@ def extract_windows(
         ValueError: a bad value, or a window that does not fit inside its dance's valid
             samples, or is too short.
     """
-    forces = _asarray("forces", forces)
+    forces = as_array("forces", forces)
     check_float_dtype("forces", forces)
     if forces.ndim != 3:
         raise ValueError(f"forces must have shape [R, S, D], got {forces.shape}")

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from danceestim.data import Transitions, check_table, int_ids
+from danceestim.data import Transitions, check_table
+from danceestim.validation import int_ids
 from danceestim.knowledge import STOP, Outcome, Step
 
 __all__ = ["Outcome", "outcomes", "summarize", "confusion", "format_table"]

@@ -22,6 +22,8 @@ __all__ = [
     "check_float_dtype",
     "check_int_array",
     "check_finite_array",
+    "int_ids",
+    "as_array",
 ]
 
 FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
@@ -111,3 +113,27 @@ def check_finite_array(name: str, x) -> None:
     ok = np.isfinite(h)
     if not np.all(ok):
         raise ValueError(f"{name} contains {int(h.size - np.count_nonzero(ok))} NaN/inf value(s)")
+
+
+def int_ids(name: str, x, *, lo: int | None = None, hi: int | None = None, ndim: int | None = None) -> np.ndarray:
+    """``x`` as a host array of integers in ``[lo, hi]`` (see :func:`~danceestim.validation.check_int_array`:
+    bools and floats are a ``TypeError``, even integral ones); an *empty* list/array of any real
+    dtype is taken as an empty integer array (``np.asarray([])`` is float64)."""
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError) as exc:
+        raise TypeError(f"{name} must be an integer array, got {type(x).__name__} ({exc})") from None
+    if a.size == 0 and a.dtype.kind in "fiu":
+        a = a.astype(np.int64)
+    a = check_int_array(name, a, lo=lo, hi=hi)
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"{name} must be {ndim}-dimensional, got shape {a.shape}")
+    return a
+
+
+def as_array(name: str, x) -> np.ndarray:
+    """``np.asarray(x)``; a value that is no array (ragged nested lists ...) is a ``TypeError``."""
+    try:
+        return np.asarray(x)
+    except (ValueError, TypeError) as exc:  # ragged nested lists ...
+        raise TypeError(f"{name} must be an array, got {type(x).__name__} ({exc})") from None

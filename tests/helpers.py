@@ -52,3 +52,20 @@ def brute_force(pi, a, w, mu, cov, x):
         for t, s in enumerate(path):
             gamma[t, s] += p
     return np.log(total), gamma / total, gamma[-1] / total
+
+
+def brute_force_counts(pi, a, w, mu, cov, x):
+    """Expected transition counts ``sum_t P(q_t = i, q_{t+1} = j | O)`` ``[N, N]`` by
+    enumerating all N**T state paths."""
+    b, _ = emission_probs(w, mu, cov, x)
+    n = len(pi)
+    counts = np.zeros((n, n))
+    total = 0.0
+    for path in itertools.product(range(n), repeat=len(x)):
+        p = pi[path[0]] * b[0, path[0]]
+        for t in range(1, len(x)):
+            p *= a[path[t - 1], path[t]] * b[t, path[t]]
+        total += p
+        for t in range(len(x) - 1):
+            counts[path[t], path[t + 1]] += p
+    return counts / total

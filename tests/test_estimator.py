@@ -203,3 +203,20 @@ def test_methods_by_name_share_the_interface():
         assert m.name == name
         dec = m.predict(test, table)
         assert dec.shape == (len(table),) and set(np.unique(dec)) <= set(range(-1, 5))
+
+
+def test_no_recompile_when_b_changes_within_a_bucket(trained):
+    """B is padded to a power-of-two bucket: 9 and 14 windows share one compiled program."""
+    from danceestim import calculator, estimator
+
+    est, _, test = trained
+    table = test.transitions()
+    w = est.windows(test, table)
+    est.estimate(table.prev[:9], w[:9], kappa=[1.0, 2.0], n_last=[1, 2])
+    before = (calculator._tails_grouped._cache_size(), estimator._decide_grid._cache_size())
+    out = est.estimate(table.prev[:14], w[:14], kappa=[1.0, 3.0], n_last=[2, 1])
+    assert (calculator._tails_grouped._cache_size(), estimator._decide_grid._cache_size()) == before
+    assert out.shape == (2, 2, 14)
+    # padding never changes a decision: the same windows one at a time
+    one = np.stack([est.estimate(table.prev[b], w[b:b + 1], kappa=3.0, n_last=2)[0] for b in range(14)])
+    np.testing.assert_array_equal(out[0, 1], one)

@@ -7,7 +7,7 @@ import pytest
 from hmmlearn.hmm import GMMHMM
 
 from danceestim import hmm
-from helpers import LL_RTOL, POST_ATOL, brute_force, random_model
+from helpers import LL_RTOL, POST_ATOL, brute_force, brute_force_counts, random_model
 
 SHAPES = [  # (N, M, D, T, max_jump)
     (3, 1, 2, 4, 2),
@@ -30,7 +30,8 @@ def test_against_brute_force(rng, n, m, d, t, jump):
     np.testing.assert_allclose(post.log_likelihood, ll_ref, rtol=LL_RTOL)
     np.testing.assert_allclose(post.state, gamma_ref, atol=POST_ATOL)
     np.testing.assert_allclose(post.mixture.sum(-1), gamma_ref, atol=POST_ATOL)
-    # Expected transitions: T-1 of them in total, none outside the band.
+    # Expected transitions, entry by entry: T-1 of them in total, none outside the band.
+    np.testing.assert_allclose(post.trans_counts, brute_force_counts(*model, x), atol=POST_ATOL)
     np.testing.assert_allclose(post.trans_counts.sum(), t - 1, rtol=1e-5)
     assert np.all(np.asarray(post.trans_counts)[~hmm.band_mask(n, jump)] == 0)
 
@@ -170,3 +171,20 @@ def test_shape_annotations_are_checked_in_the_suite(rng):
     params = hmm.from_probs(*random_model(rng, 3, 2, 2))
     with pytest.raises(jaxtyping.TypeCheckError, match="obs"):
         hmm.log_likelihood(params, rng.normal(size=(2,)))  # rank 1: not [*batch, T, D]
+
+
+def test_danceestim_never_imports_mujoco_or_sim():
+    """Import every danceestim submodule in a fresh process: neither mujoco nor sim loads."""
+    import subprocess
+    import sys
+
+    code = (
+        "import importlib, pkgutil, sys, danceestim\n"
+        "mods = [m.name for m in pkgutil.walk_packages(danceestim.__path__, 'danceestim.')]\n"
+        "[importlib.import_module(m) for m in mods]\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('mujoco', 'sim', 'experiments'))\n"
+        "print(len(mods), bad)\n"
+        "sys.exit(1 if bad or len(mods) < 15 else 0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr

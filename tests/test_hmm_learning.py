@@ -276,3 +276,50 @@ def test_learning_bad_inputs(rng):
         hmm.baum_welch(p0, bad, n_iter=2)
     with pytest.raises(ValueError, match="NaN/inf"):
         hmm.init_paper(bad, 2)
+
+
+def _floor_reference(cov, xs, cov_floor):
+    """The constrained covariance update in float64: eigenvalues of the channel-whitened
+    covariance clipped at ``cov_floor`` (scale = per-channel std of the training frames)."""
+    s = xs.reshape(-1, xs.shape[-1]).std(0)
+    c = cov / np.outer(s, s)
+    w, v = np.linalg.eigh(0.5 * (c + np.swapaxes(c, -1, -2)))
+    c = np.einsum("...ij,...j,...kj->...ik", v, np.maximum(w, cov_floor), v)
+    return c * np.outer(s, s)
+
+
+def test_floored_m_step_matches_float64_reference(rng):
+    """With the floor active, one EM step equals the exact constrained M-step in float64."""
+    n, m, d = 3, 2, 2
+    model = random_model(rng, n, m, d, spread=1.0)
+    xs = _data(rng, v=6)  # few frames a component: sample covariances well below the floor
+    cov_floor = 0.5
+    pi, a, w, mu, cov = _reference_em_step(*model, xs)
+    cov_ref = _floor_reference(cov, xs, cov_floor)
+    s2 = xs.reshape(-1, d).var(0)
+    white_eigs = np.linalg.eigvalsh(cov / np.sqrt(s2[:, None] * s2[None, :]))
+    assert np.any(white_eigs < cov_floor), "the floor must bind somewhere for this test to mean anything"
+    new, _ = hmm.baum_welch(hmm.from_probs(*model), xs, n_iter=1, cov_floor=cov_floor)
+    got = hmm.to_probs(new)
+    for name, r, g in zip(["pi", "A", "weights", "means", "covs"], [pi, a, w, mu, cov_ref], got):
+        np.testing.assert_allclose(g, r, atol=PARAM_ATOL, err_msg=name)
+    white_new = np.linalg.eigvalsh(np.asarray(got[4], np.float64) / np.sqrt(s2[:, None] * s2[None, :]))
+    assert white_new.min() >= cov_floor * (1 - 1e-4)
+
+
+def test_padded_mixtures_are_the_same_model(rng):
+    """pad_mixtures (the sweep trains M = 1, 2 padded to 3 together): the same likelihood
+    before training; after Baum-Welch the padding weights stay exactly zero and the model
+    equals the one trained unpadded (log-likelihoods within float32 round-off)."""
+    obs = rng.normal(size=(4, 12, 6, 3)) + np.linspace(0, 4, 6)[:, None]
+    windows = np.moveaxis(obs, 1, 0)  # [12, 4, T, D]: each of the 4 models scores its own 12
+    for m in (1, 2):
+        p0 = hmm.init_paper(obs, m)
+        padded = hmm.pad_mixtures(p0, 3)
+        assert padded.n_mix == 3
+        np.testing.assert_allclose(hmm.log_likelihood(padded, windows), hmm.log_likelihood(p0, windows), rtol=1e-6)
+        ref, ll_ref = hmm.baum_welch(p0, obs, n_iter=10)
+        got, ll = hmm.baum_welch(padded, obs, n_iter=10)
+        assert np.all(np.asarray(got.log_weights)[..., m:] == -np.inf)
+        np.testing.assert_allclose(ll, ll_ref, rtol=1e-5)
+        np.testing.assert_allclose(hmm.log_likelihood(got, windows), hmm.log_likelihood(ref, windows), rtol=1e-5, atol=1.5e-3)

@@ -12,6 +12,8 @@ Public API (outside scripts rely on these names):
   :class:`Unconstrained`, :func:`to_unconstrained`, :func:`from_unconstrained`),
   :data:`DEFAULT_COV_FLOOR`, :func:`channel_scale`, :func:`floor_covariance`
 * initial values: :func:`init_paper`, :func:`init_left_to_right`, :func:`equal_size_clusters`
+* validation (host side, what every entry point runs): :func:`check_params`,
+  :func:`check_obs_values`, :func:`check_scores_finite`
 
 Modules: ``params`` (the pytree), ``emissions`` (GMM log-densities), ``inference``,
 ``learning`` (Baum-Welch), ``gradient`` (optax), ``init``; package-private ``_stats`` (the
@@ -19,6 +21,7 @@ leaf: floor, scale, safe log, logsumexp), ``_kernels`` (forward-backward, valida
 batching), ``_checks``, ``_batch``.
 """
 
+from danceestim.hmm._checks import check_obs_values, check_params, check_scores_finite
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, channel_scale, floor_covariance
 from danceestim.hmm.params import HMMParams, band_mask, from_probs, pad_mixtures, to_probs
 from danceestim.hmm.inference import (
@@ -56,4 +59,7 @@ __all__ = [
     "Unconstrained",
     "to_unconstrained",
     "from_unconstrained",
+    "check_params",
+    "check_obs_values",
+    "check_scores_finite",
 ]
