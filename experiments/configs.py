@@ -49,14 +49,16 @@ def max_window_s() -> float:
     return 0.5 * measure_duration(max(s.tempo_bpm for s in sim.SUBJECTS.values()))
 
 
-def _checked(prefix: str, fn: Callable[[], Any]):
-    """Run a library ``validate()``; its errors (TypeError or ValueError) become one-line
-    ValueErrors naming the key under ``prefix`` (``n_mix ...`` -> ``hmm.n_mix ...``)."""
+def _checked(prefix: str, section) -> None:
+    """Run a library config's ``validate()``; its errors (TypeError or ValueError) become
+    one-line ValueErrors naming the key under ``prefix`` (``n_mix ...`` -> ``hmm.n_mix ...``)."""
     try:
-        return fn()
+        section.validate()
     except (TypeError, ValueError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ValueError(f"{prefix}.{msg}" if re.match(r"[a-z_]+\b", msg) else f"{prefix}: {msg}") from None
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        first = re.match(r"[A-Za-z_][A-Za-z_0-9]*", msg)
+        names = {f.name for f in dataclasses.fields(section)}
+        raise ValueError(f"{prefix}.{msg}" if first and first.group() in names else f"{prefix}: {msg}") from None
 
 
 def _int(name: str, v, lo: int | None = None, hi: int | None = None) -> int:
@@ -187,8 +189,8 @@ class PaperConfig:
         """Every field, then the combinations (L <= N, V >= M, windows that fit the dances)."""
         _int("seed", self.seed, lo=0)
         self.sim.validate()
-        _checked("hmm", self.hmm.validate)
-        _checked("nn", self.nn.validate)
+        _checked("hmm", self.hmm)
+        _checked("nn", self.nn)
         self.rules.validate()
         _bool("discriminative", self.discriminative)
         _int("discriminative_steps", self.discriminative_steps, lo=1 if self.discriminative else 0)
@@ -229,8 +231,8 @@ class SweepConfig:
         """Every field and grid value, then the combinations, before anything runs."""
         _int("seed", self.seed, lo=0)
         self.sim.validate()
-        _checked("hmm", self.hmm.validate)
-        _checked("nn", self.nn.validate)
+        _checked("hmm", self.hmm)
+        _checked("nn", self.nn)
         _values("kappa", self.kappa, lambda n, x: _real(n, x, lo=1.0))
         _values("n_last", self.n_last, lambda n, x: _int(n, x, lo=1))
         _values("n_mix", self.n_mix, lambda n, x: _int(n, x, lo=1))
