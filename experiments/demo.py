@@ -6,14 +6,13 @@ Run: ``python -m experiments.demo [--out results/demo]``. Writes ``demo.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import time
 
 import jax
 import numpy as np
 
-from danceestim import WALTZ, hmm
+from danceestim import WALTZ, files, hmm
 
 
 def make_data(rng, n_models=12, v=15, t=10, d=6):
@@ -40,7 +39,6 @@ def main(argv=None):
     scores = hmm.log_likelihood(params, test[..., None, :, :])  # [12, 50, 12]
     acc = float(np.mean(np.argmax(np.asarray(scores), -1) == np.arange(12)[:, None]))
     out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     res = {
         "models": [str(t) for t in WALTZ],
         "fit_seconds_including_compile": fit_s,
@@ -48,7 +46,7 @@ def main(argv=None):
         "test_argmax_accuracy": acc,
         "seed": args.seed,
     }
-    (out / "demo.json").write_text(json.dumps(res, indent=2))
+    files.write_json(out / "demo.json", res)  # whole or not at all; creates the folder
     print(f"trained 12 GMM-HMMs in {fit_s:.2f} s (compile included); argmax accuracy {acc:.3f}")
     print(f"wrote {out / 'demo.json'}")
 
