@@ -18,8 +18,22 @@ loop) so both backends run the same equations.
 
 from __future__ import annotations
 
-HOLD_OFFSET = 0.20  # m in front of the base centre (site "hold" in the MJCF)
-ROT_STIFFNESS_ARM = 0.04  # m^2: rotational arm stiffness = K * (0.2 m)^2 (hands 0.2 m off-centre)
+from types import ModuleType
+
+from jaxtyping import Float
+
+from danceestim.shapes import ArrayLike
+from sim._shapes import Scalar
+from sim.model import Geometry
+
+__all__ = [
+    "ADMITTANCE_LIN", "ADMITTANCE_ROT", "TRACK_GAIN", "SENSOR_FILTER_TAU",
+    "filter_sensor", "hold_point", "coupling_wrench", "motion_generator",
+]
+
+# The body's geometry (hold offset and height, the upper body's centre of mass, the arms'
+# rotational lever) is not repeated here: it comes from the compiled MJCF as a
+# ``sim.model.Geometry`` argument. These numbers are the controller's own design.
 ADMITTANCE_LIN = 300.0  # N s/m: 30 N of lead gives 0.1 m/s of yielding
 ADMITTANCE_ROT = 40.0  # N m s/rad
 TRACK_GAIN = 2.0  # 1/s: pull back to the reference pose (time constant 0.5 s)
@@ -27,50 +41,71 @@ SENSOR_FILTER_TAU = 0.01  # s: first-order low-pass of the F/T reading fed to th
 # Without it the loop is unstable at 1 kHz: the reading includes the upper body's inertial
 # reaction (30 kg x acceleration), fed back one step late with gain kv * m_upper / (c * m) = 5.
 
+def filter_sensor(prev: Float[ArrayLike, " D"], reading: Float[ArrayLike, " D"], dt: Scalar) -> Float[ArrayLike, " D"]:
+    """One step of the F/T low-pass used by the Motion Generator (not by the recording).
 
-def filter_sensor(prev, reading, dt):
-    """One step of the F/T low-pass used by the Motion Generator (not by the recording)."""
+    Args:
+        prev: the filtered reading so far (Fx Fy Fz Mx My Mz).
+        reading: this step's raw sensor reading.
+        dt: physics timestep (s).
+    """
     alpha = dt / (SENSOR_FILTER_TAU + dt)
     return prev + alpha * (reading - prev)
 
 
-def hold_point(xp, pose):
-    """World position ``[2]`` of the hold point of a base pose ``(x, y, yaw)``."""
-    return xp.stack([pose[0] + HOLD_OFFSET * xp.cos(pose[2]), pose[1] + HOLD_OFFSET * xp.sin(pose[2])])
+def hold_point(xp: ModuleType, geom: Geometry, pose: Float[ArrayLike, " 3"]) -> Float[ArrayLike, " 2"]:
+    """World position of the hold point of a base pose ``(x, y, yaw)``: ``geom.hold_offset``
+    in front of it along its heading."""
+    return xp.stack([pose[0] + geom.hold_offset * xp.cos(pose[2]), pose[1] + geom.hold_offset * xp.sin(pose[2])])
 
 
-def coupling_wrench(xp, hand_pose, hand_vel, base_pose, base_vel, stiffness, damping, upper_com):
-    """``xfrc_applied`` row ``[6]`` (force, torque at the upper body's centre of mass).
+def coupling_wrench(
+    xp: ModuleType,
+    geom: Geometry,
+    hand_pose: Float[ArrayLike, " 3"],
+    hand_vel: Float[ArrayLike, " 3"],
+    base_pose: Float[ArrayLike, " 3"],
+    base_vel: Float[ArrayLike, " 3"],
+    stiffness: Scalar,
+    damping: Scalar,
+    upper_com: Float[ArrayLike, " 3"],
+) -> Float[ArrayLike, " 6"]:
+    """``xfrc_applied`` row of the upper body: (force, torque) at its centre of mass.
 
     Args:
-        hand_pose, hand_vel: ``[3]`` rest pose/velocity the hands ask for (a follower pose).
-        base_pose, base_vel: ``[3]`` robot base ``qpos`` / ``qvel`` (x, y, yaw).
-        stiffness, damping: arm spring (N/m) and damper (N s/m).
-        upper_com: ``[3]`` world position of the upper body's centre of mass (``xipos``).
+        xp: the array module (``numpy`` or ``jax.numpy``).
+        geom: the model's hold geometry (:func:`sim.model.geometry`).
+        hand_pose, hand_vel: rest pose/velocity the hands ask for (a follower pose).
+        base_pose, base_vel: robot base ``qpos`` / ``qvel`` (x, y, yaw).
+        stiffness, damping: arm spring (N/m) and damper (N s/m); the rotational ones are these
+            times ``geom.rot_stiffness_arm``.
+        upper_com: world position of the upper body's centre of mass (``xipos``).
     """
-    p_h = hold_point(xp, hand_pose)
-    p_r = hold_point(xp, base_pose)
+    p_h = hold_point(xp, geom, hand_pose)
+    p_r = hold_point(xp, geom, base_pose)
     # hold-point velocities: v + omega x r
     r_h = p_h - hand_pose[:2]
     r_r = p_r - base_pose[:2]
     v_h = hand_vel[:2] + hand_vel[2] * xp.stack([-r_h[1], r_h[0]])
     v_r = base_vel[:2] + base_vel[2] * xp.stack([-r_r[1], r_r[0]])
     f = stiffness * (p_h - p_r) + damping * (v_h - v_r)
-    rot_k = stiffness * ROT_STIFFNESS_ARM
-    rot_c = damping * ROT_STIFFNESS_ARM
+    rot_k = stiffness * geom.rot_stiffness_arm
+    rot_c = damping * geom.rot_stiffness_arm
     tau_z = rot_k * (hand_pose[2] - base_pose[2]) + rot_c * (hand_vel[2] - base_vel[2])
-    hold_z = HOLD_HEIGHT
-    r = xp.stack([p_r[0] - upper_com[0], p_r[1] - upper_com[1], hold_z - upper_com[2]])
+    r = xp.stack([p_r[0] - upper_com[0], p_r[1] - upper_com[1], geom.hold_height - upper_com[2]])
     force = xp.stack([f[0], f[1], 0.0 * f[0]])
     torque = xp.cross(r, force) + xp.stack([0.0 * tau_z, 0.0 * tau_z, tau_z])
     return xp.concatenate([force, torque])
 
 
-HOLD_HEIGHT = 1.40  # m: hold site height above the floor (MJCF: 0.15 + 0.45 + 0.80)
-
-
-def motion_generator(xp, ref_pose, ref_vel, sensor, base_pose):
-    """Velocity command ``[3]`` (world x, y, yaw rate) from the reference and the F/T reading."""
+def motion_generator(
+    xp: ModuleType,
+    ref_pose: Float[ArrayLike, " 3"],
+    ref_vel: Float[ArrayLike, " 3"],
+    sensor: Float[ArrayLike, " D"],
+    base_pose: Float[ArrayLike, " 3"],
+) -> Float[ArrayLike, " 3"]:
+    """Velocity command (world x, y, yaw rate) from the reference and the filtered F/T reading."""
     c, s = xp.cos(base_pose[2]), xp.sin(base_pose[2])
     fx, fy = -sensor[0], -sensor[1]  # partner's push in the sensor (= base) frame
     tau = -sensor[5]

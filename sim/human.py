@@ -26,11 +26,13 @@ Parameter choices (physical reasoning, not tuned to any estimation method):
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from danceestim.knowledge import (
     STEP_GEOMETRY,
@@ -41,8 +43,15 @@ from danceestim.knowledge import (
     sequence_start_poses,
     step_pose,
 )
+from danceestim.shapes import ArrayLike
+from danceestim.validation import check_int
+from sim._shapes import Scalar
+from sim.model import Geometry
 
-__all__ = ["Subject", "SUBJECTS", "sample_subjects", "TrialParams", "draw_trial", "hand_target", "reference_pose"]
+__all__ = [
+    "Subject", "SUBJECTS", "sample_subjects", "TrialParams", "draw_trial",
+    "leader_pose", "reference_pose", "lead_wrench", "hand_target",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,9 +89,6 @@ class Subject:
             raise ValueError(f"subject {self.name}: lead_time, tempo_bpm and stiffness must be positive")
         return self
 
-    def as_array(self) -> np.ndarray:
-        return np.array([getattr(self, f) for f in _FIELDS], np.float32)
-
 
 _FIELDS = [f.name for f in dataclasses.fields(Subject) if f.name != "name"]
 
@@ -96,14 +102,18 @@ SUBJECTS: dict[str, Subject] = {
 }
 
 
-def sample_subjects(key, n: int, *, skill=None) -> list[Subject]:
+def sample_subjects(
+    key: PRNGKeyArray, n: int, *, skill: Float[ArrayLike, " S"] | Float[ArrayLike, ""] | float | None = None
+) -> list[Subject]:
     """A population of ``n`` leaders; ``skill`` in [0, 1] (0 = novice like C, 1 = expert like A).
 
-    ``skill`` may be a scalar, an ``[n]`` array, or None (uniform in [0, 1]). Each subject gets
-    its own random variation around the skill-interpolated parameters (explicit ``key``).
+    Args:
+        key: PRNG key (skills when drawn, and each subject's own variation around the
+            skill-interpolated parameters).
+        n: number of subjects ``S``.
+        skill: a scalar, an ``[S]`` array, or None (uniform in [0, 1]).
     """
-    if int(n) != n or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n}")
+    n = check_int("n", n, lo=1)
     k_skill, k_var = jax.random.split(key)
     if skill is None:
         skill = np.asarray(jax.random.uniform(k_skill, (n,)))
@@ -127,21 +137,23 @@ def sample_subjects(key, n: int, *, skill=None) -> list[Subject]:
 
 
 class TrialParams(NamedTuple):
-    """Per-world (one dance) parameters, all arrays; the step plan is padded to ``K``."""
+    """Per-world (one dance) parameters, all arrays; the step plan is padded to ``steps``
+    entries (``k_max`` of :func:`draw_trial`: the longest sequence of the batch). Batched over
+    worlds (``W`` leading) for ``run_worlds``."""
 
-    steps: jax.Array  # [K] int32 (padding repeats the last step)
-    start_times: jax.Array  # [K + 1] s (padding repeats the end time)
-    start_poses: jax.Array  # [K + 1, 3] leader pose at each step start
-    n_steps: jax.Array  # int32
-    lag: jax.Array  # s
-    lead_time: jax.Array
-    lead_amp: jax.Array  # [K + 1] N, per boundary (index k = boundary into step k)
-    lead_dir: jax.Array  # [K + 1, 2] unit push direction in the leader's start frame of step k
-    twist: jax.Array  # [K + 1] N m
-    jitter: jax.Array  # [K + 1] s
-    stiffness: jax.Array
-    damping: jax.Array
-    sensor_noise: jax.Array
+    steps: Int[Array, " steps"]  # int32 (padding repeats the last step)
+    start_times: Float[Array, " steps+1"]  # s (padding repeats the end time)
+    start_poses: Float[Array, "steps+1 3"]  # leader pose at each step start
+    n_steps: Int[Array, ""]  # int32: real steps
+    lag: Float[Array, ""]  # s
+    lead_time: Float[Array, ""]  # s
+    lead_amp: Float[Array, " steps+1"]  # N, per boundary (index k = boundary into step k)
+    lead_dir: Float[Array, "steps+1 2"]  # unit push direction in the leader's start frame of step k
+    twist: Float[Array, " steps+1"]  # N m
+    jitter: Float[Array, " steps+1"]  # s
+    stiffness: Float[Array, ""]  # N/m
+    damping: Float[Array, ""]  # N s/m
+    sensor_noise: Float[Array, ""]  # N (per 1 kHz sample)
 
 
 def _initial_direction(step: Step) -> np.ndarray:
@@ -154,8 +166,15 @@ _TURN_SIGN = np.sign([STEP_GEOMETRY[s].turn for s in Step]).astype(np.float32)
 _GENERIC_DIR = np.array([1.0, 0.0], np.float32)  # a vague lead: "go" forward
 
 
-def draw_trial(key, subject: Subject, steps: Sequence[int], k_max: int) -> TrialParams:
-    """Draw one trial's variation (tempo, lag, per-boundary lead) with an explicit key."""
+def draw_trial(key: PRNGKeyArray, subject: Subject, steps: Sequence[int], k_max: int) -> TrialParams:
+    """Draw one trial's variation (tempo, lag, per-boundary lead) with an explicit key.
+
+    Args:
+        key: PRNG key of this trial.
+        subject: the leader.
+        steps: the dance's step values (a valid sequence).
+        k_max: length the plan is padded to (``>= len(steps)``).
+    """
     s = subject
     n = len(steps)
     k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
@@ -187,8 +206,8 @@ def draw_trial(key, subject: Subject, steps: Sequence[int], k_max: int) -> Trial
     )
 
 
-def leader_pose(tp: TrialParams, t):
-    """The leader's planned world pose at time ``t`` (scalar, traceable)."""
+def leader_pose(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
+    """The leader's planned world pose at time ``t`` (s, traceable)."""
     k = jnp.clip(jnp.searchsorted(tp.start_times, t, side="right") - 1, 0, tp.steps.shape[0] - 1)
     dur = jnp.maximum(tp.start_times[k + 1] - tp.start_times[k], 1e-6)
     phase = jnp.where(k < tp.n_steps, (t - tp.start_times[k]) / dur, 1.0)
@@ -196,8 +215,8 @@ def leader_pose(tp: TrialParams, t):
     return compose(tp.start_poses[k], local)
 
 
-def reference_pose(tp: TrialParams, t):
-    """Where the follower (robot base) should be at time ``t``: ``[3]``."""
+def reference_pose(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
+    """Where the follower (robot base) should be at time ``t`` (s)."""
     return follower_pose(leader_pose(tp, t))
 
 
@@ -206,7 +225,7 @@ def _smooth(x):
     return x * x * (3.0 - 2.0 * x)
 
 
-def lead_wrench(tp: TrialParams, t):
+def lead_wrench(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
     """The leader's intentional push ``(fx, fy, tau_z)`` in the world frame at time ``t``."""
     bt = tp.start_times + tp.jitter  # boundary times as this leader times them
     rise = _smooth((t - (bt - tp.lead_time)) / tp.lead_time)  # ramps up before the boundary
@@ -221,16 +240,23 @@ def lead_wrench(tp: TrialParams, t):
     return jnp.stack([fx, fy, tz])
 
 
-def hand_target(tp: TrialParams, t):
+def hand_target(geom: Geometry, tp: TrialParams, t: Scalar) -> tuple[Float[Array, " 3"], Float[Array, " 3"]]:
     """Rest pose and velocity of the leader's hands (as the follower pose they ask for).
 
-    Returns ``(pose [3], vel [3])``: the follower pose at ``t + lag`` offset by the lead push
-    divided by the arm stiffness (so the spring alone transmits the lead to the robot).
+    Args:
+        geom: the model's hold geometry (the arms' rotational lever).
+        tp: this world's trial parameters.
+        t: time (s).
+
+    Returns:
+        ``(pose, vel)``: the follower pose at ``t + lag`` offset by the lead push divided by
+        the arm stiffness (so the spring alone transmits the lead to the robot), and its
+        time derivative.
     """
     def pose_at(tt):
         ref = reference_pose(tp, tt + tp.lag)
         lw = lead_wrench(tp, tt)
-        rot_stiff = tp.stiffness * 0.04  # N m/rad: the same arms 0.2 m from the centre
+        rot_stiff = tp.stiffness * geom.rot_stiffness_arm  # N m/rad: the same arms at the hold point
         return ref + jnp.stack([lw[0] / tp.stiffness, lw[1] / tp.stiffness, lw[2] / rot_stiff])
 
     pose, vel = jax.jvp(pose_at, (t,), (jnp.ones_like(t),))

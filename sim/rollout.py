@@ -1,7 +1,8 @@
 """Batched dance rollouts: ``jit(vmap(scan(step)))`` over worlds in MJX, or plain MuJoCo.
 
 One world = one dance (subject x step sequence x trial). Its trial parameters are batched
-data; the model is static. Each physics step (1 kHz):
+data; the model is static, and so is its :class:`sim.model.Geometry` (hold site, upper-body
+centre of mass), read from the compiled MJCF. Each physics step (1 kHz):
 
 1. the leader's hand rest pose at ``t`` (``human.hand_target``) and the robot's reference
    velocity (``human.reference_pose``, differentiated);
@@ -19,38 +20,71 @@ bounded, one compile for all chunks); a progress bar shows the chunks.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from functools import partial
-from typing import Mapping
+from types import ModuleType
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jaxtyping import Array, Float, PRNGKeyArray
 
 from danceestim.data import Dataset
-from danceestim.knowledge import check_sequence, follower_pose
+from danceestim.knowledge import Step, check_sequence, follower_pose
+from danceestim.shapes import ArrayLike
+from danceestim.validation import check_int
 from sim import controller, human
-from sim.model import ids, mj_model, mjx_model
+from sim._shapes import Scalar, WorldKeys
+from sim.model import Geometry, geometry, ids, mj_model, mjx_model
 
-__all__ = ["simulate", "plan_worlds", "run_worlds"]
+__all__ = ["simulate", "WorldPlan", "plan_worlds", "run_worlds"]
 
 TAIL_S = 0.5  # seconds simulated after the last step ends
 BUCKET_S = 2.0  # padded dance length is rounded up to a multiple of this (fewer compiles)
-UPPER_COM_Z = 1.25  # m: the upper body's centre of mass height (on the base axis)
+BACKENDS = ("mjx", "native")
+
+Subjects = str | human.Subject | Sequence[str | human.Subject]
+Sequences = Mapping[str, Sequence[Step | str | int]] | Sequence[Sequence[Step | str | int]]
 
 
-def _targets(tp: human.TrialParams, t):
-    hand_pose, hand_vel = human.hand_target(tp, t)
+# ----------------------------------------------------------------------------- one world, one step
+
+
+def _targets(
+    geom: Geometry, tp: human.TrialParams, t: Scalar
+) -> tuple[Float[Array, " 3"], Float[Array, " 3"], Float[Array, " 3"], Float[Array, " 3"]]:
+    """The hands' rest pose and velocity and the robot's reference pose and velocity at ``t``."""
+    hand_pose, hand_vel = human.hand_target(geom, tp, t)
     ref_pose, ref_vel = jax.jvp(lambda tt: human.reference_pose(tp, tt), (t,), (jnp.ones_like(t),))
     return hand_pose, hand_vel, ref_pose, ref_vel
 
 
-_targets_over_time = jax.jit(jax.vmap(_targets, in_axes=(None, 0)))
+@partial(jax.jit, static_argnums=0)
+def _targets_over_time(
+    geom: Geometry, tp: human.TrialParams, ts: Float[Array, " T"]
+) -> tuple[Float[Array, "T 3"], Float[Array, "T 3"], Float[Array, "T 3"], Float[Array, "T 3"]]:
+    return jax.vmap(partial(_targets, geom, tp))(ts)
 
 
-def _control(xp, hand_pose, hand_vel, ref_pose, ref_vel, qpos, qvel, sensor, stiffness, damping):
-    com = xp.stack([qpos[0], qpos[1], UPPER_COM_Z + 0.0 * qpos[0]])
-    wrench = controller.coupling_wrench(xp, hand_pose, hand_vel, qpos[:3], qvel[:3], stiffness, damping, com)
+def _control(
+    xp: ModuleType,
+    geom: Geometry,
+    hand_pose: Float[ArrayLike, " 3"],
+    hand_vel: Float[ArrayLike, " 3"],
+    ref_pose: Float[ArrayLike, " 3"],
+    ref_vel: Float[ArrayLike, " 3"],
+    qpos: Float[ArrayLike, " 3"],
+    qvel: Float[ArrayLike, " 3"],
+    sensor: Float[ArrayLike, " D"],
+    stiffness: Scalar,
+    damping: Scalar,
+) -> tuple[Float[ArrayLike, " 6"], Float[ArrayLike, " 3"]]:
+    """The upper body's ``xfrc_applied`` row and the base's ``ctrl`` (the upper body's centre
+    of mass sits on the base's yaw axis at ``geom.upper_com_height``)."""
+    com = xp.stack([qpos[0], qpos[1], geom.upper_com_height + 0.0 * qpos[0]])
+    wrench = controller.coupling_wrench(xp, geom, hand_pose, hand_vel, qpos[:3], qvel[:3], stiffness, damping, com)
     ctrl = controller.motion_generator(xp, ref_pose, ref_vel, sensor, qpos[:3])
     return wrench, ctrl
 
@@ -73,7 +107,10 @@ def _mjx_init(m, qpos3):
         return mjx.sensor_acc(m, mjx.forward(m, d))
 
 
-def _rollout_one(m, tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: int):
+def _rollout_one(
+    m, tp: human.TrialParams, noise_key: PRNGKeyArray, *, n_blocks: int, decimate: int, geom: Geometry
+) -> Float[Array, "F D"]:
+    """One world's recorded F/T (``F = n_blocks`` samples, noise added), in MJX."""
     upper = ids()["upper"]
     dt = m.opt.timestep
     d = _mjx_init(m, follower_pose(tp.start_poses[0]))
@@ -81,9 +118,9 @@ def _rollout_one(m, tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
     def phys(carry, i):
         d, filt = carry
         t = i.astype(jnp.float32) * dt
-        hp, hv, rp, rv = _targets(tp, t)
+        hp, hv, rp, rv = _targets(geom, tp, t)
         filt = controller.filter_sensor(filt, d.sensordata[:6], dt)
-        wrench, ctrl = _control(jnp, hp, hv, rp, rv, d.qpos, d.qvel, filt, tp.stiffness, tp.damping)
+        wrench, ctrl = _control(jnp, geom, hp, hv, rp, rv, d.qpos, d.qvel, filt, tp.stiffness, tp.damping)
         d = _mjx_step(m, d.replace(xfrc_applied=d.xfrc_applied.at[upper].set(wrench), ctrl=ctrl))
         return (d, filt), d.sensordata[:6]
 
@@ -96,21 +133,25 @@ def _rollout_one(m, tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
     return out + noise
 
 
-@partial(jax.jit, static_argnames=("n_blocks", "decimate"))
-def _rollout_batch(m, tps, keys, n_blocks, decimate):
-    """``m``: the MJX model, passed as data (made outside any trace), shared by all worlds."""
-    return jax.vmap(partial(_rollout_one, n_blocks=n_blocks, decimate=decimate), in_axes=(None, 0, 0))(m, tps, keys)
+@partial(jax.jit, static_argnames=("n_blocks", "decimate", "geom"))
+def _rollout_batch(
+    m, tps: human.TrialParams, keys: WorldKeys, n_blocks: int, decimate: int, geom: Geometry
+) -> Float[Array, "W F D"]:
+    """``m``: the MJX model, passed as data (made outside any trace), shared by all worlds;
+    ``geom``: its geometry, static (constants of the compiled program)."""
+    one = partial(_rollout_one, n_blocks=n_blocks, decimate=decimate, geom=geom)
+    return jax.vmap(one, in_axes=(None, 0, 0))(m, tps, keys)
 
 
 LOCAL_BATCH = 128  # worlds per vmapped group inside a device (lax.map): keeps the state in cache
 
 
-def _sharded_runner(n_blocks: int, decimate: int):
+def _sharded_runner(n_blocks: int, decimate: int, geom: Geometry):
     """``shard_map`` over the host's devices (``--xla_force_host_platform_device_count``)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
     mesh = Mesh(np.array(jax.devices()), ("w",))
-    one = partial(_rollout_one, n_blocks=n_blocks, decimate=decimate)
+    one = partial(_rollout_one, n_blocks=n_blocks, decimate=decimate, geom=geom)
 
     def local(m, tps, keys):
         return lax.map(lambda a: one(m, a[0], a[1]), (tps, keys), batch_size=LOCAL_BATCH)
@@ -123,34 +164,43 @@ def _sharded_runner(n_blocks: int, decimate: int):
 _RUNNERS: dict = {}
 
 
-def run_worlds(tps, keys, n_blocks: int, decimate: int):
-    """F/T of a batch of worlds ``[W, n_blocks, 6]`` on every host device available.
+def run_worlds(tps: human.TrialParams, keys: WorldKeys, n_blocks: int, decimate: int) -> Float[Array, "W F D"]:
+    """F/T of a batch of worlds (``F = n_blocks`` samples each) on every host device available.
+
+    Args:
+        tps: the worlds' trial parameters, stacked (``W`` leading on every field).
+        keys: one sensor-noise key per world.
+        n_blocks: recorded samples per world.
+        decimate: physics steps per recorded sample.
 
     With several CPU devices (set ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
     before JAX starts; the CLI does) the worlds are split over them with ``shard_map``;
-    otherwise one ``jit(vmap)``.
+    otherwise one ``jit(vmap)``. The model is the packaged one (:func:`sim.model.mjx_model`)
+    with its :func:`sim.model.geometry`.
     """
-    m = mjx_model()
+    m, geom = mjx_model(), geometry()
     n_dev = jax.local_device_count()
     w = jax.tree.leaves(tps)[0].shape[0]
     if n_dev > 1 and w % n_dev == 0:
-        key = (n_blocks, decimate, n_dev)
+        key = (n_blocks, decimate, n_dev, geom)
         if key not in _RUNNERS:
-            _RUNNERS[key] = _sharded_runner(n_blocks, decimate)
+            _RUNNERS[key] = _sharded_runner(n_blocks, decimate, geom)
         return _RUNNERS[key](m, tps, keys)
-    return _rollout_batch(m, tps, keys, n_blocks, decimate)
+    return _rollout_batch(m, tps, keys, n_blocks, decimate, geom)
 
 
-def _rollout_native(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate: int) -> np.ndarray:
+def _rollout_native(
+    tp: human.TrialParams, noise_key: PRNGKeyArray, *, n_blocks: int, decimate: int
+) -> Float[np.ndarray, "F D"]:
     """The same rollout on plain MuJoCo (float64), one ``mj_step`` at a time."""
     import mujoco
 
-    model = mj_model()
+    model, geom = mj_model(), geometry()
     data = mujoco.MjData(model)
     upper = ids(model)["upper"]
     n = n_blocks * decimate
     ts = jnp.arange(n, dtype=jnp.float32) * model.opt.timestep
-    hp, hv, rp, rv = (np.asarray(a, np.float64) for a in _targets_over_time(tp, ts))
+    hp, hv, rp, rv = (np.asarray(a, np.float64) for a in _targets_over_time(geom, tp, ts))
     data.qpos[:3] = np.asarray(follower_pose(tp.start_poses[0]), np.float64)
     mujoco.mj_forward(model, data)
     k, c = float(tp.stiffness), float(tp.damping)
@@ -159,7 +209,7 @@ def _rollout_native(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
     dt = model.opt.timestep
     for i in range(n):
         filt = controller.filter_sensor(filt, data.sensordata[:6], dt)
-        wrench, ctrl = _control(np, hp[i], hv[i], rp[i], rv[i], data.qpos, data.qvel, filt, k, c)
+        wrench, ctrl = _control(np, geom, hp[i], hv[i], rp[i], rv[i], data.qpos, data.qvel, filt, k, c)
         data.xfrc_applied[upper] = wrench
         data.ctrl[:] = ctrl
         mujoco.mj_step(model, data)
@@ -169,7 +219,20 @@ def _rollout_native(tp: human.TrialParams, noise_key, *, n_blocks: int, decimate
     return out + noise
 
 
-def _resolve_subjects(subjects) -> list[human.Subject]:
+# ----------------------------------------------------------------------------- planning
+
+
+class WorldPlan(NamedTuple):
+    """Every world of a simulation, in order: subject-major, then sequence, then trial."""
+
+    subjects: list[human.Subject]
+    sequences: list[tuple[int, ...]]  # step values
+    trials: list[human.TrialParams]  # per world, padded to the longest sequence
+    noise_keys: list[PRNGKeyArray]  # per world: its sensor noise
+    meta: list[tuple[int, int, int, int]]  # per world: (subject, sequence, trial, n_steps)
+
+
+def _resolve_subjects(subjects: Subjects) -> list[human.Subject]:
     if isinstance(subjects, (str, human.Subject)):
         subjects = [subjects]
     out = []
@@ -185,7 +248,7 @@ def _resolve_subjects(subjects) -> list[human.Subject]:
     return out
 
 
-def _resolve_sequences(sequences) -> list[tuple[int, ...]]:
+def _resolve_sequences(sequences: Sequences) -> list[tuple[int, ...]]:
     if isinstance(sequences, Mapping):
         sequences = list(sequences.values())
     seqs = [tuple(int(s) for s in check_sequence(seq)) for seq in sequences]
@@ -194,27 +257,35 @@ def _resolve_sequences(sequences) -> list[tuple[int, ...]]:
     return seqs
 
 
-def plan_worlds(subjects, sequences, n_trials, key):
-    """Trial parameters of every world (subject-major, then sequence, then trial)."""
+def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray) -> WorldPlan:
+    """Trial parameters of every world (subject-major, then sequence, then trial).
+
+    Args:
+        subjects, sequences, n_trials: as for :func:`simulate`.
+        key: PRNG key; world ``(i, j, trial)`` draws from ``fold_in`` of subject ``i``,
+            sequence ``j`` and the trial, split into its trial and sensor-noise keys.
+    """
     subs = _resolve_subjects(subjects)
     seqs = _resolve_sequences(sequences)
-    if int(n_trials) != n_trials or n_trials < 1:
-        raise ValueError(f"n_trials must be a positive integer, got {n_trials}")
+    n_trials = check_int("n_trials", n_trials, lo=1)
     k_max = max(len(s) for s in seqs)
     tps, noise_keys, meta = [], [], []
     for i, s in enumerate(subs):
         for j, seq in enumerate(seqs):
-            for tr in range(int(n_trials)):
+            for tr in range(n_trials):
                 wk = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, i), j), tr)
                 k_trial, k_noise = jax.random.split(wk)
                 tps.append(human.draw_trial(k_trial, s, seq, k_max))
                 noise_keys.append(k_noise)
                 meta.append((i, j, tr, len(seq)))
-    return subs, seqs, tps, noise_keys, meta
+    return WorldPlan(subs, seqs, tps, noise_keys, meta)
 
 
-def simulate(subjects, sequences, n_trials: int, *, key, backend: str = "mjx", decimate: int = 10,
-             chunk_size: int = 256, progress: bool | None = None) -> Dataset:
+# ----------------------------------------------------------------------------- simulate
+
+
+def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray, backend: str = "mjx",
+             decimate: int = 10, chunk_size: int = 256, progress: bool | None = None) -> Dataset:
     """Simulate dances of ``subjects`` x ``sequences`` x ``n_trials`` and record the F/T sensor.
 
     Args:
@@ -228,41 +299,68 @@ def simulate(subjects, sequences, n_trials: int, *, key, backend: str = "mjx", d
         progress: show a progress bar (default: when more than one chunk).
 
     Returns:
-        A :class:`danceestim.data.Dataset`.
+        A :class:`danceestim.data.Dataset`, one rollout per world in :func:`plan_worlds`' order.
     """
-    if backend not in ("mjx", "native"):
+    decimate, chunk_size = _check_options(backend, decimate, chunk_size)
+    plan = plan_worlds(subjects, sequences, n_trials, key=key)
+    rate = 1.0 / (float(mj_model().opt.timestep) * decimate)
+    n_blocks = _recorded_length(plan, rate)
+    forces = _run_chunks(plan, n_blocks, decimate, backend=backend, chunk_size=chunk_size, progress=progress)
+    return _dataset(plan, forces, rate, key=key, backend=backend, decimate=decimate)
+
+
+def _check_options(backend: str, decimate: int, chunk_size: int) -> tuple[int, int]:
+    if backend not in BACKENDS:
         raise ValueError(f"backend must be 'mjx' or 'native', got {backend!r}")
-    if int(decimate) != decimate or decimate < 1:
-        raise ValueError(f"decimate must be a positive integer, got {decimate}")
-    if int(chunk_size) != chunk_size or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size}")
-    subs, seqs, tps, noise_keys, meta = plan_worlds(subjects, sequences, n_trials, key)
-    dt = float(mj_model().opt.timestep)
-    rate = 1.0 / (dt * decimate)
-    ends = np.array([float(tp.start_times[-1]) for tp in tps])
+    return check_int("decimate", decimate, lo=1), check_int("chunk_size", chunk_size, lo=1)
+
+
+def _recorded_length(plan: WorldPlan, rate: float) -> int:
+    """Samples every world records: the longest dance plus ``TAIL_S``, rounded up to a multiple
+    of ``BUCKET_S`` (one compiled length for many datasets)."""
+    ends = np.array([float(tp.start_times[-1]) for tp in plan.trials])
     total_s = BUCKET_S * np.ceil((ends.max() + TAIL_S) / BUCKET_S)
-    n_blocks = int(round(total_s * rate))
-    r = len(tps)
-    forces = np.zeros((r, n_blocks, 6), np.float32)
-    chunks = [range(a, min(a + chunk_size, r)) for a in range(0, r, chunk_size)] if backend == "mjx" else [range(i, i + 1) for i in range(r)]
-    show = (len(chunks) > 1) if progress is None else progress
+    return int(round(total_s * rate))
+
+
+def _run_chunks(plan: WorldPlan, n_blocks: int, decimate: int, *, backend: str, chunk_size: int,
+                progress: bool | None) -> Float[np.ndarray, "W F D"]:
+    """Every world's F/T: ``chunk_size`` worlds per compiled MJX call (padded to one width, so
+    one compile), or one native rollout at a time; a progress bar over the chunks."""
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=r, desc=f"simulate ({backend})", unit="dance", disable=not show)
-    for ch in chunks:
-        idx = list(ch)
-        if backend == "mjx":
-            width = min(chunk_size, r)
-            width += (-width) % jax.local_device_count()  # split evenly over host devices
-            pad = idx + [idx[-1]] * (width - len(idx))
-            batch = jax.tree.map(lambda *x: jnp.stack(x), *[tps[i] for i in pad])
-            keys = jnp.stack([noise_keys[i] for i in pad])
-            out = np.asarray(run_worlds(batch, keys, n_blocks, int(decimate)))
-            forces[idx] = out[: len(idx)]
-        else:
-            forces[idx[0]] = _rollout_native(tps[idx[0]], noise_keys[idx[0]], n_blocks=n_blocks, decimate=int(decimate))
-        bar.update(len(idx))
-    bar.close()
+    r = len(plan.trials)
+    forces = np.zeros((r, n_blocks, 6), np.float32)
+    size = chunk_size if backend == "mjx" else 1
+    chunks = [list(range(a, min(a + size, r))) for a in range(0, r, size)]
+    width = min(chunk_size, r)
+    width += (-width) % jax.local_device_count()  # split evenly over host devices
+    show = (len(chunks) > 1) if progress is None else progress
+    with tqdm(total=r, desc=f"simulate ({backend})", unit="dance", disable=not show) as bar:
+        for idx in chunks:
+            if backend == "mjx":
+                pad = idx + [idx[-1]] * (width - len(idx))
+                batch = jax.tree.map(lambda *x: jnp.stack(x), *[plan.trials[i] for i in pad])
+                keys = jnp.stack([plan.noise_keys[i] for i in pad])
+                forces[idx] = np.asarray(run_worlds(batch, keys, n_blocks, decimate))[: len(idx)]
+            else:
+                w = idx[0]
+                forces[w] = _rollout_native(plan.trials[w], plan.noise_keys[w], n_blocks=n_blocks, decimate=decimate)
+            bar.update(len(idx))
+    return forces
+
+
+def _key_words(key: PRNGKeyArray) -> list[int]:
+    """The key's raw words (typed keys unwrapped), for the dataset's metadata."""
+    raw = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    return np.asarray(raw).ravel().tolist()
+
+
+def _dataset(plan: WorldPlan, forces: Float[np.ndarray, "W F D"], rate: float, *, key: PRNGKeyArray, backend: str,
+             decimate: int) -> Dataset:
+    """The recorded dances with their labels: steps, boundaries (in samples) and lengths."""
+    r, n_blocks = forces.shape[:2]
+    seqs, tps, meta = plan.sequences, plan.trials, plan.meta
     k_max = max(len(s) for s in seqs)
     steps = -np.ones((r, k_max), np.int32)
     bounds = -np.ones((r, k_max + 1), np.int32)
@@ -271,12 +369,12 @@ def simulate(subjects, sequences, n_trials: int, *, key, backend: str = "mjx", d
         steps[w, :n] = seqs[j]
         bounds[w, : n + 1] = np.round(np.asarray(tps[w].start_times[: n + 1]) * rate).astype(np.int32)
         n_samples[w] = min(n_blocks, int(bounds[w, n] + round(TAIL_S * rate)))
-    key_data = np.asarray(jax.random.key_data(key)).ravel().tolist() if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else np.asarray(key).ravel().tolist()
+    key_data = _key_words(key)
     return Dataset(
         forces=forces, n_samples=n_samples, steps=steps, boundaries=bounds,
         subject=np.array([m_[0] for m_ in meta], np.int32), trial=np.array([m_[2] for m_ in meta], np.int32),
-        rate_hz=rate, subject_names=tuple(s.name for s in subs), seed=int(key_data[-1]),
-        meta={"backend": backend, "decimate": int(decimate), "sequence": [m_[1] for m_ in meta],
+        rate_hz=rate, subject_names=tuple(s.name for s in plan.subjects), seed=int(key_data[-1]),
+        meta={"backend": backend, "decimate": decimate, "sequence": [m_[1] for m_ in meta],
               "sequences": [list(s) for s in seqs], "key": key_data,
-              "subjects": {s.name: {f: getattr(s, f) for f in human._FIELDS} for s in subs}},
+              "subjects": {s.name: {f: getattr(s, f) for f in human._FIELDS} for s in plan.subjects}},
     )

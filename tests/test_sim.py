@@ -1,24 +1,56 @@
 """The MJX simulation against native MuJoCo, physics sanity, subjects and bad inputs."""
 
 import dataclasses
+import importlib.resources
 
 import jax
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 import sim
 from danceestim import Step
 from danceestim.data import Dataset
 from danceestim.features import extract_windows
-from sim.model import ids, mj_model
+from sim import controller, rollout
+from sim.model import ASSET, Geometry, geometry, ids, mj_model
 
 # MJX runs in float32, native MuJoCo in float64: on a ~300 N signal (the upper body's weight
 # in Fz) float32 round-off accumulated over thousands of steps gave ~1e-3 N here; 2e-2 leaves
 # margin while still catching any modelling difference (those are >= 1 N).
 PARITY_ATOL = 2e-2
 
+# One MJX step against one native mj_step, from the same state: only float32 (MJX) against
+# float64 (MuJoCo) round-off separates them (eps 1.2e-7), nothing accumulates, so MJX's own
+# forward_test tolerance, 1e-5 relative, applies. For the F/T reading it is relative to the
+# reading's magnitude, not to each component's: a component near 0 N inherits the round-off of
+# the ~300 N ones it is rotated and summed from (measured: 3e-5 N off on a 6e-3 N Fy).
+STEP_TOL = 1e-5
+
 SHORT = [["CCL", "NT"]]
+
+
+def test_one_mjx_step_matches_mj_step():
+    """``rollout._mjx_step`` (forward -> sensor_acc -> euler) is ``mujoco.mj_step``: qpos, qvel
+    and the F/T reading after one step from a random state, servo command and push."""
+    m = mj_model()
+    rng = np.random.default_rng(1)
+    d = mujoco.MjData(m)
+    d.qpos[:] = rng.uniform(-1.0, 1.0, m.nq)  # x, y (m), yaw (rad)
+    d.qvel[:] = rng.uniform(-0.5, 0.5, m.nv)
+    d.ctrl[:] = rng.uniform(-0.3, 0.3, m.nu)  # velocity servo commands (some hit the force limit)
+    d.xfrc_applied[ids(m)["upper"]] = rng.uniform(-30.0, 30.0, 6)  # N and N m on the upper body
+    after = jax.jit(rollout._mjx_step)(mjx.put_model(m), mjx.put_data(m, d))
+    mujoco.mj_step(m, d)
+    assert np.abs(d.qvel).max() > 0.1 and np.abs(d.sensordata[:2]).max() > 5.0  # a non-trivial step
+    for name in ("qpos", "qvel"):
+        np.testing.assert_allclose(np.asarray(getattr(after, name)), getattr(d, name), rtol=STEP_TOL, atol=STEP_TOL,
+                                   err_msg=name)
+    for part in (slice(0, 3), slice(3, 6)):  # force (N), torque (N m)
+        want = d.sensordata[part]
+        np.testing.assert_allclose(np.asarray(after.sensordata[part]), want, rtol=0.0,
+                                   atol=STEP_TOL * np.abs(want).max(), err_msg=f"sensordata[{part}]")
 
 
 def test_mjx_matches_native_mj_step():
@@ -31,6 +63,7 @@ def test_mjx_matches_native_mj_step():
     assert np.abs(a.forces[0, :n, :2]).max() > 5.0  # the lead is really there
 
 
+@pytest.mark.slow
 def test_determinism_per_seed():
     a = sim.simulate(["A", "C"], SHORT, 2, key=jax.random.key(7))
     b = sim.simulate(["A", "C"], SHORT, 2, key=jax.random.key(7))
@@ -67,6 +100,7 @@ def _windows(ds, prev, nxt, t_effective=0.4, n_segments=4):
                            n_segments=n_segments, rate_hz=ds.rate_hz)
 
 
+@pytest.mark.slow
 def test_leads_differ_and_novice_varies_more():
     seqs = [["CCL", "CCR", "CCL"], ["CCL", "CCR", "RT"]]
     ds = sim.simulate(["A", "C"], seqs, 8, key=jax.random.key(11))
@@ -114,6 +148,7 @@ def test_bad_inputs():
         sim.simulate(["A"], SHORT, 1, key=key, backend="gpu")
 
 
+@pytest.mark.slow
 def test_dataset_save_load_round_trip(tmp_path):
     ds = sim.simulate(["A"], SHORT, 2, key=jax.random.key(5))
     ds.save(tmp_path / "d.npz")
@@ -122,3 +157,60 @@ def test_dataset_save_load_round_trip(tmp_path):
     np.testing.assert_array_equal(back.boundaries, ds.boundaries)
     assert back.subject_names == ds.subject_names and back.rate_hz == ds.rate_hz and back.meta == ds.meta
     assert len(back.transitions()) == 2
+
+
+def _edited_mjcf(**edits: tuple[str, str]) -> str:
+    xml = importlib.resources.files("sim").joinpath("assets", ASSET).read_text()
+    for old, new in edits.values():
+        assert xml.count(old) == 1, old
+        xml = xml.replace(old, new)
+    return xml
+
+
+def test_default_geometry_is_the_mjcf():
+    """The packaged model: hold site 0.20 m in front, 0.15 + 0.45 + 0.80 m high; the torso's
+    centre 0.15 + 0.45 + 0.65 m high; the arms' rotational lever (0.2 m)^2."""
+    g = geometry()
+    np.testing.assert_allclose([g.hold_offset, g.hold_height, g.upper_com_height, g.rot_stiffness_arm],
+                               [0.20, 1.40, 1.25, 0.04], rtol=1e-12)
+    assert geometry() is g  # computed once
+
+
+def test_geometry_follows_the_mjcf():
+    """Move the hold site and the torso in the MJCF: the geometry read from the compiled model
+    follows, and the controller with it acts at the edited model's own hold site and upper-body
+    centre of mass (as MuJoCo places them)."""
+    xml = _edited_mjcf(hold=('<site name="hold" pos="0.20 0 0.80"', '<site name="hold" pos="0.30 0 0.70"'),
+                       torso=('fromto="0 0 0.20 0 0 1.10"', 'fromto="0 0 0.10 0 0 0.90"'))
+    m = mujoco.MjModel.from_xml_string(xml)
+    g = Geometry.from_model(m)
+    np.testing.assert_allclose([g.hold_offset, g.hold_height, g.upper_com_height, g.rot_stiffness_arm],
+                               [0.30, 1.30, 1.10, 0.09], rtol=1e-12)
+    assert g != geometry()
+
+    pose, vel = np.array([0.3, -0.2, 0.7]), np.array([0.1, 0.05, -0.3])
+    hand_pose, hand_vel = pose + np.array([0.04, -0.03, 0.1]), vel + np.array([0.02, 0.01, 0.2])
+    k, c = 1500.0, 120.0
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = pose, vel
+    mujoco.mj_forward(m, d)
+    hold = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "hold")]
+    com = d.xipos[ids(m)["upper"]]
+    np.testing.assert_allclose(controller.hold_point(np, g, pose), hold[:2], atol=1e-12)
+    w = controller.coupling_wrench(np, g, hand_pose, hand_vel, pose, vel, k, c, com)
+    tau_hands = g.rot_stiffness_arm * (k * (hand_pose[2] - pose[2]) + c * (hand_vel[2] - vel[2]))
+    assert w[2] == 0.0 and np.abs(w[:2]).max() > 10.0
+    # xfrc_applied acts at the centre of mass: the hold-site force's moment about it
+    np.testing.assert_allclose(w[3:], np.cross(hold - com, w[:3]) + [0.0, 0.0, tau_hands], atol=1e-9)
+    # the rollout's control puts the centre of mass where MuJoCo has it
+    wrench, _ = rollout._control(np, g, hand_pose, hand_vel, pose, vel, pose, vel, np.zeros(6), k, c)
+    np.testing.assert_allclose(wrench, w, atol=1e-9)
+
+
+def test_geometry_refuses_what_the_controller_cannot_model():
+    off_axis = _edited_mjcf(hold=('<site name="hold" pos="0.20 0 0.80"', '<site name="hold" pos="0.20 0.05 0.80"'))
+    with pytest.raises(ValueError, match="hold site"):
+        Geometry.from_model(mujoco.MjModel.from_xml_string(off_axis))
+    no_site = _edited_mjcf(hold=('<site name="hold"', '<site name="grip"'))
+    with pytest.raises(ValueError, match="no site named 'hold'"):
+        Geometry.from_model(mujoco.MjModel.from_xml_string(no_site))
