@@ -1,12 +1,13 @@
 """Package-private kernels of the engine (siblings import this module, never its names).
 
-Forward-backward for one left-to-right GMM-HMM and one sequence, in log space, time in
-``lax.scan``; the E-step statistics Baum-Welch needs; host-side validation of the public
-entry points and the batching prologue (nested ``vmap`` broadcasting, see ``_batch``).
+The forward algorithm for one left-to-right GMM-HMM and one sequence in log space (scoring:
+:func:`filter_one`), the scaled forward-backward E-step (training and posteriors:
+:func:`estep`), time in ``lax.scan``; host-side validation of the public entry points and the
+batching prologue (nested ``vmap`` broadcasting, see ``_batch``).
 
 The transition step is banded: with ``max_jump = J`` only ``J + 1`` diagonals are non-zero
 (paper eq. 9), so one step costs ``N (J+1)`` instead of ``N^2``. Padding frames (``t >=
-length``) are no-ops in both recursions.
+length``) are no-ops in every recursion.
 """
 
 from __future__ import annotations
@@ -32,14 +33,6 @@ def _shift_right(x: jax.Array, d: int) -> jax.Array:
     return jnp.concatenate([pad, x[:-d]])
 
 
-def _shift_left(x: jax.Array, d: int) -> jax.Array:
-    """``y[i] = x[i + d]``, ``-inf`` where ``i + d >= N``."""
-    if d == 0:
-        return x
-    pad = jnp.full((d,), -jnp.inf, x.dtype)
-    return jnp.concatenate([x[d:], pad])
-
-
 def _band_into(band: jax.Array) -> jax.Array:
     """``[J+1, N]`` with entry ``[d, j] = log a_{j-d, j}`` (``-inf`` for ``j < d``)."""
     return jnp.stack([_shift_right(band[:, d], d) for d in range(band.shape[-1])])
@@ -57,14 +50,6 @@ def banded_predict(log_alpha: jax.Array, into: jax.Array) -> jax.Array:
     return lse_leading([padded[width - 1 - d: width - 1 - d + n] + into[d] for d in range(width)])
 
 
-def banded_backstep(log_beta_ll: jax.Array, band: jax.Array) -> jax.Array:
-    """``log sum_j a_ij (b_j beta_j)`` for a banded ``a``: ``[N] -> [N]``."""
-    width = band.shape[-1]
-    n = log_beta_ll.shape[-1]
-    padded = jnp.concatenate([log_beta_ll, jnp.full((width - 1,), -jnp.inf, log_beta_ll.dtype)])
-    return lse_leading([band[:, d] + padded[d: d + n] for d in range(width)])
-
-
 def forward(prep: Prepared, log_b: jax.Array, length) -> jax.Array:
     """Unnormalised log forward variables ``log alpha_t(i)``, ``[T, N]``; frozen past length."""
     t_max = log_b.shape[0]
@@ -79,21 +64,6 @@ def forward(prep: Prepared, log_b: jax.Array, length) -> jax.Array:
 
     _, rest = lax.scan(step, first, (log_b[1:], jnp.arange(1, t_max)))
     return jnp.concatenate([first[None], rest])
-
-
-def backward(prep: Prepared, log_b: jax.Array, length) -> jax.Array:
-    """Log backward variables ``log beta_t(i)``, ``[T, N]``; zero (log 1) from ``length - 1`` on."""
-    t_max, n = log_b.shape
-    last = jnp.zeros((n,), log_b.dtype)
-
-    def step(log_beta_next, inputs):
-        ll_next, t = inputs
-        new = banded_backstep(ll_next + log_beta_next, prep.band)
-        new = jnp.where(t < length - 1, new, 0.0)
-        return new, new
-
-    _, rest = lax.scan(step, last, (log_b[1:], jnp.arange(t_max - 1)), reverse=True)
-    return jnp.concatenate([rest, last[None]])
 
 
 def valid_frames(obs, length):
@@ -113,32 +83,68 @@ def filter_one(params: HMMParams, obs: jax.Array, length) -> tuple[jax.Array, ja
     return ll, final - ll
 
 
-def posteriors_band(params: HMMParams, obs: jax.Array, length):
-    """E-step for one sequence: loglik, gamma [T,N], mixture resp [T,N,M], band counts [N,J+1]."""
+def estep(params: HMMParams, obs: jax.Array, length):
+    """E-step statistics of one sequence by the *scaled* forward-backward algorithm.
+
+    Returns ``(log P(O), gamma [T, N], mixture responsibilities [T, N, M], expected
+    transition counts [N, N])``, zero on padding frames.
+
+    Probabilities, not logs: each forward step is a matmul with the ``[N, N]`` transition
+    matrix and one ``exp`` per state, normalised to sum one (the scale ``c_t``); ``log P(O) =
+    sum_t log c_t + m_t``. The emissions of step t are taken relative to ``m_t``, the largest
+    log-emission among the states the chain can be in (``pred > 0``), so the best reachable
+    term is exactly 1 and ``c_t >= 1``-ish: no step can underflow to 0 or divide by 0, however
+    far the data lie from the model. A state whose emission is more than ~87 nats (float32)
+    below the best reachable one gets responsibility exactly 0 instead of ``e^-87``: nothing a
+    training statistic can see. Several times faster than log-space recursions (no
+    logsumexp per band entry); scoring keeps the log-space forward (:func:`filter_one`), where
+    tiny final-state posteriors matter to eq. 13.
+    """
     prep = prepare(params)
     obs = valid_frames(obs.astype(params.means.dtype), length)
-    log_cb = jnp.moveaxis(component_log_probs(prep, obs), 0, -1)  # [T, N, M]
-    log_b = lse_leading(jnp.moveaxis(log_cb, -1, 0))
-    log_alpha = forward(prep, log_b, length)
-    log_beta = backward(prep, log_b, length)
-    ll = logsumexp(log_alpha[-1])
-    t_max = obs.shape[0]
-    valid_t = jnp.arange(t_max) < length
-    log_gamma = log_alpha + log_beta - ll
-    gamma = jnp.where(valid_t[:, None], jnp.exp(log_gamma), 0.0)
-    # Within-state component responsibilities; states with log_b = -inf give zeros.
-    safe_b = jnp.where(jnp.isfinite(log_b), log_b, 0.0)
-    within = jnp.where(jnp.isfinite(log_b)[..., None], jnp.exp(log_cb - safe_b[..., None]), 0.0)
-    mixture = gamma[..., None] * within
-    # Transition counts on the band: xi_t(i, i+d) for t + 1 < length.
-    width = prep.band.shape[-1]
-    nxt = log_b[1:] + log_beta[1:]  # [T-1, N]
-    log_xi = jnp.stack(
-        [log_alpha[:-1] + prep.band[None, :, d] + jax.vmap(_shift_left, (0, None))(nxt, d) for d in range(width)],
-        axis=-1,
-    ) - ll  # [T-1, N, J+1]
-    valid_pair = (jnp.arange(1, t_max) < length)[:, None, None]
-    counts = jnp.sum(jnp.where(valid_pair, jnp.exp(log_xi), 0.0), axis=0)
+    log_cb = component_log_probs(prep, obs)  # [M, T, N]
+    log_b = lse_leading(log_cb)  # [T, N]
+    t_max, n = log_b.shape
+    valid = jnp.arange(t_max) < length
+    trans = jnp.exp(params.log_trans)  # [N, N], exactly 0 outside the band
+    zero = jnp.zeros((), log_b.dtype)
+
+    def scaled(pred, lb):
+        reach = pred > 0
+        m = jnp.max(jnp.where(reach, lb, -jnp.inf))
+        b = jnp.where(reach, jnp.exp(lb - jnp.where(jnp.isfinite(m), m, zero)), zero)
+        new = pred * b
+        c = jnp.sum(new)
+        return new / c, b, c, m
+
+    a0, b0, c0, m0 = scaled(jnp.exp(params.log_init), log_b[0])
+
+    def fstep(a, inputs):
+        lb, ok = inputs
+        new, b, c, m = scaled(a @ trans, lb)
+        one = jnp.ones((), c.dtype)
+        return jnp.where(ok, new, a), (jnp.where(ok, new, a), jnp.where(ok, b, one), jnp.where(ok, c, one),
+                                        jnp.where(ok, m, zero))
+
+    _, (alphas, bs, cs, ms) = lax.scan(fstep, a0, (log_b[1:], valid[1:]))
+    alpha = jnp.concatenate([a0[None], alphas])
+    b = jnp.concatenate([b0[None], bs])
+    c = jnp.concatenate([c0[None], cs])
+    ll = jnp.sum(jnp.log(c) + jnp.concatenate([m0[None], ms]))
+
+    def bstep(beta, inputs):
+        b1, c1, ok = inputs
+        new = (trans @ (b1 * beta)) / c1
+        return jnp.where(ok, new, beta), jnp.where(ok, new, beta)
+
+    last = jnp.ones((n,), log_b.dtype)
+    _, betas = lax.scan(bstep, last, (b[1:], c[1:], valid[1:]), reverse=True)
+    beta = jnp.concatenate([betas, last[None]])
+    gamma = jnp.where(valid[:, None], alpha * beta, zero)
+    within = jnp.moveaxis(jax.nn.softmax(jnp.where(jnp.isfinite(log_b)[None], log_cb, 0.0), axis=0), 0, -1)
+    mixture = gamma[..., None] * within  # [T, N, M]
+    xi = alpha[:-1, :, None] * trans[None] * ((b[1:] * beta[1:]) / c[1:, None])[:, None, :]
+    counts = jnp.sum(jnp.where(valid[1:, None, None], xi, zero), axis=0)
     return ll, gamma, mixture, counts
 
 

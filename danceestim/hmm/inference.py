@@ -16,7 +16,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, Shaped
 
 from danceestim.hmm import _checks, _kernels
-from danceestim.hmm.emissions import band_to_dense
 from danceestim.hmm.params import HMMParams
 from danceestim.shapes import ArrayLike
 
@@ -67,8 +66,7 @@ class Posteriors(NamedTuple):
 
 
 def _posteriors_one(params: HMMParams, obs, length) -> Posteriors:
-    ll, gamma, mixture, counts = _kernels.posteriors_band(params, obs, length)
-    return Posteriors(ll, gamma, mixture, band_to_dense(counts, fill=0.0))
+    return Posteriors(*_kernels.estep(params, obs, length))
 
 
 # --------------------------------------------------------------------------- public API

@@ -31,10 +31,31 @@ from jaxtyping import Array, Float, Shaped
 from danceestim.hmm import _kernels
 from danceestim.shapes import ArrayLike
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, floor_covariance, safe_log
-from danceestim.hmm.emissions import band_to_dense, log_trans_band
 from danceestim.hmm.params import HMMParams
 
 __all__ = ["baum_welch"]
+
+_UNROLL_MAX_D = 8  # up to this D the scatter matrix is D (D + 1) / 2 fused reductions
+
+
+def _weighted_scatter(w, diff):
+    """``sum_{v,t} w[v,t,n,m] diff[v,t,n,m,i] diff[v,t,n,m,j]`` ``[N, M, D, D]``.
+
+    For small D each lower-triangle entry is one fused multiply-reduce over the frames, which
+    XLA vectorises across states and components; a batched matmul of [D, VT] x [VT, D] blocks
+    is far slower for these sizes. Exactly symmetric by construction.
+    """
+    d = diff.shape[-1]
+    if d > _UNROLL_MAX_D:
+        return jnp.einsum("vtnm,vtnmi,vtnmj->nmij", w, diff, diff)
+    entry = {}
+    for i in range(d):
+        wi = w * diff[..., i]
+        for j in range(i + 1):
+            entry[i, j] = jnp.sum(wi * diff[..., j], axis=(0, 1))  # [N, M]
+    rows = [jnp.stack([entry[max(i, j), min(i, j)] for j in range(d)], axis=-1) for i in range(d)]
+    return jnp.stack(rows, axis=-2)
+
 
 def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_floor) -> HMMParams:
     """Exact constrained M-step from the summed sufficient statistics of V sequences."""
@@ -44,18 +65,17 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
     # Initial distribution: mean posterior of the first frame.
     log_init = safe_log(jnp.sum(gamma[:, 0], axis=0) / v)
     log_init = jnp.where(jnp.isfinite(params.log_init), log_init, -jnp.inf)
-    # Transitions on the band; rows with no mass keep their old values.
-    band_old = log_trans_band(params.log_trans, params.max_jump)
-    tot = jnp.sum(counts, axis=0)  # [N, J+1]
+    # Transitions on the band; rows with no mass keep their old values; the support (the band,
+    # and entries that reached exactly 0) is kept exactly.
+    allowed = jnp.isfinite(params.log_trans)
+    tot = jnp.sum(jnp.where(allowed, counts, 0.0), axis=0)  # [N, N]
     row = jnp.sum(tot, axis=-1, keepdims=True)
-    allowed = jnp.isfinite(band_old)
-    band_new = safe_log(tot) - jnp.log(jnp.where(row > 0, row, 1.0))
+    new_trans = safe_log(tot) - jnp.log(jnp.where(row > 0, row, 1.0))
     # A row with one allowed successor (the final state's self-loop) is exactly log 1 = 0:
     # XLA's fused log may round log(x) - log(x) to an ulp off zero.
     lone = jnp.sum(allowed, axis=-1, keepdims=True) == 1
-    band_new = jnp.where(allowed, jnp.where(lone, 0.0, band_new), -jnp.inf)
-    band = jnp.where(row > 0, band_new, band_old)
-    log_trans = band_to_dense(band)
+    new_trans = jnp.where(allowed, jnp.where(lone, 0.0, new_trans), -jnp.inf)
+    log_trans = jnp.where(row > 0, new_trans, params.log_trans)
     # Mixture weights.
     nk = jnp.sum(mixture, axis=(0, 1))  # [N, M]
     occ = jnp.sum(nk, axis=-1, keepdims=True)  # [N, 1]
@@ -68,7 +88,7 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
     means = jnp.where(alive[..., None], sx / denom, params.means)
     diff = obs[:, :, None, None, :] - means[None, None]  # [V, T, N, M, D]
     diff = jnp.where(mask[:, :, None, None, None], diff, 0.0)
-    sxx = jnp.einsum("vtnm,vtnmi,vtnmj->nmij", mixture, diff, diff)
+    sxx = _weighted_scatter(mixture, diff)
     cov_old = params.chol @ jnp.swapaxes(params.chol, -1, -2)
     cov = jnp.where(alive[..., None, None], sxx / denom[..., None], cov_old)
     cov = floor_covariance(cov, scale, cov_floor)
@@ -84,7 +104,7 @@ def _em_one(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
     """EM on one model with one training set ``obs [V, T, D]``; returns (params, loglik [n_iter])."""
     dtype = params.means.dtype
     obs, lengths, mask, scale = _kernels.training_frames(obs.astype(dtype), lengths)
-    estep = jax.vmap(_kernels.posteriors_band, in_axes=(None, 0, 0))
+    estep = jax.vmap(_kernels.estep, in_axes=(None, 0, 0))
     cov_floor = jnp.asarray(cov_floor, dtype)
     tol = jnp.asarray(-jnp.inf if tol is None else tol, dtype)
 
