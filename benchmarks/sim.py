@@ -34,18 +34,18 @@ from mujoco import rollout as mj_rollout
 
 from danceestim import PAPER_SEQUENCES
 from sim import rollout as ro
-from sim.model import mj_model, mjx_model
+from sim.model import geometry, mj_model, mjx_model
 
 
 def bench_mjx(batch, steps, repeats, decimate=10):
-    _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, jax.random.key(0))
+    _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, key=jax.random.key(0))
     tp = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tps[0])
     ks = jax.random.split(keys[0], batch)
     m = mjx_model()
     n_blocks = steps // decimate
     # single device, one jit(vmap) (compile timed by lower().compile())
     t0 = time.perf_counter()
-    compiled = ro._rollout_batch.lower(m, tp, ks, n_blocks, decimate).compile()
+    compiled = ro._rollout_batch.lower(m, tp, ks, n_blocks, decimate, geometry()).compile()
     compile_1 = time.perf_counter() - t0
     run_1 = _common.median_seconds(lambda: compiled(m, tp, ks), repeats)
     # all host devices (shard_map + lax.map groups), as sim.simulate runs it
@@ -72,7 +72,7 @@ def bench_rollout(batch, steps, repeats, nthread=2):
 
 
 def bench_native(steps, repeats):
-    _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, jax.random.key(0))
+    _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, key=jax.random.key(0))
     return _common.median_seconds(lambda: ro._rollout_native(tps[0], keys[0], n_blocks=steps // 10, decimate=10), repeats)
 
 
