@@ -14,18 +14,114 @@ system error during the run (disk full ...) exits with status 1.
 
 from __future__ import annotations
 
+import _thread
+import contextlib
 import os
+import signal
 import sys
+import threading
 
-from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
 
-configure_xla(host_devices=min(os.cpu_count() or 1, 8))
+class _Terminated(BaseException):
+    """SIGTERM, turned into an exception so the run releases its lock and says what it saved."""
+
+
+class _Interrupts:
+    """Ctrl-C (SIGINT) and SIGTERM during a run: raised as exceptions (KeyboardInterrupt,
+    :class:`_Terminated`) that unwind the run (lock released, files whole) to a one-line report.
+
+    Python can lose such an exception: raised inside a garbage-collector callback (JAX has one,
+    run often while modules import) it is printed and ignored, and some imports swallow it. So
+    the signal is also remembered: a lost one is delivered again from a helper thread; while
+    heavy modules import it is only remembered (:meth:`deferred`) and raised afterwards. A
+    signal ignored by the parent process (``nohup``, ``&`` without job control) stays ignored.
+    """
+
+    def __init__(self):
+        self.pending: int | None = None
+        self.saved = None
+        self.deferring = False
+
+    @staticmethod
+    def _exc(signum: int) -> BaseException:
+        return _Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+    def _on_signal(self, signum, frame):
+        self.pending = signum
+        if not self.deferring:
+            raise self._exc(signum)
+
+    @contextlib.contextmanager
+    def deferred(self):
+        """Only remember a signal while heavy modules import (an exception raised inside a C
+        extension's initialisation can abort the process), then raise it."""
+        self.deferring = True
+        try:
+            yield
+        finally:
+            self.deferring = False
+        self.check()
+
+    def _unraisable(self, previous):
+        def hook(hook_args) -> None:
+            if hook_args.exc_type is not None and issubclass(hook_args.exc_type, (KeyboardInterrupt, _Terminated)):
+                signum = self.pending if self.pending is not None else signal.SIGINT
+                threading.Timer(0.01, _thread.interrupt_main, (signum,)).start()
+                return
+            previous(hook_args)
+
+        return hook
+
+    def install(self) -> bool:
+        if self.saved is not None or threading.current_thread() is not threading.main_thread():
+            return False
+        self.saved = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM), sys.unraisablehook)
+        if self.saved[0] is signal.default_int_handler:
+            signal.signal(signal.SIGINT, self._on_signal)
+        if self.saved[1] in (signal.SIG_DFL, None):
+            signal.signal(signal.SIGTERM, self._on_signal)
+        sys.unraisablehook = self._unraisable(sys.unraisablehook)
+        return True
+
+    def restore(self) -> None:
+        if self.saved is None:
+            return
+        old_int, old_term, old_hook = self.saved
+        sys.unraisablehook = old_hook
+        signal.signal(signal.SIGINT, old_int if old_int is not None else signal.default_int_handler)
+        signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
+        self.saved, self.pending = None, None
+
+    def check(self) -> None:
+        """Raise a signal that arrived but was lost on the way."""
+        if self.pending is not None:
+            raise self._exc(self.pending)
+
+
+_INTERRUPTS = _Interrupts()
+
+# Run as a program (``python -m experiments.cli`` or the ``danceestim`` script), the handlers are
+# in place before the heavy modules below import: a Ctrl-C then is one line too.
+_PROGRAM = __name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "") == "danceestim"
+if _PROGRAM:
+    _INTERRUPTS.install()
+try:
+    with _INTERRUPTS.deferred() if _PROGRAM else contextlib.nullcontext():
+        from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
+
+        configure_xla(host_devices=min(os.cpu_count() or 1, 8))
+except (KeyboardInterrupt, _Terminated):
+    if not _PROGRAM:
+        raise
+    import shlex
+
+    print("interrupted while starting: nothing saved yet; resume with: danceestim " + shlex.join(sys.argv[1:]),
+          file=sys.stderr, flush=True)
+    sys.exit(143 if _INTERRUPTS.pending == signal.SIGTERM else 130)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
 import shlex  # noqa: E402
-import signal  # noqa: E402
-import threading  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -50,26 +146,15 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-class _Terminated(BaseException):
-    """SIGTERM, turned into an exception so the run releases its lock and says what it saved."""
+def _close_progress_bars() -> None:
+    """Finish any progress bar a stopped run left open, so the last line is ours."""
+    try:
+        from tqdm import tqdm
 
-
-def _on_sigterm(signum, frame):
-    raise _Terminated()
-
-
-def _redeliver_swallowed_interrupts(previous):
-    """A ``sys.unraisablehook`` for the run: a Ctrl-C (or SIGTERM) that lands inside a garbage
-    collector callback (JAX has one) is printed and ignored by Python, and the run would go on.
-    This delivers it again instead, so it raises in the run's own code."""
-
-    def hook(hook_args) -> None:
-        if hook_args.exc_type is not None and issubclass(hook_args.exc_type, (KeyboardInterrupt, _Terminated)):
-            signal.raise_signal(signal.SIGTERM if issubclass(hook_args.exc_type, _Terminated) else signal.SIGINT)
-            return
-        previous(hook_args)
-
-    return hook
+        for bar in list(getattr(tqdm, "_instances", ())):
+            bar.close()
+    except Exception:  # noqa: BLE001 -- cosmetic only
+        pass
 
 
 def _error(command: str, msg) -> None:
@@ -98,8 +183,29 @@ def main(argv=None) -> int:
 
         demo.main(["--out", args.out])
         return 0
+    resume = "danceestim " + shlex.join([a for a in argv if a != "--fresh"])
+    installed = _INTERRUPTS.install()  # in-process callers (tests) get the handlers for the run only
+    cfg = None
+    try:
+        return _main(args, resume)
+    except (KeyboardInterrupt, _Terminated) as exc:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C while reporting: no traceback
+        _close_progress_bars()
+        what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+        cfg = getattr(exc, "config", cfg)
+        note = _saved_note(args.command, cfg, args.out) if cfg is not None else f"nothing saved yet in {args.out}"
+        print(f"{what}: {note}; resume with: {resume}", file=sys.stderr, flush=True)
+        return 143 if isinstance(exc, _Terminated) else 130
+    finally:
+        if installed:
+            _INTERRUPTS.restore()
+        _INTERRUPTS.pending = None
 
-    from experiments import configs
+
+def _main(args, resume: str) -> int:
+    with _INTERRUPTS.deferred():
+        from experiments import configs
 
     base = configs.default_config() if args.command == "paper" else configs.default_sweep_config()
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
@@ -111,41 +217,27 @@ def main(argv=None) -> int:
     if args.show_config:
         print(json.dumps(configs.to_dict(cfg), indent=2))
         return 0
-    resume = "danceestim " + shlex.join([a for a in argv if a != "--fresh"])
-    in_main = threading.current_thread() is threading.main_thread()
-    old_int = signal.getsignal(signal.SIGINT)
-    old_term = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
-    old_hook = sys.unraisablehook
-    sys.unraisablehook = _redeliver_swallowed_interrupts(old_hook)
     progress = not args.no_progress
     try:
         if args.command == "paper":
-            from experiments import paper
-
+            with _INTERRUPTS.deferred():
+                from experiments import paper
             res = paper.run_paper(cfg, args.out, progress=progress, fresh=args.fresh)
             paper.print_summary(res)
         else:
-            from experiments import sweep
-
+            with _INTERRUPTS.deferred():
+                from experiments import sweep
             summary = sweep.run_sweep(cfg, args.out, progress=progress, fresh=args.fresh)
             print(json.dumps(summary, indent=2))
     except (KeyboardInterrupt, _Terminated) as exc:
-        if in_main:  # a second Ctrl-C while reporting must not print a traceback
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
-        print(f"{what}: {_saved_note(args.command, cfg, args.out)}; resume with: {resume}", file=sys.stderr, flush=True)
-        return 143 if isinstance(exc, _Terminated) else 130
+        exc.config = cfg  # for the report of what was saved
+        raise
     except ValueError as exc:  # bad input, or the folder is in use / holds another run (RunError)
         _error(args.command, exc)
         return 2
     except OSError as exc:  # the file system failed during the run; what was saved stays valid
         _error(args.command, f"{exc}; what was saved is kept, resume with: {resume}")
         return 1
-    finally:
-        sys.unraisablehook = old_hook
-        if in_main:
-            signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
-            signal.signal(signal.SIGINT, old_int if old_int is not None else signal.default_int_handler)
     print(f"results in {args.out}")
     return 0
 

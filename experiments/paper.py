@@ -106,6 +106,7 @@ def simulate_split(cfg: PaperConfig, progress: bool, out: pathlib.Path | None = 
 def _prepare(cfg: PaperConfig, folder: pathlib.Path, display: str, fresh: bool) -> dict:
     runs.clean_temp_files(folder, OUTPUTS + (runs.RECORD_NAME,))
     if fresh:
+        runs.check_kind(folder, KIND, display=display)
         runs.remove_outputs(folder, OUTPUTS)
     arts = artefacts(cfg)
     runs.check_folder(folder, KIND, arts.values(), display=display, verify=_verifiers())

@@ -340,6 +340,16 @@ def stale_error(display: str, old: Mapping[str, Any], new: Mapping[str, Any]) ->
     return RunError(f"{display} holds a run with {before}; this run has {now}: {_FRESH_HINT}")
 
 
+def check_kind(folder: pathlib.Path, kind: str, *, display: str) -> dict | None:
+    """Refuse a folder whose ``run.json`` is of another command (``--fresh`` would only clear
+    this command's outputs there, leaving the other's beside them); returns the record."""
+    rec = read_record(folder)
+    if rec is not None and rec.get("kind") != kind:
+        raise RunError(f"{display} holds a danceestim {rec.get('kind')} run; this is a {kind} run: "
+                       "choose another --out")
+    return rec
+
+
 def check_folder(folder: pathlib.Path, kind: str, artefacts: Iterable[Artefact], *, display: str,
                  verify: Mapping[str, Any] | None = None) -> dict | None:
     """Refuse (RunError) if the folder holds outputs of another run; returns the old record.
@@ -351,9 +361,7 @@ def check_folder(folder: pathlib.Path, kind: str, artefacts: Iterable[Artefact],
     the message lists what differs between ``run.json``'s record and the current run.
     """
     verify = dict(verify or {})
-    rec = read_record(folder)
-    if rec is not None and rec.get("kind") != kind:
-        raise RunError(f"{display} holds a danceestim {rec.get('kind')} run; this is a {kind} run: {_FRESH_HINT}")
+    rec = check_kind(folder, kind, display=display)
     stamp = lambda r: {"format": r.get("format"), "danceestim": r.get("danceestim")}  # noqa: E731
     old_parts: dict[str, Any] = {}
     new_parts: dict[str, Any] = {}

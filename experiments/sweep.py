@@ -259,6 +259,7 @@ def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool) 
     current grid does not have, record the run (``run.json``, ``config.json``)."""
     runs.clean_temp_files(folder, OUTPUTS + (runs.RECORD_NAME,))
     if fresh:
+        runs.check_kind(folder, KIND, display=display)
         runs.remove_outputs(folder, OUTPUTS)
     arts = artefacts(cfg)
     rec = runs.check_folder(folder, KIND, arts.values(), display=display, verify=_verifiers(cfg))

@@ -159,6 +159,20 @@ def test_ctrl_c_one_line_exit_130_and_resume(env, reference, tmp_path, capsys):
     _assert_same_results(out, reference)
 
 
+def test_interrupt_while_starting_is_one_line_too(env, tmp_path):
+    """Ctrl-C (or SIGTERM) while the modules still import: one line, status 130 (143), no traceback,
+    and never lost (a KeyboardInterrupt raised in a gc callback or a C extension's import)."""
+    out = tmp_path / "sweep"
+    for delay, sig, status in ((0.3, signal.SIGINT, 130), (1.0, signal.SIGINT, 130), (0.6, signal.SIGTERM, 143)):
+        proc = _start(env, ["sweep", "--out", out] + MINI)
+        time.sleep(delay)
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=TIMEOUT)
+        assert proc.returncode == status, stderr
+        assert "nothing saved yet" in _one_line(stderr) and "resume with: danceestim sweep" in stderr
+    assert not (out / "train.npz").exists()
+
+
 @pytest.mark.slow
 def test_stale_run_refused_then_fresh(env, reference, tmp_path, capsys):
     # the reported case: a run that died half-way (seed 7, 3 trials) left a dance cache behind
@@ -385,8 +399,9 @@ def test_paper_folder_refuses_other_config_and_fresh_clears_it(tmp_path, capsys,
     assert cli.main(["paper", "--out", str(out), "--seed", "4", "--no-progress"]) == 2
     err = _one_line(capsys.readouterr().err)
     assert f"{out} holds a run with seed=3; this run has seed=4" in err and "--fresh" in err
-    assert cli.main(["sweep", "--out", str(out), "--no-progress"]) == 2
-    assert "holds a danceestim paper run; this is a sweep run" in _one_line(capsys.readouterr().err)
+    for fresh in ([], ["--fresh"]):  # --fresh clears only a sweep's outputs: refused as well
+        assert cli.main(["sweep", "--out", str(out), "--no-progress"] + fresh) == 2
+        assert "holds a danceestim paper run; this is a sweep run" in _one_line(capsys.readouterr().err)
     assert _snapshot(out) == before
     # the same config resumes (runs again); --fresh with another one starts over
     seen = []
