@@ -33,8 +33,9 @@ from typing import Any, Iterable, Mapping
 
 from danceestim import files
 
-__all__ = ["RUN_FORMAT", "RunError", "FolderBusy", "Artefact", "RunLock", "check_writable", "check_folder",
-           "write_record", "digest", "fingerprint", "flatten", "remove_outputs", "clean_temp_files"]
+__all__ = ["RUN_FORMAT", "LOCK_NAME", "RECORD_NAME", "RunError", "FolderBusy", "Artefact", "RunLock", "check_writable",
+           "check_kind", "check_folder", "read_record", "write_record", "digest", "fingerprint", "row_fingerprint",
+           "flatten", "matching", "remove_outputs", "clean_temp_files", "dataset_fingerprint", "cached_dataset"]
 
 RUN_FORMAT = 1  # of run.json, the fingerprints and the result files' layout
 LOCK_NAME = "run.lock"
@@ -93,7 +94,7 @@ class Artefact:
         return fingerprint(self.kind, self.name, self.parts)
 
     def present(self, folder: pathlib.Path) -> list[pathlib.Path]:
-        return _matching(folder, self.files)
+        return matching(folder, self.files)
 
 
 def fingerprint(kind: str, name: str, parts: Mapping[str, Any]) -> str:
@@ -106,7 +107,8 @@ def row_fingerprint(artefact_fp: str, coords: Iterable) -> str:
     return digest([artefact_fp, list(coords)])
 
 
-def _matching(folder: pathlib.Path, patterns: Iterable[str]) -> list[pathlib.Path]:
+def matching(folder: pathlib.Path, patterns: Iterable[str]) -> list[pathlib.Path]:
+    """The regular files in ``folder`` whose names match one of the glob ``patterns``."""
     try:
         names = sorted(os.listdir(folder))
     except FileNotFoundError:
@@ -303,7 +305,7 @@ def clean_temp_files(folder: pathlib.Path, patterns: Iterable[str]) -> None:
 
 def remove_outputs(folder: pathlib.Path, patterns: Iterable[str]) -> None:
     """``--fresh``: delete this kind of run's outputs (never any other file in the folder)."""
-    for p in _matching(folder, tuple(patterns) + (RECORD_NAME,)):
+    for p in matching(folder, tuple(patterns) + (RECORD_NAME,)):
         p.unlink()
     files.fsync_dir(folder)
 

@@ -277,7 +277,7 @@ def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool) 
             files.write_csv(cells_path, kept, CELL_FIELDS)
     grid = grid_of(cfg)
     if rec is not None and rec.get("grid") != grid:  # summary and figures of the old grid
-        for p in runs._matching(folder, FIGURES + ("summary.json",)):
+        for p in runs.matching(folder, FIGURES + ("summary.json",)):
             p.unlink()
     runs.write_record(folder, KIND, arts.values(), grid=grid)
     files.write_json(folder / "config.json", to_dict(cfg))

@@ -222,6 +222,16 @@ def test_changed_grid_keeps_shared_cells(env, reference, tmp_path):
     assert json.loads((out / "config.json").read_text())["kappa"] == [1.0, 3.0]
     for f in ("heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"):
         assert (out / f).stat().st_size > 0
+    # dances copied into a new folder (as benchmarks/sweep.py does) are recognised by the
+    # fingerprint they carry and reused, with no run record beside them
+    copied = tmp_path / "copied"
+    copied.mkdir()
+    for name in ("train.npz", "test.npz"):
+        shutil.copy(reference / name, copied / name)
+    cfg = configs.apply_overrides(configs.default_sweep_config(), [grid[i + 1] for i, a in enumerate(grid) if a == "--set"])
+    arts = sweep._prepare(cfg, copied, str(copied), fresh=False)
+    ds = runs.cached_dataset(copied, arts["train.npz"], lambda: pytest.fail("simulated again"))
+    assert ds.meta["fingerprint"] == runs.dataset_fingerprint(reference / "train.npz")
 
 
 # ---------------------------------------------------------------------------- the lock
