@@ -100,16 +100,19 @@ class _Interrupts:
 
 _INTERRUPTS = _Interrupts()
 
-# Run as a program (``python -m experiments.cli`` or the ``danceestim`` script), the handlers are
-# in place before the heavy modules below import: a Ctrl-C then is one line too.
-_PROGRAM = __name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "") == "danceestim"
+# Run as a program (``python -m experiments.cli`` or the ``danceestim`` script): the handlers are
+# in place before the heavy modules below import (a Ctrl-C then is one line too), and JAX gets
+# one host device per core before it starts. Imported by other code (the tests), the process's
+# own JAX set-up is left alone (it may have started already).
+_PROGRAM = __name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "").startswith("danceestim")
 if _PROGRAM:
     _INTERRUPTS.install()
 try:
     with _INTERRUPTS.deferred() if _PROGRAM else contextlib.nullcontext():
         from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
 
-        configure_xla(host_devices=min(os.cpu_count() or 1, 8))
+        if _PROGRAM:
+            configure_xla(host_devices=min(os.cpu_count() or 1, 8))
 except (KeyboardInterrupt, _Terminated):
     if not _PROGRAM:
         raise

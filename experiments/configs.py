@@ -129,7 +129,7 @@ class SimConfig:
     train_trials: int = 15  # V: each paper sequence once per trial -> every transition V times
     test_trials: int = 15  # the paper's 15 trials of each sequence
     decimate: int = 10  # 100 Hz recording
-    chunk_size: int = 256  # worlds per compiled MJX call (memory; does not change the data)
+    chunk_size: int = 256  # worlds per compiled MJX call (memory; batching changes float32 rounding)
 
     def validate(self) -> "SimConfig":
         import sim

@@ -53,14 +53,15 @@ OUTPUTS = ("train.npz", "test.npz", "config.json") + RESULT_FILES
 
 
 def artefacts(cfg: PaperConfig) -> dict[str, runs.Artefact]:
-    """What determines each output: the dances their seed and ``sim`` settings, the results
-    everything but ``sim.chunk_size`` (which only sets how many dances one compiled call runs)."""
+    """What determines each output: the dances their seed and ``sim`` settings (``chunk_size``
+    too: batching changes the float32 rounding), the results all of the config."""
     flat = runs.flatten(to_dict(cfg))
     pick = lambda *keys: {k: flat[k] for k in keys}  # noqa: E731
+    dances = ("seed", "sim.subjects", "sim.decimate", "sim.chunk_size")
     arts = [
-        runs.Artefact("train.npz", ("train.npz",), pick("seed", "sim.subjects", "sim.train_trials", "sim.decimate")),
-        runs.Artefact("test.npz", ("test.npz",), pick("seed", "sim.subjects", "sim.test_trials", "sim.decimate")),
-        runs.Artefact("results", RESULT_FILES, {k: v for k, v in flat.items() if k != "sim.chunk_size"}),
+        runs.Artefact("train.npz", ("train.npz",), pick(*dances, "sim.train_trials")),
+        runs.Artefact("test.npz", ("test.npz",), pick(*dances, "sim.test_trials")),
+        runs.Artefact("results", RESULT_FILES, flat),
     ]
     for a in arts:
         a.kind = KIND

@@ -101,16 +101,18 @@ def artefacts(cfg: SweepConfig) -> dict[str, runs.Artefact]:
     """What determines each cached or resumable output of this sweep (grid coordinates are per row)."""
     flat = runs.flatten(to_dict(cfg))
     pick = lambda *keys: {k: flat[k] for k in keys}  # noqa: E731
-    sim_keys = ("seed", "sim.subjects", "sim.train_trials", "sim.test_trials", "sim.decimate")
+    dances = ("seed", "sim.subjects", "sim.decimate", "sim.chunk_size")  # chunk_size: batching changes rounding
+    sim_keys = dances + ("sim.train_trials", "sim.test_trials")
     hmm_keys = tuple(k for k in flat if k.startswith("hmm."))
     nn_keys = tuple(k for k in flat if k.startswith("nn."))
     arts = [
-        runs.Artefact("train.npz", ("train.npz",), pick("seed", "sim.subjects", "sim.train_trials", "sim.decimate")),
-        runs.Artefact("test.npz", ("test.npz",), pick("seed", "sim.subjects", "sim.test_trials", "sim.decimate")),
+        runs.Artefact("train.npz", ("train.npz",), pick(*dances, "sim.train_trials")),
+        runs.Artefact("test.npz", ("test.npz",), pick(*dances, "sim.test_trials")),
         runs.Artefact("cells.csv", ("cells.csv",), pick(*sim_keys, "hmm.cov_floor", "hmm.n_iter", "hmm.offset", "hmm.seed")),
         runs.Artefact("nn_tradeoff.csv", ("nn_tradeoff.csv",), pick(*sim_keys, *nn_keys)),
         runs.Artefact("population.csv", ("population.csv", "skill.png"),
-                      pick("seed", "sim.decimate", "population", "population_trials", *hmm_keys), produced=cfg.population > 0),
+                      pick("seed", "sim.decimate", "sim.chunk_size", "population", "population_trials", *hmm_keys),
+                      produced=cfg.population > 0),
     ]
     for a in arts:
         a.kind = KIND
