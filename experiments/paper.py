@@ -36,11 +36,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import sim
+from danceestim import files
 from danceestim.baselines import NeuralNetwork, ThresholdRules
 from danceestim.estimator import StepEstimator
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import confusion, format_table, summarize
-from danceestim import files
 from experiments import figures, runs
 from experiments.configs import PaperConfig, to_dict
 
