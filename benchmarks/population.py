@@ -1,0 +1,183 @@
+"""Population scale: S subjects x 12 transition models trained and scored in one program each,
+and thousands of dances planned and simulated.
+
+* fit: ``hmm.baum_welch`` on ``[S, 12]`` models (N = T = 8, M = 2, D = 6, V = 15, 20 EM
+  iterations: the estimator's defaults) for S in ``--subjects``; dynamax
+  ``jax.jit(jax.vmap(fit_em))`` on the same S = 16 models in the same process;
+* score: ``calculator.tails_for_windows`` for B windows, each against its own subject's 12
+  models (S in ``--subjects``), and 10,000 windows x 12 models with dynamax's
+  ``marginal_log_prob`` as the peer;
+* plan + simulate: ``sim.plan_worlds`` for ``--dances`` worlds (cold: first call; warm:
+  second), then ``sim.run_worlds`` for ``--physics-s`` seconds of every dance (compile timed
+  separately), in physics steps per second.
+
+Public functions are timed as a user would call them: ``jax.jit(f).lower(...).compile()`` of
+the public function, then medians over ``--repeats`` runs with ``block_until_ready``.
+
+Run: ``python benchmarks/population.py [--subjects 1 16 64 256] [--dances 1000 10000]``;
+writes ``results/bench_population.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from functools import partial
+
+from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
+
+configure_xla(host_devices=os.cpu_count())
+
+import _common  # noqa: E402  (from this folder, before it leaves the path)
+
+_common.drop_own_folder_from_path()  # "import sim" must be the package, not benchmarks/sim.py
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from sim import rollout  # noqa: E402
+from danceestim import PAPER_SEQUENCES, hmm  # noqa: E402
+from danceestim.calculator import tails_for_windows  # noqa: E402
+
+K, N, M, D, T, V, ITERS = 12, 8, 2, 6, 8, 15, 20
+
+
+def _data(rng, s):
+    curve = 5 * np.sin(np.linspace(0, np.pi, T)[None, None, None, :, None] + rng.uniform(0, 6, (s, K, 1, 1, D)))
+    return (curve + rng.normal(size=(s, K, V, T, D))).astype(np.float32), curve
+
+
+def _compile(fn, *args):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def fit_rows(args, rng):
+    rows = {}
+    fit = partial(hmm.baum_welch, n_iter=ITERS)
+    for s in args.subjects:
+        train, _ = _data(rng, s)
+        p0 = hmm.init_paper(train, M)
+        obs = jnp.asarray(train)
+        c, comp = _compile(fit, p0, obs)
+        run = _common.median_seconds(lambda: c(p0, obs), args.repeats)
+        rows[s] = dict(compile_s=comp, run_s=run, per_subject_ms=1e3 * run / s)
+        print(f"fit    S={s:4d}: compile {comp:6.2f} s  run {run:8.4f} s  ({1e3 * run / s:6.1f} ms a subject)")
+    return rows
+
+
+def dynamax_fit(args, rng, s=16):
+    from dynamax.hidden_markov_model import GaussianMixtureHMM
+
+    train, _ = _data(rng, s)
+    p0 = hmm.init_paper(train, M)
+    start = [np.asarray(z, np.float32).reshape((s * K,) + z.shape[2:]) for z in hmm.to_probs(p0)]
+    model = GaussianMixtureHMM(N, M, D)
+    params, props = [], None
+    for k in range(s * K):
+        p, props = model.initialize(initial_probs=jnp.asarray(start[0][k]), transition_matrix=jnp.asarray(start[1][k]),
+                                    emission_weights=jnp.asarray(start[2][k]), emission_means=jnp.asarray(start[3][k]),
+                                    emission_covariances=jnp.asarray(start[4][k]))
+        params.append(p)
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *params)
+    obs = jnp.asarray(train.reshape((s * K, V, T, D)))
+    dfit = jax.vmap(lambda p, e: model.fit_em(p, props, e, num_iters=ITERS, verbose=False))
+    c, comp = _compile(dfit, stacked, obs)
+    run = _common.median_seconds(lambda: c(stacked, obs), args.repeats)
+    fitted, _ = c(stacked, obs)
+    print(f"dynamax S={s:3d}: compile {comp:6.2f} s  run {run:8.4f} s")
+    return dict(compile_s=comp, run_s=run), model, fitted
+
+
+def score_rows(args, rng, model=None, dparams=None):
+    rows = {}
+    b = args.windows
+    for s in args.subjects:
+        train, curve = _data(rng, s)
+        params, _ = hmm.baum_welch(hmm.init_paper(train, M), train, n_iter=5)
+        subj = rng.integers(0, s, b)
+        windows = (curve[subj, rng.integers(0, K, b), 0] + rng.normal(size=(b, T, D))).astype(np.float32)
+        tails_for_windows(params, windows, subj)  # compile (one program per bucket)
+        run = _common.median_seconds(lambda: tails_for_windows(params, windows, subj), args.repeats)
+        rows[s] = dict(run_s=run, windows=b)
+        print(f"score  S={s:4d}: {b} windows, each vs its own subject's 12 models: {run:8.4f} s")
+    out = dict(own_subject=rows)
+    if model is not None:
+        p12 = jax.tree.map(lambda x: x[:K], dparams)
+        windows = jnp.asarray(rng.normal(size=(b, T, D)).astype(np.float32))
+        ds = jax.vmap(lambda e: jax.vmap(lambda p: model.marginal_log_prob(p, e))(p12))
+        c, _ = _compile(ds, windows)
+        d_run = _common.median_seconds(lambda: c(windows), args.repeats)
+        train, _ = _data(rng, 1)
+        ours, _ = hmm.baum_welch(hmm.init_paper(train[0], M), train[0], n_iter=5)
+        tails_for_windows(ours, windows)
+        o_run = _common.median_seconds(lambda: tails_for_windows(ours, windows), args.repeats)
+        out["twelve_models"] = dict(windows=b, danceestim_s=o_run, dynamax_s=d_run, ratio=d_run / o_run)
+        print(f"score  {b} windows x 12 models: danceestim {o_run:.4f} s, dynamax {d_run:.4f} s ({d_run / o_run:.1f}x)")
+    return out
+
+
+def sim_rows(args):
+    rows = {}
+    seqs = [PAPER_SEQUENCES["sequence1"]]
+    for n in args.dances:
+        subjects = ["A", "B", "C"]
+        trials = max(1, n // len(subjects))
+        t0 = time.perf_counter()
+        plan = rollout.plan_worlds(subjects, seqs, trials, key=jax.random.key(1))
+        cold = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        plan = rollout.plan_worlds(subjects, seqs, trials, key=jax.random.key(2))
+        warm = time.perf_counter() - t0
+        tps, keys = plan[2], plan[3]
+        w = len(tps) if isinstance(tps, list) else jax.tree.leaves(tps)[0].shape[0]
+        batch = tps if not isinstance(tps, list) else jax.tree.map(lambda *x: jnp.stack(x), *tps)
+        keys = keys if not isinstance(keys, list) else jnp.stack(keys)
+        n_blocks = int(round(args.physics_s * 100))  # 100 Hz records, 10 physics steps each
+        t0 = time.perf_counter()
+        jax.block_until_ready(rollout.run_worlds(batch, keys, n_blocks, 10))
+        first = time.perf_counter() - t0
+        run = _common.median_seconds(lambda: rollout.run_worlds(batch, keys, n_blocks, 10), max(1, args.repeats // 2))
+        steps = w * n_blocks * 10
+        rows[n] = dict(worlds=w, plan_cold_s=cold, plan_warm_s=warm, compile_s=max(0.0, first - run), physics_s=run,
+                       steps_per_s=steps / run)
+        print(f"sim    {w:6d} dances: plan cold {cold:6.2f} s warm {warm:6.2f} s, compile {max(0.0, first - run):5.1f} s, "
+              f"{args.physics_s:g} s of physics {run:6.2f} s = {steps / run / 1e6:.2f} M steps/s")
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--subjects", type=int, nargs="+", default=[1, 16, 64, 256])
+    ap.add_argument("--windows", type=int, default=10_000)
+    ap.add_argument("--dances", type=int, nargs="+", default=[1000, 10000])
+    ap.add_argument("--physics-s", type=float, default=1.0, help="seconds of each dance simulated for the physics rate")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--skip-dynamax", action="store_true")
+    ap.add_argument("--skip-sim", action="store_true")
+    ap.add_argument("--out", default="results/bench_population.json")
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    res = {"workload": dict(K=K, N=N, M=M, D=D, T=T, V=V, iters=ITERS, windows=args.windows),
+           "machine": dict(platform=platform.platform(), jax=jax.__version__, devices=str(jax.devices()),
+                           cpus=os.cpu_count())}
+    res["fit"] = fit_rows(args, rng)
+    model = dparams = None
+    if not args.skip_dynamax:
+        res["dynamax_fit_s16"], model, dparams = dynamax_fit(args, rng)
+        if 16 in res["fit"]:
+            ratio = res["dynamax_fit_s16"]["run_s"] / res["fit"][16]["run_s"]
+            res["fit_ratio_vs_dynamax_s16"] = ratio
+            print(f"fit S=16: {ratio:.2f}x dynamax")
+    res["score"] = score_rows(args, rng, model, dparams)
+    if not args.skip_sim:
+        res["sim"] = sim_rows(args)
+    _common.write_json(args.out, res)
+
+
+if __name__ == "__main__":
+    main()
