@@ -6,8 +6,12 @@ F/T recording decimated 10x). ``mujoco.rollout`` gets the same model with open-l
 and ``xfrc_applied`` (the closed loop cannot be expressed as an open-loop control sequence),
 on 2 threads; the native loop is ``mj_step`` plus the same controller in Python, 1 thread.
 
-Run: ``python benchmarks/sim.py [--batches 1 256 1024 4096] [--steps 1000]``; writes
-``results/bench_sim.json``.
+Planning (``sim.plan_worlds``: every world's trial parameters) is timed for 1,000 and 10,000
+worlds: the first call of each size in the process (cold; the backend-compile seconds in it
+counted by JAX's monitoring events and reported apart) and the median of later calls (warm).
+
+Run: ``python benchmarks/sim.py [--batches 1 256 1024 4096] [--steps 1000] [--plan-worlds 1000
+10000]``; writes ``results/bench_sim.json``.
 """
 
 from __future__ import annotations
@@ -32,15 +36,43 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+import sim
 from danceestim import PAPER_SEQUENCES
 from sim import rollout as ro
 from sim.model import geometry, mj_model, mjx_model
 
 
+def _one_world():
+    plan = sim.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, key=jax.random.key(0))
+    return jax.tree.map(lambda x: x[0], plan.trials), plan.noise_keys[0]
+
+
+def bench_plan(n_worlds, repeats):
+    """``sim.plan_worlds`` for ``n_worlds`` worlds (sampled subjects x both paper sequences x 50
+    trials): (cold s, compile s within it, warm s)."""
+    n_trials = 50
+    seqs = list(PAPER_SEQUENCES.values())
+    subjects = sim.sample_subjects(jax.random.key(1), max(1, n_worlds // (n_trials * len(seqs))))
+    compile_s = []
+
+    def listen(event, seconds, **_):
+        if "backend_compile" in event:
+            compile_s.append(seconds)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    t0 = time.perf_counter()
+    jax.block_until_ready(sim.plan_worlds(subjects, seqs, n_trials, key=jax.random.key(2)))
+    cold = time.perf_counter() - t0
+    compiled = sum(compile_s)
+    jax.monitoring.unregister_event_duration_listener(listen)
+    warm = _common.median_seconds(lambda: sim.plan_worlds(subjects, seqs, n_trials, key=jax.random.key(3)), repeats)
+    return cold, compiled, warm
+
+
 def bench_mjx(batch, steps, repeats, decimate=10):
-    _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, key=jax.random.key(0))
-    tp = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tps[0])
-    ks = jax.random.split(keys[0], batch)
+    tp0, key0 = _one_world()
+    tp = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tp0)
+    ks = jax.random.split(key0, batch)
     m = mjx_model()
     n_blocks = steps // decimate
     # single device, one jit(vmap) (compile timed by lower().compile())
@@ -72,8 +104,8 @@ def bench_rollout(batch, steps, repeats, nthread=2):
 
 
 def bench_native(steps, repeats):
-    _, _, tps, keys, _ = ro.plan_worlds(["A"], [PAPER_SEQUENCES["sequence1"]], 1, key=jax.random.key(0))
-    return _common.median_seconds(lambda: ro._rollout_native(tps[0], keys[0], n_blocks=steps // 10, decimate=10), repeats)
+    tp, key = _one_world()
+    return _common.median_seconds(lambda: ro._rollout_native(tp, key, n_blocks=steps // 10, decimate=10), repeats)
 
 
 def bench_native_physics(steps, repeats):
@@ -94,8 +126,17 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 256, 1024, 4096])
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--plan-worlds", type=int, nargs="*", default=[1000, 10000])
     ap.add_argument("--out", default="results/bench_sim.json")
     args = ap.parse_args(argv)
+    plan_rows = []
+    for n in args.plan_worlds:
+        cold, compiled, warm = bench_plan(n, args.repeats)
+        plan_rows.append(dict(worlds=n, cold_s=cold, cold_compile_s=compiled, cold_run_s=cold - compiled, warm_s=warm))
+    print(f"{'plan worlds':>11s} {'cold s':>8s} {'(compile s)':>11s} {'warm s':>8s} {'warm ms/world':>13s}")
+    for r in plan_rows:
+        print(f"{r['worlds']:11d} {r['cold_s']:8.3f} {r['cold_compile_s']:11.3f} {r['warm_s']:8.3f} "
+              f"{1e3 * r['warm_s'] / r['worlds']:13.4f}")
     rows = []
     native = bench_native(args.steps, args.repeats)
     native_sps = args.steps / native
@@ -112,7 +153,7 @@ def main(argv=None):
     for r in rows:
         print(f"{r['batch']:6d} {r['mjx_compile_s']:13.2f} {r['mjx_steps_per_s']:12.3g} {r['mjx_1dev_steps_per_s']:17.3g} "
               f"{r['rollout2_steps_per_s']:18.3g} {r['native_steps_per_s']:14.3g} {r['native_physics_steps_per_s']:12.3g} {r['ratio_mjx_vs_rollout2']:11.2f}")
-    _common.write_json(args.out, dict(steps=args.steps, rows=rows, cpu_count=os.cpu_count(), jax=jax.__version__,
+    _common.write_json(args.out, dict(steps=args.steps, rows=rows, plan=plan_rows, cpu_count=os.cpu_count(), jax=jax.__version__,
                                       mujoco=mujoco.__version__))
 
 

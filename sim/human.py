@@ -35,11 +35,11 @@ import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from danceestim.knowledge import (
+    BEATS_PER_MEASURE,
     STEP_GEOMETRY,
     Step,
     compose,
     follower_pose,
-    measure_duration,
     sequence_start_poses,
     step_pose,
 )
@@ -49,7 +49,8 @@ from sim._shapes import Scalar
 from sim.model import Geometry
 
 __all__ = [
-    "Subject", "SUBJECTS", "sample_subjects", "TrialParams", "draw_trial",
+    "Subject", "SUBJECTS", "sample_subjects", "TrialParams", "TrialNormals", "trial_normals",
+    "trials_from_normals", "draw_trial",
     "leader_pose", "reference_pose", "lead_wrench", "hand_target",
 ]
 
@@ -166,6 +167,103 @@ _TURN_SIGN = np.sign([STEP_GEOMETRY[s].turn for s in Step]).astype(np.float32)
 _GENERIC_DIR = np.array([1.0, 0.0], np.float32)  # a vague lead: "go" forward
 
 
+class TrialNormals(NamedTuple):
+    """One trial's standard-normal draws (float32), from :func:`trial_normals`; batched over
+    worlds (``W`` leading) for :func:`trials_from_normals`."""
+
+    tempo: Float[ArrayLike, ""]
+    lag: Float[ArrayLike, ""]
+    amp: Float[ArrayLike, " steps+1"]
+    dir: Float[ArrayLike, " steps+1"]
+    jitter: Float[ArrayLike, " steps+1"]
+
+
+def trial_normals(key: PRNGKeyArray, k_max: int) -> TrialNormals:
+    """The random part of one trial: its key split five ways, one standard normal draw each
+    (tempo, lag, then one per boundary for amplitude, direction and timing). Traceable, so
+    ``sim.plan_worlds`` draws every world in one ``jit(vmap)``."""
+    k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
+    shape = (k_max + 1,)
+    return TrialNormals(
+        tempo=jax.random.normal(k_tempo), lag=jax.random.normal(k_lag), amp=jax.random.normal(k_amp, shape),
+        dir=jax.random.normal(k_dir, shape), jitter=jax.random.normal(k_jit, shape),
+    )
+
+
+def _padded_poses(steps: tuple[int, ...], k_max: int) -> np.ndarray:
+    poses = sequence_start_poses(steps)
+    return np.concatenate([poses, np.repeat(poses[-1:], k_max - len(steps), 0)])
+
+
+def trials_from_normals(
+    subjects: Sequence[Subject],
+    sequences: Sequence[Sequence[int]],
+    subject: Int[np.ndarray, " W"],
+    sequence: Int[np.ndarray, " W"],
+    z: TrialNormals,
+) -> TrialParams:
+    """Every world's trial parameters from its normal draws, vectorised over worlds on the host.
+
+    Args:
+        subjects: the leaders; world ``w`` is led by ``subjects[subject[w]]``.
+        sequences: the step sequences (valid, step values); world ``w`` dances
+            ``sequences[sequence[w]]``.
+        subject, sequence: per world, indices into ``subjects`` and ``sequences``.
+        z: per world, :func:`trial_normals` (``W`` leading, host or device arrays), drawn with
+            ``k_max`` = the longest sequence (or more).
+
+    Returns:
+        ``TrialParams`` with ``W`` leading on every field (device arrays). World ``w`` equals
+        ``draw_trial`` of its key, bit for bit: the arithmetic is that of a single trial, in
+        the same dtypes (float64 for tempo, durations, start times and lag; float32, as
+        ``python float * float32 array`` computes it, for the lead), broadcast over worlds.
+    """
+    z = TrialNormals(*(np.asarray(x) for x in z))
+    w_count, kp1 = z.amp.shape
+    k_max = kp1 - 1
+    subject, sequence = np.asarray(subject), np.asarray(sequence)
+
+    def par(f):  # [W] float64: the subject parameter of every world
+        return np.array([getattr(s, f) for s in subjects], np.float64)[subject]
+
+    def par32(f):  # [W, 1]: a Python float times a float32 array is rounded to float32 first
+        return par(f).astype(np.float32)[:, None]
+
+    seqs = [tuple(int(x) for x in s) for s in sequences]
+    n = np.array([len(s) for s in seqs], np.int64)[sequence]
+    padded = np.array([list(s) + [s[-1]] * (k_max - len(s)) for s in seqs], np.int64)[sequence]  # [W, K]
+    poses_of = {s: _padded_poses(s, k_max) for s in dict.fromkeys(seqs)}  # once per distinct sequence
+    poses = np.stack([poses_of[s] for s in seqs])[sequence]  # [W, K + 1, 3] float64
+
+    tempo = par("tempo_bpm") + par("tempo_std") * z.tempo.astype(np.float64)
+    tempo = np.maximum(tempo, 0.5 * par("tempo_bpm"))
+    dur = BEATS_PER_MEASURE * 60.0 / tempo  # measure_duration, per world (tempo > 0 here)
+    ks = np.arange(kp1)
+    starts = np.minimum(ks, n[:, None]) * dur[:, None]
+    nxt = np.concatenate([padded, padded[:, -1:]], 1)  # step entered at boundary k
+    d32 = par32("distinctness")[..., None]
+    base_dir = d32 * _INIT_DIR[nxt] + (1 - par("distinctness")).astype(np.float32)[:, None, None] * _GENERIC_DIR
+    base_dir /= np.linalg.norm(base_dir, axis=-1, keepdims=True)
+    ang = par32("dir_std") * z.dir
+    c, sn = np.cos(ang), np.sin(ang)
+    bx, by = base_dir[..., 0], base_dir[..., 1]
+    lead_dir = np.stack([c * bx - sn * by, sn * bx + c * by], -1)
+    amp = np.maximum(0.0, 1.0 + par32("amp_std") * z.amp)
+    valid_b = (ks >= 1) & (ks < n[:, None])  # real boundaries only
+    lead_amp = np.where(valid_b, par32("lead_gain") * amp, np.float32(0.0))
+    twist = np.where(valid_b, par32("twist_gain") * amp * _TURN_SIGN[nxt] * d32[..., 0], np.float32(0.0))
+    jitter = par32("jitter_std") * z.jitter
+    lag = par("lag_mean") + par("lag_std") * z.lag.astype(np.float64)
+    f32 = lambda x: jnp.asarray(np.asarray(x, np.float64).astype(np.float32))  # noqa: E731
+    return TrialParams(
+        steps=jnp.asarray(padded.astype(np.int32)), start_times=f32(starts), start_poses=f32(poses),
+        n_steps=jnp.asarray(n.astype(np.int32)), lag=f32(lag), lead_time=f32(par("lead_time")),
+        lead_amp=jnp.asarray(lead_amp), lead_dir=jnp.asarray(lead_dir), twist=jnp.asarray(twist),
+        jitter=jnp.asarray(jitter), stiffness=f32(par("stiffness")), damping=f32(par("damping")),
+        sensor_noise=f32(par("sensor_noise")),
+    )
+
+
 def draw_trial(key: PRNGKeyArray, subject: Subject, steps: Sequence[int], k_max: int) -> TrialParams:
     """Draw one trial's variation (tempo, lag, per-boundary lead) with an explicit key.
 
@@ -175,35 +273,10 @@ def draw_trial(key: PRNGKeyArray, subject: Subject, steps: Sequence[int], k_max:
         steps: the dance's step values (a valid sequence).
         k_max: length the plan is padded to (``>= len(steps)``).
     """
-    s = subject
-    n = len(steps)
-    k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
-    tempo = s.tempo_bpm + s.tempo_std * float(jax.random.normal(k_tempo))
-    tempo = max(tempo, 0.5 * s.tempo_bpm)
-    dur = measure_duration(tempo)
-    padded = list(steps) + [steps[-1]] * (k_max - n)
-    starts = np.minimum(np.arange(k_max + 1), n) * dur
-    poses = sequence_start_poses(steps)
-    poses = np.concatenate([poses, np.repeat(poses[-1:], k_max - n, 0)])
-    nxt = np.array(padded + [padded[-1]], np.int64)  # step entered at boundary k
-    base_dir = s.distinctness * _INIT_DIR[nxt] + (1 - s.distinctness) * _GENERIC_DIR
-    base_dir /= np.linalg.norm(base_dir, axis=-1, keepdims=True)
-    ang = s.dir_std * np.asarray(jax.random.normal(k_dir, (k_max + 1,)))
-    c, sn = np.cos(ang), np.sin(ang)
-    lead_dir = np.stack([c * base_dir[:, 0] - sn * base_dir[:, 1], sn * base_dir[:, 0] + c * base_dir[:, 1]], -1)
-    amp = np.maximum(0.0, 1.0 + s.amp_std * np.asarray(jax.random.normal(k_amp, (k_max + 1,))))
-    valid_b = (np.arange(k_max + 1) >= 1) & (np.arange(k_max + 1) < n)  # real boundaries only
-    lead_amp = np.where(valid_b, s.lead_gain * amp, 0.0)
-    twist = np.where(valid_b, s.twist_gain * amp * _TURN_SIGN[nxt] * s.distinctness, 0.0)
-    jitter = s.jitter_std * np.asarray(jax.random.normal(k_jit, (k_max + 1,)))
-    lag = s.lag_mean + s.lag_std * float(jax.random.normal(k_lag))
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    return TrialParams(
-        steps=jnp.asarray(padded, jnp.int32), start_times=f32(starts), start_poses=f32(poses),
-        n_steps=jnp.asarray(n, jnp.int32), lag=f32(lag), lead_time=f32(s.lead_time), lead_amp=f32(lead_amp),
-        lead_dir=f32(lead_dir), twist=f32(twist), jitter=f32(jitter), stiffness=f32(s.stiffness),
-        damping=f32(s.damping), sensor_noise=f32(s.sensor_noise),
-    )
+    k_max = check_int("k_max", k_max, lo=len(steps))
+    z = jax.tree.map(lambda x: np.asarray(x)[None], trial_normals(key, k_max))
+    one = np.zeros(1, np.int64)
+    return jax.tree.map(lambda x: x[0], trials_from_normals([subject], [tuple(steps)], one, one, z))
 
 
 def leader_pose(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from danceestim.data import Dataset
 from danceestim.knowledge import Step, check_sequence, follower_pose
@@ -223,13 +223,25 @@ def _rollout_native(
 
 
 class WorldPlan(NamedTuple):
-    """Every world of a simulation, in order: subject-major, then sequence, then trial."""
+    """Every world of a simulation, in order: subject-major, then sequence, then trial.
+
+    Attributes:
+        subjects: the leaders.
+        sequences: the step sequences (step values).
+        trials: every world's trial parameters, ``W`` leading on every field, padded to the
+            longest sequence (world ``w`` is ``jax.tree.map(lambda x: x[w], trials)``).
+        noise_keys: per world, its sensor-noise key.
+        subject, sequence, trial: per world, its subject and sequence (indices into
+            ``subjects``/``sequences``) and its trial number.
+    """
 
     subjects: list[human.Subject]
-    sequences: list[tuple[int, ...]]  # step values
-    trials: list[human.TrialParams]  # per world, padded to the longest sequence
-    noise_keys: list[PRNGKeyArray]  # per world: its sensor noise
-    meta: list[tuple[int, int, int, int]]  # per world: (subject, sequence, trial, n_steps)
+    sequences: list[tuple[int, ...]]
+    trials: human.TrialParams
+    noise_keys: WorldKeys
+    subject: Int[np.ndarray, " W"]
+    sequence: Int[np.ndarray, " W"]
+    trial: Int[np.ndarray, " W"]
 
 
 def _resolve_subjects(subjects: Subjects) -> list[human.Subject]:
@@ -257,8 +269,36 @@ def _resolve_sequences(sequences: Sequences) -> list[tuple[int, ...]]:
     return seqs
 
 
+PLAN_CHUNK = 1024  # worlds per compiled draw call: one compile per padded sequence length, any number of worlds
+
+
+@partial(jax.jit, static_argnames=("k_max",))
+def _draw_worlds(
+    key: PRNGKeyArray, subject: Int[Array, " W"], sequence: Int[Array, " W"], trial: Int[Array, " W"], k_max: int
+) -> tuple[human.TrialNormals, WorldKeys]:
+    """Every world's normal draws and sensor-noise key in one call: world ``(i, j, trial)``'s
+    key is ``fold_in`` of ``i``, ``j`` and ``trial``, split into its trial and noise keys.
+
+    ``lax.map`` over worlds, not ``vmap``: the same draws bit for bit, but vmap's ``(W, K)``
+    threefry took ~3 s to compile on the host where the per-world loop takes ~0.9 s (measured),
+    and at ~10 us a world the run is small beside either."""
+
+    def one(world):
+        i, j, tr = world
+        wk = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, i), j), tr)
+        k_trial, k_noise = jax.random.split(wk)
+        return human.trial_normals(k_trial, k_max), k_noise
+
+    return lax.map(one, (subject, sequence, trial))
+
+
 def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray) -> WorldPlan:
     """Trial parameters of every world (subject-major, then sequence, then trial).
+
+    The random draws are jitted calls of :data:`PLAN_CHUNK` worlds each (compiled once per
+    longest-sequence length, one transfer to the host for all of them); the rest is vectorised
+    NumPy, with each sequence's start poses computed once. World ``w`` is exactly what :func:`sim.human.draw_trial` draws
+    from its key.
 
     Args:
         subjects, sequences, n_trials: as for :func:`simulate`.
@@ -269,16 +309,15 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
     seqs = _resolve_sequences(sequences)
     n_trials = check_int("n_trials", n_trials, lo=1)
     k_max = max(len(s) for s in seqs)
-    tps, noise_keys, meta = [], [], []
-    for i, s in enumerate(subs):
-        for j, seq in enumerate(seqs):
-            for tr in range(n_trials):
-                wk = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, i), j), tr)
-                k_trial, k_noise = jax.random.split(wk)
-                tps.append(human.draw_trial(k_trial, s, seq, k_max))
-                noise_keys.append(k_noise)
-                meta.append((i, j, tr, len(seq)))
-    return WorldPlan(subs, seqs, tps, noise_keys, meta)
+    i, j, tr = (x.ravel().astype(np.int32) for x in np.indices((len(subs), len(seqs), n_trials)))
+    w = i.shape[0]
+    pad = lambda x: np.pad(x, (0, -w % PLAN_CHUNK))  # noqa: E731  (a world's draws do not depend on the others)
+    chunks = [_draw_worlds(key, *(x[a : a + PLAN_CHUNK] for x in (pad(i), pad(j), pad(tr))), k_max)
+              for a in range(0, w, PLAN_CHUNK)]  # dispatched asynchronously, fetched once
+    z = jax.tree.map(lambda *x: np.concatenate(x)[:w], *jax.device_get([c[0] for c in chunks]))
+    noise_keys = jnp.concatenate([c[1] for c in chunks])[:w] if len(chunks) > 1 else chunks[0][1][:w]
+    trials = human.trials_from_normals(subs, seqs, i, j, human.TrialNormals(*z))
+    return WorldPlan(subs, seqs, trials, noise_keys, i, j, tr)
 
 
 # ----------------------------------------------------------------------------- simulate
@@ -318,7 +357,7 @@ def _check_options(backend: str, decimate: int, chunk_size: int) -> tuple[int, i
 def _recorded_length(plan: WorldPlan, rate: float) -> int:
     """Samples every world records: the longest dance plus ``TAIL_S``, rounded up to a multiple
     of ``BUCKET_S`` (one compiled length for many datasets)."""
-    ends = np.array([float(tp.start_times[-1]) for tp in plan.trials])
+    ends = np.asarray(plan.trials.start_times[:, -1]).astype(np.float64)
     total_s = BUCKET_S * np.ceil((ends.max() + TAIL_S) / BUCKET_S)
     return int(round(total_s * rate))
 
@@ -329,7 +368,7 @@ def _run_chunks(plan: WorldPlan, n_blocks: int, decimate: int, *, backend: str, 
     one compile), or one native rollout at a time; a progress bar over the chunks."""
     from tqdm.auto import tqdm
 
-    r = len(plan.trials)
+    r = plan.subject.shape[0]
     forces = np.zeros((r, n_blocks, 6), np.float32)
     size = chunk_size if backend == "mjx" else 1
     chunks = [list(range(a, min(a + size, r))) for a in range(0, r, size)]
@@ -339,13 +378,13 @@ def _run_chunks(plan: WorldPlan, n_blocks: int, decimate: int, *, backend: str, 
     with tqdm(total=r, desc=f"simulate ({backend})", unit="dance", disable=not show) as bar:
         for idx in chunks:
             if backend == "mjx":
-                pad = idx + [idx[-1]] * (width - len(idx))
-                batch = jax.tree.map(lambda *x: jnp.stack(x), *[plan.trials[i] for i in pad])
-                keys = jnp.stack([plan.noise_keys[i] for i in pad])
-                forces[idx] = np.asarray(run_worlds(batch, keys, n_blocks, decimate))[: len(idx)]
+                pad = np.array(idx + [idx[-1]] * (width - len(idx)))
+                batch = jax.tree.map(lambda x: x[pad], plan.trials)
+                forces[idx] = np.asarray(run_worlds(batch, plan.noise_keys[pad], n_blocks, decimate))[: len(idx)]
             else:
                 w = idx[0]
-                forces[w] = _rollout_native(plan.trials[w], plan.noise_keys[w], n_blocks=n_blocks, decimate=decimate)
+                tp = jax.tree.map(lambda x: x[w], plan.trials)
+                forces[w] = _rollout_native(tp, plan.noise_keys[w], n_blocks=n_blocks, decimate=decimate)
             bar.update(len(idx))
     return forces
 
@@ -359,22 +398,20 @@ def _key_words(key: PRNGKeyArray) -> list[int]:
 def _dataset(plan: WorldPlan, forces: Float[np.ndarray, "W F D"], rate: float, *, key: PRNGKeyArray, backend: str,
              decimate: int) -> Dataset:
     """The recorded dances with their labels: steps, boundaries (in samples) and lengths."""
-    r, n_blocks = forces.shape[:2]
-    seqs, tps, meta = plan.sequences, plan.trials, plan.meta
-    k_max = max(len(s) for s in seqs)
-    steps = -np.ones((r, k_max), np.int32)
-    bounds = -np.ones((r, k_max + 1), np.int32)
-    n_samples = np.zeros(r, np.int32)
-    for w, (i, j, tr, n) in enumerate(meta):
-        steps[w, :n] = seqs[j]
-        bounds[w, : n + 1] = np.round(np.asarray(tps[w].start_times[: n + 1]) * rate).astype(np.int32)
-        n_samples[w] = min(n_blocks, int(bounds[w, n] + round(TAIL_S * rate)))
+    n_blocks = forces.shape[1]
+    seqs = plan.sequences
+    n = np.asarray(plan.trials.n_steps).astype(np.int64)[:, None]
+    k = np.arange(plan.trials.steps.shape[1])
+    steps = np.where(k < n, np.asarray(plan.trials.steps), -1).astype(np.int32)
+    on_time = np.round(np.asarray(plan.trials.start_times) * rate).astype(np.int32)  # float32 * rate, as per world
+    bounds = np.where(np.arange(on_time.shape[1]) <= n, on_time, -1).astype(np.int32)
+    n_samples = np.minimum(n_blocks, np.take_along_axis(bounds, n, 1)[:, 0] + round(TAIL_S * rate)).astype(np.int32)
     key_data = _key_words(key)
     return Dataset(
         forces=forces, n_samples=n_samples, steps=steps, boundaries=bounds,
-        subject=np.array([m_[0] for m_ in meta], np.int32), trial=np.array([m_[2] for m_ in meta], np.int32),
+        subject=plan.subject.astype(np.int32), trial=plan.trial.astype(np.int32),
         rate_hz=rate, subject_names=tuple(s.name for s in plan.subjects), seed=int(key_data[-1]),
-        meta={"backend": backend, "decimate": decimate, "sequence": [m_[1] for m_ in meta],
+        meta={"backend": backend, "decimate": decimate, "sequence": plan.sequence.tolist(),
               "sequences": [list(s) for s in seqs], "key": key_data,
               "subjects": {s.name: {f: getattr(s, f) for f in human._FIELDS} for s in plan.subjects}},
     )

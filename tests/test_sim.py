@@ -13,7 +13,8 @@ import sim
 from danceestim import Step
 from danceestim.data import Dataset
 from danceestim.features import extract_windows
-from sim import controller, rollout
+from danceestim.knowledge import measure_duration, sequence_start_poses
+from sim import controller, human, rollout
 from sim.model import ASSET, Geometry, geometry, ids, mj_model
 
 # MJX runs in float32, native MuJoCo in float64: on a ~300 N signal (the upper body's weight
@@ -214,3 +215,70 @@ def test_geometry_refuses_what_the_controller_cannot_model():
     no_site = _edited_mjcf(hold=('<site name="hold"', '<site name="grip"'))
     with pytest.raises(ValueError, match="no site named 'hold'"):
         Geometry.from_model(mujoco.MjModel.from_xml_string(no_site))
+
+
+def _old_draw_trial(key, s, steps, k_max):
+    """The per-world draw ``plan_worlds`` replaced (as of 9632b62), kept as the reference: one
+    trial at a time, with host syncs."""
+    n = len(steps)
+    k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
+    tempo = max(s.tempo_bpm + s.tempo_std * float(jax.random.normal(k_tempo)), 0.5 * s.tempo_bpm)
+    dur = measure_duration(tempo)
+    padded = list(steps) + [steps[-1]] * (k_max - n)
+    starts = np.minimum(np.arange(k_max + 1), n) * dur
+    poses = sequence_start_poses(steps)
+    poses = np.concatenate([poses, np.repeat(poses[-1:], k_max - n, 0)])
+    nxt = np.array(padded + [padded[-1]], np.int64)
+    base_dir = s.distinctness * human._INIT_DIR[nxt] + (1 - s.distinctness) * human._GENERIC_DIR
+    base_dir /= np.linalg.norm(base_dir, axis=-1, keepdims=True)
+    ang = s.dir_std * np.asarray(jax.random.normal(k_dir, (k_max + 1,)))
+    c, sn = np.cos(ang), np.sin(ang)
+    lead_dir = np.stack([c * base_dir[:, 0] - sn * base_dir[:, 1], sn * base_dir[:, 0] + c * base_dir[:, 1]], -1)
+    amp = np.maximum(0.0, 1.0 + s.amp_std * np.asarray(jax.random.normal(k_amp, (k_max + 1,))))
+    valid_b = (np.arange(k_max + 1) >= 1) & (np.arange(k_max + 1) < n)
+    lead_amp = np.where(valid_b, s.lead_gain * amp, 0.0)
+    twist = np.where(valid_b, s.twist_gain * amp * human._TURN_SIGN[nxt] * s.distinctness, 0.0)
+    jitter = s.jitter_std * np.asarray(jax.random.normal(k_jit, (k_max + 1,)))
+    lag = s.lag_mean + s.lag_std * float(jax.random.normal(k_lag))
+    f32 = lambda x: np.asarray(jax.numpy.asarray(x, np.float32))  # noqa: E731
+    return human.TrialParams(
+        steps=np.asarray(padded, np.int32), start_times=f32(starts), start_poses=f32(poses),
+        n_steps=np.asarray(n, np.int32), lag=f32(lag), lead_time=f32(s.lead_time), lead_amp=f32(lead_amp),
+        lead_dir=f32(lead_dir), twist=f32(twist), jitter=f32(jitter), stiffness=f32(s.stiffness),
+        damping=f32(s.damping), sensor_noise=f32(s.sensor_noise),
+    )
+
+
+def _raw(key):
+    return jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+
+
+@pytest.mark.parametrize("subjects, sequences, n_trials, key", [
+    (["A", "B", "C"], [["CCL", "NT"], ["CCL", "CCR", "CCL"], ["CCR", "RT", "CCL", "CCR"]], 2, jax.random.key(11)),
+    ("population", [["CCL", "CCR", "CCL"], ["CCL", "NT"]], 2, jax.random.PRNGKey(5)),  # raw uint32 key
+])
+def test_plan_is_the_per_world_draw(subjects, sequences, n_trials, key):
+    """The vectorised plan is, field by field and bit for bit, the per-world loop it replaced:
+    keys ``fold_in(subject, sequence, trial)`` split into trial and noise keys, one draw each."""
+    if subjects == "population":
+        subjects = sim.sample_subjects(jax.random.key(2), 3)
+    plan = sim.plan_worlds(subjects, sequences, n_trials, key=key)
+    seqs = [tuple(int(Step.parse(x)) for x in seq) for seq in sequences]
+    k_max = max(map(len, seqs))
+    w = 0
+    for i, s in enumerate(plan.subjects):
+        for j, seq in enumerate(seqs):
+            for tr in range(n_trials):
+                k_trial, k_noise = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, i), j), tr))
+                want = _old_draw_trial(k_trial, s, seq, k_max)
+                for f in human.TrialParams._fields:
+                    got = np.asarray(getattr(plan.trials, f)[w])
+                    assert got.dtype == getattr(want, f).dtype, f
+                    np.testing.assert_array_equal(got, getattr(want, f), err_msg=f"world {w}: {f}")
+                np.testing.assert_array_equal(np.asarray(_raw(plan.noise_keys[w])), np.asarray(_raw(k_noise)))
+                assert (plan.subject[w], plan.sequence[w], plan.trial[w]) == (i, j, tr)
+                w += 1
+    assert plan.subject.shape == (w,) and plan.sequences == seqs
+    one = human.draw_trial(k_trial, s, seq, k_max)  # the single-world entry point draws the same
+    for f in human.TrialParams._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(one, f)), getattr(want, f), err_msg=f)
