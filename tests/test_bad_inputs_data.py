@@ -15,7 +15,7 @@ import zipfile
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from danceestim import Step, successors
@@ -321,6 +321,10 @@ def _is_json(text):
 @given(st.sampled_from(sorted(LOADERS)),
        st.one_of(st.sampled_from(["1", 1.5, 1.0, None, True, [1], {"v": 1}, 0, 2, -1]), st.integers(2, 10**9), st.text(max_size=3)))
 def test_header_bad_versions(files, kind, version):
+    from danceestim import data, estimator
+
+    current = {"dataset": data.FORMAT_VERSION, "estimator": estimator.FORMAT_VERSION}[kind]
+    assume(not (type(version) is int and version == current))  # that one is valid
     folder, raw = files
     h = _header(raw[kind])
     h["version"] = version

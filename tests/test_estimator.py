@@ -137,6 +137,12 @@ def test_per_subject_fit_and_save_load(tmp_path):
     back = StepEstimator.load(tmp_path / "est.npz")
     np.testing.assert_array_equal(back.predict(data), dec)
     assert back.config == est.config
+    # the whole fitted state round-trips, leaf by leaf (models, subject ids, training trace)
+    import jax
+
+    assert jax.tree.structure(back.state) == jax.tree.structure(est.state)
+    for a, b in zip(jax.tree.leaves(back.state), jax.tree.leaves(est.state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="pass subject"):
         est.estimate(table.prev, est.windows(data, table))
     with pytest.raises(ValueError, match="no models for subject"):
@@ -178,12 +184,14 @@ def test_metrics_and_bad_inputs(trained):
         StepEstimator(kappa=0.9)
 
 
-def test_discriminative_fine_tuning_improves_its_objective():
+def test_discriminative_fine_tuning_improves_its_objective(tmp_path):
     rng = np.random.default_rng(3)
     train = synthetic_dataset(rng, n_trials=6, noise=6.0)  # overlapping leads
     est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, discriminative_steps=60).fit(train)
     loss = est.discriminative_loss
     assert loss.shape == (60,) and np.all(np.isfinite(loss))
+    est.save(tmp_path / "mmi.npz")  # the MMI trace is part of the state and survives a round trip
+    np.testing.assert_array_equal(StepEstimator.load(tmp_path / "mmi.npz").discriminative_loss, loss)
     assert loss[-1] < loss[0]
     a = np.asarray(hmm.to_probs(est.params)[1])
     assert np.all(a[:, ~hmm.band_mask(5, 2)] == 0)

@@ -89,13 +89,12 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
     diff = obs[:, :, None, None, :] - means[None, None]  # [V, T, N, M, D]
     diff = jnp.where(mask[:, :, None, None, None], diff, 0.0)
     sxx = _weighted_scatter(mixture, diff)
-    cov_old = params.chol @ jnp.swapaxes(params.chol, -1, -2)
-    cov = jnp.where(alive[..., None, None], sxx / denom[..., None], cov_old)
-    cov = floor_covariance(cov, scale, cov_floor)
+    cov = floor_covariance(sxx / denom[..., None], scale, cov_floor)
     chol = jnp.linalg.cholesky(cov)
-    # Cholesky of a matrix floored at cov_floor * s^2 cannot fail in exact arithmetic; guard
-    # round-off by falling back to the previous factor rather than emitting NaN.
-    ok = jnp.all(jnp.isfinite(chol), axis=(-1, -2))
+    # A dead component keeps its factor exactly. Cholesky of a matrix floored at
+    # cov_floor * s^2 cannot fail in exact arithmetic; guard round-off by falling back to the
+    # previous factor rather than emitting NaN.
+    ok = alive & jnp.all(jnp.isfinite(chol), axis=(-1, -2))
     chol = jnp.where(ok[..., None, None], chol, params.chol)
     return params.replace(log_init=log_init, log_trans=log_trans, log_weights=log_weights, means=means, chol=chol)
 
