@@ -5,6 +5,12 @@ e.g. ``--set hmm.n_mix=3 --set sim.test_trials=5``; ``--show-config`` prints the
 config and exits. The CLI gives JAX one host device per CPU core (set before JAX starts) so
 the simulator can split rollouts over the cores.
 
+Compile once: run as a program, the CLI keeps JAX's persistent compilation cache in the user's
+cache folder (``$XDG_CACHE_HOME/danceestim/jax``, default ``~/.cache/danceestim/jax``, mode
+0700; a folder that others could write to is refused with a one-line warning), every program
+stored however small or quick to compile, so a second run loads what the first compiled. An
+explicit ``JAX_COMPILATION_CACHE_DIR`` is used instead; ``--no-compile-cache`` turns it off.
+
 Every failure is one line on stderr, never a traceback: a bad setting or combination, an
 ``--out`` that cannot be written, a folder in use by another run or holding another run's
 results (``--fresh`` starts over there) exit with status 2 before any work; Ctrl-C (or
@@ -124,7 +130,67 @@ except (KeyboardInterrupt, _Terminated):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import pathlib  # noqa: E402
 import shlex  # noqa: E402
+import stat  # noqa: E402
+
+CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+
+
+def cache_folder() -> pathlib.Path:
+    """The default compilation cache: ``<user cache>/danceestim/jax``, where the user cache is
+    ``$XDG_CACHE_HOME`` when set to an absolute path (the XDG rule), else ``~/.cache``."""
+    base = os.environ.get("XDG_CACHE_HOME", "")
+    root = pathlib.Path(base) if os.path.isabs(base) else pathlib.Path.home() / ".cache"
+    return root / "danceestim" / "jax"
+
+
+def _private_folder(path: pathlib.Path) -> str | None:
+    """Create ``path``, its ``danceestim`` parent and the user cache folder above (mode 0700)
+    as needed; None if ``path`` and its parent are folders of this user that nobody else can
+    write to, else why not."""
+    try:
+        path.parent.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot create {path.parent.parent}: {exc.strerror or exc}"
+    for folder in (path.parent, path):
+        try:
+            folder.mkdir(mode=0o700, exist_ok=True)
+            st = folder.stat()
+        except OSError as exc:
+            return f"cannot create {folder}: {exc.strerror or exc}"
+        if not stat.S_ISDIR(st.st_mode):
+            return f"{folder} is not a folder"
+        if st.st_uid != os.getuid():
+            return f"{folder} belongs to another user"
+        if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+            return f"{folder} can be written by others (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+def use_compile_cache(enabled: bool = True) -> str | None:
+    """Turn JAX's persistent compilation cache on (before the first compile), storing every
+    program; returns its folder, or None where it stays off (``enabled`` False, or a default
+    folder that is not private: one warning line on stderr)."""
+    import jax
+
+    if not enabled:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    path = os.environ.get(CACHE_ENV)  # the user's choice, read by JAX itself
+    if not path:
+        folder = cache_folder()
+        why = _private_folder(folder)
+        if why is not None:
+            print(f"danceestim: warning: compilation cache off: {why}", file=sys.stderr, flush=True)
+            return None
+        path = str(folder)
+        jax.config.update("jax_compilation_cache_dir", path)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    if "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES" not in os.environ:
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    return path
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -146,6 +212,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--fresh", action="store_true", help="delete the outputs of an earlier sweep in --out first")
     d = sub.add_parser("demo", help="a small demo of the HMM engine on generated data")
     d.add_argument("--out", default="results/demo")
+    for cmd in (p, s, d):
+        cmd.add_argument("--no-compile-cache", action="store_true",
+                         help="do not keep compiled programs between runs (by default in ~/.cache/danceestim/jax)")
     return ap
 
 
@@ -182,6 +251,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     args = _parser().parse_args(argv)
     if args.command == "demo":
+        _compile_cache(args)
         from experiments import demo
 
         demo.main(["--out", args.out])
@@ -206,8 +276,14 @@ def main(argv=None) -> int:
         _INTERRUPTS.pending = None
 
 
+def _compile_cache(args) -> None:
+    if _PROGRAM:  # the process is ours and JAX has compiled nothing yet (else left alone)
+        use_compile_cache(not args.no_compile_cache)
+
+
 def _main(args, resume: str) -> int:
     with _INTERRUPTS.deferred():
+        _compile_cache(args)
         from experiments import configs
 
     base = configs.default_config() if args.command == "paper" else configs.default_sweep_config()

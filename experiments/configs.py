@@ -83,12 +83,6 @@ def _real(name: str, v, lo: float | None = None, lo_open: bool = False, hi: floa
     return float(v)
 
 
-def _bool(name: str, v) -> bool:
-    if not isinstance(v, bool):
-        raise ValueError(f"{name} must be true or false, got {type(v).__name__} {v!r}")
-    return v
-
-
 def _values(name: str, v, check: Callable[[str, Any], Any], *, allow_empty: bool = False, key=lambda x: x) -> tuple:
     """A tuple of distinct values, each checked (``key`` normalises before the duplicate check)."""
     if isinstance(v, (str, bytes)) or not isinstance(v, (tuple, list)):
@@ -182,8 +176,16 @@ class PaperConfig:
     hmm: EstimatorConfig = EstimatorConfig()
     nn: NNConfig = NNConfig()
     rules: RulesConfig = RulesConfig()
-    discriminative: bool = True  # also run "hmm_mmi": the HMMs fine-tuned discriminatively
-    discriminative_steps: int = 100
+    hmm_mmi_steps: int = 100
+    """The one setting of the method "hmm_mmi" (beyond the paper): the "hmm" models fine-tuned
+    discriminatively for this many steps (``hmm.discriminative_lr`` and
+    ``hmm.discriminative_gen_weight`` apply); 0 leaves the method out. ``hmm`` itself is the
+    paper's Baum-Welch estimator, so ``hmm.discriminative_steps`` stays 0."""
+
+    @property
+    def mmi(self) -> EstimatorConfig | None:
+        """The estimator config of "hmm_mmi" (``hmm`` fine-tuned ``hmm_mmi_steps``), or None."""
+        return dataclasses.replace(self.hmm, discriminative_steps=self.hmm_mmi_steps) if self.hmm_mmi_steps else None
 
     def validate(self) -> "PaperConfig":
         """Every field, then the combinations (L <= N, V >= M, windows that fit the dances)."""
@@ -192,8 +194,10 @@ class PaperConfig:
         _checked("hmm", self.hmm)
         _checked("nn", self.nn)
         self.rules.validate()
-        _bool("discriminative", self.discriminative)
-        _int("discriminative_steps", self.discriminative_steps, lo=1 if self.discriminative else 0)
+        _int("hmm_mmi_steps", self.hmm_mmi_steps, lo=0)
+        if self.hmm.discriminative_steps != 0:
+            raise ValueError(f"hmm.discriminative_steps = {self.hmm.discriminative_steps}: the paper's method \"hmm\" "
+                             f"is Baum-Welch only; the fine-tuned variant \"hmm_mmi\" takes hmm_mmi_steps")
         rate = self.sim.rate_hz
         _check_window("hmm.t_effective", self.hmm.t_effective, self.hmm.offset, "hmm.n_segments", self.hmm.n_segments, rate)
         _check_instant("nn.t_instant", self.nn.t_instant, rate)

@@ -4,8 +4,6 @@ Every figure is written through :mod:`danceestim.files` (whole or not at all).""
 
 from __future__ import annotations
 
-import pathlib
-
 import matplotlib
 
 matplotlib.use("Agg")
@@ -15,12 +13,11 @@ import numpy as np  # noqa: E402
 
 from danceestim import files  # noqa: E402
 from danceestim.data import Dataset, Transitions  # noqa: E402
-from danceestim.knowledge import PAPER_SEQUENCES, Step  # noqa: E402
+from danceestim.knowledge import PAPER_SEQUENCES, Outcome, Step  # noqa: E402
 from danceestim.metrics import outcomes  # noqa: E402
 
-_COLORS = {0: "#2a9d3a", 1: "#e9a21b", 2: "#d62828"}
-_MARKS = {0: "o", 1: "s", 2: "x"}
-_LABELS = {0: "success", 1: "STOP", 2: "mistake"}
+_COLORS = {Outcome.SUCCESS: "#2a9d3a", Outcome.STOP: "#e9a21b", Outcome.MISTAKE: "#d62828"}
+_MARKS = {Outcome.SUCCESS: "o", Outcome.STOP: "s", Outcome.MISTAKE: "x"}
 
 
 def _save(fig, path) -> None:
@@ -46,7 +43,7 @@ def outcome_grid(path, subject: str, table: Transitions, decisions: dict[str, np
             for i, r in enumerate(dances):
                 rs = sel & (table.rollout == r)
                 for j, oo in zip(table.index[rs], o[rs]):
-                    ax.scatter(j, i, c=_COLORS[int(oo)], marker=_MARKS[int(oo)], s=28)
+                    ax.scatter(j, i, c=_COLORS[Outcome(int(oo))], marker=_MARKS[Outcome(int(oo))], s=28)
             seq = PAPER_SEQUENCES[seq_name]
             ax.set_xticks(range(len(seq) - 1))
             ax.set_xticklabels([f"{a.name}\n{b.name}" for a, b in zip(seq[:-1], seq[1:])], fontsize=6)
@@ -54,7 +51,7 @@ def outcome_grid(path, subject: str, table: Transitions, decisions: dict[str, np
             ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
             ax.set_title(f"{m}: {seq_name}", fontsize=9)
             ax.invert_yaxis()
-    handles = [plt.Line2D([], [], color=_COLORS[k], marker=_MARKS[k], linestyle="", label=_LABELS[k]) for k in _COLORS]
+    handles = [plt.Line2D([], [], color=_COLORS[k], marker=_MARKS[k], linestyle="", label=k.label) for k in Outcome]
     fig.legend(handles=handles, loc="lower center", ncol=3)
     fig.suptitle(f"Subject {subject}: estimates per trial and transition")
     fig.tight_layout(rect=(0, 0.05, 1, 0.96))
@@ -125,9 +122,3 @@ def skill_curve(path, skill, rates: dict[str, np.ndarray]):
     ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)
-
-
-def ensure_dir(path) -> pathlib.Path:
-    p = pathlib.Path(path)
-    p.mkdir(parents=True, exist_ok=True)
-    return p

@@ -21,25 +21,30 @@ anything runs (``--fresh`` starts over); ``run.lock`` keeps a second run out whi
      "confusion": {subject: {method: [[5 x 6 counts: true step x decided step, last = STOP]]}},
      "nn_selected": {subject: {"width", "learning_rate", "val_loss"}},
      "timings_s": {stage: seconds}, "figures": [file names],
+     "compiles": {"compiled", "loaded_from_cache", "compile_s"}: XLA programs of this run,
      "fingerprint": of the config that made it (also in run.json)}
+
+Methods: ``hmm`` (the paper's estimator), ``hmm_mmi`` (the same models fine-tuned
+discriminatively, ``hmm_mmi_steps``; 0 leaves it out), ``nn`` and ``rules`` (the baselines).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import pathlib
 import time
+from typing import NamedTuple
 
 import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-import sim
 from danceestim import files
-from danceestim.baselines import NeuralNetwork, ThresholdRules
+from danceestim.baselines import NeuralNetwork, NNConfig, ThresholdRules
+from danceestim.data import Dataset, Transitions
 from danceestim.estimator import StepEstimator
-from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import confusion, format_table, summarize
 from experiments import figures, runs
 from experiments.configs import PaperConfig, to_dict
@@ -47,22 +52,20 @@ from experiments.configs import PaperConfig, to_dict
 RESULTS_VERSION = 1
 METHOD_ORDER = ("hmm", "hmm_mmi", "nn", "rules")
 KIND = "paper"
+TABLE1 = ("success", "stop", "mistake", "transitions")
+TABLE2 = ("rate_method1", "rate_method2", "sequences", "successful_sequences")
+TABLE1_TITLE = "Table I: estimates per subject and method"
+TABLE2_TITLE = "Table II: success rates [%] (method 1: transitions, method 2: sequences)"
 RESULT_FILES = ("table1.csv", "table1.md", "table2.csv", "table2.md", "results.json", "fig11_*.png", "fig12_13_fy.png")
 OUTPUTS = ("train.npz", "test.npz", "config.json") + RESULT_FILES
 """Every file a paper run writes (``--fresh`` deletes these and nothing else)."""
 
 
 def artefacts(cfg: PaperConfig) -> dict[str, runs.Artefact]:
-    """What determines each output: the dances their seed and ``sim`` settings (``chunk_size``
-    too: batching changes the float32 rounding), the results all of the config."""
+    """What determines each output: the dances their seed and ``sim`` settings
+    (:func:`experiments.runs.dance_artefacts`), the results all of the config."""
     flat = runs.flatten(to_dict(cfg))
-    pick = lambda *keys: {k: flat[k] for k in keys}  # noqa: E731
-    dances = ("seed", "sim.subjects", "sim.decimate", "sim.chunk_size")
-    arts = [
-        runs.Artefact("train.npz", ("train.npz",), pick(*dances, "sim.train_trials")),
-        runs.Artefact("test.npz", ("test.npz",), pick(*dances, "sim.test_trials")),
-        runs.Artefact("results", RESULT_FILES, flat),
-    ]
+    arts = runs.dance_artefacts(flat) + [runs.Artefact("results", RESULT_FILES, flat)]
     for a in arts:
         a.kind = KIND
     return {a.name: a for a in arts}
@@ -79,40 +82,29 @@ def _results_fingerprint(paths, art) -> bool:
 
 
 def _verifiers():
-    return {
-        "train.npz": lambda paths, a: runs.dataset_fingerprint(paths[0]) == a.fingerprint,
-        "test.npz": lambda paths, a: runs.dataset_fingerprint(paths[0]) == a.fingerprint,
-        "results": _results_fingerprint,
-    }
+    return {"train.npz": runs.carries_fingerprint, "test.npz": runs.carries_fingerprint, "results": _results_fingerprint}
 
 
-def simulate_split(cfg: PaperConfig, progress: bool, out: pathlib.Path | None = None, arts: dict | None = None):
-    """Training and test dances (cached in ``out`` with their fingerprints when given)."""
-    key = jax.random.key(cfg.seed)
-    k_train, k_test = jax.random.split(key)
-    s = cfg.sim
-    kw = dict(decimate=s.decimate, chunk_size=s.chunk_size, progress=progress)
-    make_train = lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.train_trials, key=k_train, **kw)  # noqa: E731
-    make_test = lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.test_trials, key=k_test, **kw)  # noqa: E731
-    if out is None:
-        train, test = make_train(), make_test()
-    else:
-        arts = artefacts(cfg) if arts is None else arts
-        train = runs.cached_dataset(out, arts["train.npz"], make_train)
-        test = runs.cached_dataset(out, arts["test.npz"], make_test)
+def simulate_split(cfg: PaperConfig, out: pathlib.Path, arts: dict, *, progress: bool):
+    """Training and test dances (other keys), cached in ``out`` with their fingerprints."""
+    k_train, k_test = jax.random.split(jax.random.key(cfg.seed))
+    train = runs.cached_dances(out, arts["train.npz"], cfg.sim, cfg.sim.train_trials, key=k_train, progress=progress)
+    test = runs.cached_dances(out, arts["test.npz"], cfg.sim, cfg.sim.test_trials, key=k_test, progress=progress)
     seeds = {"seed": cfg.seed, "train_key": train.meta["key"], "test_key": test.meta["key"]}
     return train, test, seeds
 
 
+def fit_subject_nn(config: NNConfig, train: Dataset, subject: int) -> NeuralNetwork:
+    """The NN baseline of one subject (seed ``config.seed + subject``), as the paper's table and
+    the sweep's STOP/mistake trade-off both use it."""
+    return NeuralNetwork(dataclasses.replace(config, seed=config.seed + subject)).fit(
+        train.select(train.subject == subject))
+
+
 def _prepare(cfg: PaperConfig, folder: pathlib.Path, display: str, fresh: bool) -> dict:
-    runs.clean_temp_files(folder, OUTPUTS + (runs.RECORD_NAME,))
-    if fresh:
-        runs.check_kind(folder, KIND, display=display)
-        runs.remove_outputs(folder, OUTPUTS)
     arts = artefacts(cfg)
-    runs.check_folder(folder, KIND, arts.values(), display=display, verify=_verifiers())
-    runs.write_record(folder, KIND, arts.values())
-    files.write_json(folder / "config.json", to_dict(cfg))
+    runs.claim_folder(folder, KIND, OUTPUTS, arts.values(), display=display, fresh=fresh, verify=_verifiers())
+    runs.record_run(folder, KIND, arts.values(), to_dict(cfg))
     return arts
 
 
@@ -126,101 +118,118 @@ def saved_note(cfg: PaperConfig, out) -> str:
 
 
 def run_paper(cfg: PaperConfig, out, *, progress: bool = True, fresh: bool = False) -> dict:
-    """Run the paper's experiment into ``out`` (see the module docstring).
+    """Run the paper's experiment into ``out`` (see the module docstring); returns the contents
+    of ``results.json``. Errors before any work: see :func:`experiments.runs.run_in_folder`."""
+    return runs.run_in_folder(cfg, out, _prepare, _run, progress=progress, fresh=fresh)
 
-    Raises:
-        ValueError: a bad config (before anything runs), or :class:`experiments.runs.RunError`:
-            ``out`` cannot be written, is in use by another run, or holds another run's results.
-    """
-    cfg.validate()
-    folder = runs.check_writable(out)
-    with runs.RunLock(folder, display=str(out)):
-        arts = _prepare(cfg, folder, str(out), fresh)
-        return _run(cfg, folder, arts, progress)
+
+class _Stages:
+    """The four stages of a paper run: a progress bar and each stage's wall time."""
+
+    def __init__(self, progress: bool):
+        self.timings: dict[str, float] = {}
+        self.bar = tqdm(total=4, desc="paper experiment", unit="stage", disable=not progress)
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        self.bar.set_postfix_str(name)
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = time.perf_counter() - t0
+        self.bar.update()
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dict:
-    timings = {}
-    stages = tqdm(total=4, desc="paper experiment", unit="stage", disable=not progress)
+    compiles = runs.CompileCount()
+    stages = _Stages(progress)
+    with stages.stage("simulate"):
+        train, test, seeds = simulate_split(cfg, out, arts, progress=progress)
+    with stages.stage("train"):
+        methods = train_methods(cfg, train, progress=progress)
+    with stages.stage("estimate"):
+        decisions = estimate_all(methods, test)
+        results = {name: {m: summarize(d, table) for m, d in dec.items()} for name, (table, dec) in decisions.items()}
+        conf = {name: {m: confusion(d, table.next).tolist() for m, d in dec.items()}
+                for name, (table, dec) in decisions.items()}
+    with stages.stage("write"):
+        write_tables(out, results)
+        figs = write_figures(out, test, decisions)
+    stages.close()
+    nn_selected = {name: {"width": nn.width, "learning_rate": nn.learning_rate, "val_loss": nn.val_loss}
+                   for name, nn in zip(train.subject_names, methods.nn)}
+    res = {"version": RESULTS_VERSION, "config": to_dict(cfg), "seeds": seeds, "results": results,
+           "confusion": conf, "nn_selected": nn_selected, "timings_s": stages.timings, "figures": figs,
+           "compiles": compiles.so_far(), "fingerprint": arts["results"].fingerprint}
+    files.write_json(out / "results.json", res)
+    return res
 
-    t0 = time.perf_counter()
-    stages.set_postfix_str("simulate")
-    train, test, seeds = simulate_split(cfg, progress, out, arts)
-    timings["simulate"] = time.perf_counter() - t0
-    stages.update()
 
-    t0 = time.perf_counter()
-    stages.set_postfix_str("train")
-    methods_by_subject: dict[int, dict] = {}
-    hmm = StepEstimator(cfg.hmm).fit(train, by_subject=True)  # all subjects x 12 models: one call
-    mmi = None
-    if cfg.discriminative:
-        mmi = StepEstimator(dataclasses.replace(cfg.hmm, discriminative_steps=cfg.discriminative_steps)).fit(train, by_subject=True)
-    nn_selected = {}
-    subj_names = train.subject_names
-    for s, name in enumerate(tqdm(subj_names, desc="baselines", disable=not progress, leave=False)):
-        tr = train.select(train.subject == s)
-        nn = NeuralNetwork(dataclasses.replace(cfg.nn, seed=cfg.nn.seed + s)).fit(tr)
-        rules = ThresholdRules(t_instant=cfg.rules.t_instant, coverage=cfg.rules.coverage).fit(tr)
-        methods_by_subject[s] = {"nn": nn, "rules": rules}
-        nn_selected[name] = {"width": nn.width, "learning_rate": nn.learning_rate, "val_loss": nn.val_loss}
-    timings["train"] = time.perf_counter() - t0
-    stages.update()
+class Methods(NamedTuple):
+    """Every method, trained: the HMMs of all subjects (one estimator each, fitted per subject;
+    ``hmm_mmi`` None when left out), the baselines one per subject (in subject order)."""
 
-    t0 = time.perf_counter()
-    stages.set_postfix_str("estimate")
+    hmm: StepEstimator
+    hmm_mmi: StepEstimator | None
+    nn: list[NeuralNetwork]
+    rules: list[ThresholdRules]
+
+
+def train_methods(cfg: PaperConfig, train: Dataset, *, progress: bool) -> Methods:
+    """Train every method on the training dances: the HMMs of all subjects x 12 models in one
+    call each, the baselines subject by subject."""
+    hmm = StepEstimator(cfg.hmm).fit(train, by_subject=True)
+    mmi = None if cfg.mmi is None else StepEstimator(cfg.mmi).fit(train, by_subject=True)
+    subjects = range(len(train.subject_names))
+    nns = [fit_subject_nn(cfg.nn, train, s) for s in tqdm(subjects, desc="baselines", disable=not progress, leave=False)]
+    rules = [ThresholdRules(t_instant=cfg.rules.t_instant, coverage=cfg.rules.coverage).fit(train.select(train.subject == s))
+             for s in subjects]
+    return Methods(hmm, mmi, nns, rules)
+
+
+def estimate_all(methods: Methods, test: Dataset) -> dict[str, tuple[Transitions, dict[str, np.ndarray]]]:
+    """Every transition of the test dances estimated by every method: per subject name, its
+    transitions and each method's decisions (in :data:`METHOD_ORDER`)."""
     table = test.transitions()
-    decisions_all = {"hmm": hmm.predict(test, table)}
-    if mmi is not None:
-        decisions_all["hmm_mmi"] = mmi.predict(test, table)
-    results, conf, per_subject_decisions = {}, {}, {}
-    for s, name in enumerate(subj_names):
+    hmms = {"hmm": methods.hmm, "hmm_mmi": methods.hmm_mmi}
+    pooled = {m: est.predict(test, table) for m, est in hmms.items() if est is not None}  # all subjects at once
+    out = {}
+    for s, name in enumerate(test.subject_names):
         sel = table.subject == s
         sub_table = table.select(sel)
-        dec = {m: d[sel] for m, d in decisions_all.items()}  # the HMMs scored all subjects at once
-        dec["nn"] = methods_by_subject[s]["nn"].predict(test, sub_table)
-        dec["rules"] = methods_by_subject[s]["rules"].predict(test, sub_table)
-        dec = {m: dec[m] for m in METHOD_ORDER if m in dec}
-        results[name] = {m: summarize(d, sub_table) for m, d in dec.items()}
-        conf[name] = {m: confusion(d, sub_table.next).tolist() for m, d in dec.items()}
-        per_subject_decisions[name] = (sub_table, dec)
-    timings["estimate"] = time.perf_counter() - t0
-    stages.update()
+        dec = {m: d[sel] for m, d in pooled.items()}
+        dec["nn"] = methods.nn[s].predict(test, sub_table)
+        dec["rules"] = methods.rules[s].predict(test, sub_table)
+        out[name] = (sub_table, {m: dec[m] for m in METHOD_ORDER if m in dec})
+    return out
 
-    t0 = time.perf_counter()
-    stages.set_postfix_str("write")
+
+def write_tables(out: pathlib.Path, results: dict) -> None:
+    """Tables I and II (CSV and Markdown) from ``results[subject][method]``."""
     rows1, rows2 = [], []
     for name, by_m in results.items():
         for m, r in by_m.items():
-            rows1.append({"subject": name, "method": m, "success": r["success"], "stop": r["stop"],
-                          "mistake": r["mistake"], "transitions": r["transitions"]})
-            rows2.append({"subject": name, "method": m, "rate_method1": r["rate_method1"],
-                          "rate_method2": r["rate_method2"], "sequences": r["sequences"],
-                          "successful_sequences": r["successful_sequences"]})
-    for fname, rows in (("table1", rows1), ("table2", rows2)):
+            rows1.append({"subject": name, "method": m, **{k: r[k] for k in TABLE1}})
+            rows2.append({"subject": name, "method": m, **{k: r[k] for k in TABLE2}})
+    for fname, rows, title in (("table1", rows1, TABLE1_TITLE), ("table2", rows2, TABLE2_TITLE)):
         files.write_csv(out / f"{fname}.csv", rows)
-    md1 = format_table(rows1, list(rows1[0]))
-    md2 = format_table(rows2, list(rows2[0]))
-    files.write_text(out / "table1.md", "# Table I: estimates per subject and method\n\n" + md1 + "\n")
-    files.write_text(out / "table2.md", "# Table II: success rates [%] (method 1: transitions, method 2: sequences)\n\n" + md2 + "\n")
+        files.write_text(out / f"{fname}.md", f"# {title}\n\n" + format_table(rows, list(rows[0])) + "\n")
+
+
+def write_figures(out: pathlib.Path, test: Dataset, decisions: dict) -> list[str]:
+    """Fig. 11 per subject and Figs. 12/13 (subjects A and C, where run); returns the names."""
     figs = []
     seq_of = np.asarray(test.meta["sequence"])
-    for name, (sub_table, dec) in per_subject_decisions.items():
-        f = f"fig11_{name}.png"
-        figures.outcome_grid(out / f, name, sub_table, dec, seq_of)
-        figs.append(f)
-    overlay = {n: test.select(test.subject == i) for i, n in enumerate(subj_names) if n in ("A", "C")}
+    for name, (sub_table, dec) in decisions.items():
+        figures.outcome_grid(out / f"fig11_{name}.png", name, sub_table, dec, seq_of)
+        figs.append(f"fig11_{name}.png")
+    overlay = {n: test.select(test.subject == i) for i, n in enumerate(test.subject_names) if n in ("A", "C")}
     if overlay:
         figures.fy_overlay(out / "fig12_13_fy.png", overlay)
         figs.append("fig12_13_fy.png")
-    timings["write"] = time.perf_counter() - t0
-    stages.update()
-    stages.close()
-    res = {"version": RESULTS_VERSION, "config": to_dict(cfg), "seeds": seeds, "results": results,
-           "confusion": conf, "nn_selected": nn_selected, "timings_s": timings, "figures": figs,
-           "fingerprint": arts["results"].fingerprint}
-    files.write_json(out / "results.json", res)
-    return res
+    return figs
 
 
 def print_summary(res: dict) -> None:

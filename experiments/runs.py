@@ -35,7 +35,9 @@ from danceestim import files
 
 __all__ = ["RUN_FORMAT", "LOCK_NAME", "RECORD_NAME", "RunError", "FolderBusy", "Artefact", "RunLock", "check_writable",
            "check_kind", "check_folder", "read_record", "write_record", "digest", "fingerprint", "row_fingerprint",
-           "flatten", "matching", "remove_outputs", "clean_temp_files", "dataset_fingerprint", "cached_dataset"]
+           "flatten", "matching", "remove_outputs", "clean_temp_files", "dataset_fingerprint", "cached_dataset",
+           "dance_artefacts", "carries_fingerprint", "cached_dances", "claim_folder", "record_run", "run_in_folder",
+           "CompileCount"]
 
 RUN_FORMAT = 1  # of run.json, the fingerprints and the result files' layout
 LOCK_NAME = "run.lock"
@@ -394,7 +396,60 @@ def check_folder(folder: pathlib.Path, kind: str, artefacts: Iterable[Artefact],
     return rec
 
 
+def claim_folder(folder: pathlib.Path, kind: str, outputs: Iterable[str], artefacts: Iterable[Artefact], *,
+                 display: str, fresh: bool, verify: Mapping[str, Any]) -> dict | None:
+    """Under the lock, before any work: remove dead writers' temp files, with ``fresh`` delete
+    this kind's ``outputs``, then refuse a folder holding another run (:func:`check_folder`).
+    Returns the folder's old run record (None if it has none)."""
+    outputs = tuple(outputs)
+    clean_temp_files(folder, outputs + (RECORD_NAME,))
+    if fresh:
+        check_kind(folder, kind, display=display)
+        remove_outputs(folder, outputs)
+    return check_folder(folder, kind, artefacts, display=display, verify=verify)
+
+
+def record_run(folder: pathlib.Path, kind: str, artefacts: Iterable[Artefact], config: Mapping[str, Any],
+               **extra) -> None:
+    """Record the run about to work in ``folder``: ``run.json`` and the resolved ``config.json``."""
+    write_record(folder, kind, artefacts, **extra)
+    files.write_json(folder / "config.json", dict(config))
+
+
+def run_in_folder(cfg, out, prepare, work, *, progress: bool, fresh: bool):
+    """The frame of every run: validate ``cfg`` (before anything else), check that ``out`` can
+    be written, hold its lock, ``arts = prepare(cfg, folder, display, fresh)`` (claim and record
+    the folder), then return ``work(cfg, folder, arts, progress)``.
+
+    Raises:
+        ValueError: a bad config, or :class:`RunError`: ``out`` cannot be written, is in use
+            by another run (:class:`FolderBusy`), or holds another run's results.
+    """
+    cfg.validate()
+    folder = check_writable(out)
+    with RunLock(folder, display=str(out)):
+        arts = prepare(cfg, folder, str(out), fresh)
+        return work(cfg, folder, arts, progress)
+
+
 # ---------------------------------------------------------------------------- cached datasets
+DANCE_KEYS = ("seed", "sim.subjects", "sim.decimate", "sim.chunk_size")
+"""What determines simulated dances besides their trial count (``chunk_size`` too: batching
+changes the float32 rounding)."""
+
+
+def dance_artefacts(flat: Mapping[str, Any]) -> list[Artefact]:
+    """The cached training and test dances (``train.npz``, ``test.npz``) of a run whose flat
+    config is ``flat``: each depends on :data:`DANCE_KEYS` and its own trial count."""
+    return [Artefact(f"{split}.npz", (f"{split}.npz",), {k: flat[k] for k in DANCE_KEYS + (f"sim.{split}_trials",)})
+            for split in ("train", "test")]
+
+
+def carries_fingerprint(paths: list[pathlib.Path], art: Artefact) -> bool:
+    """A cached dataset's verifier for :func:`check_folder`: it carries ``art``'s fingerprint."""
+    return dataset_fingerprint(paths[0]) == art.fingerprint
+
+
 def dataset_fingerprint(path: pathlib.Path) -> str | None:
     """The fingerprint a cached dataset carries (``meta["fingerprint"]``); None if it has none."""
     import numpy as np
@@ -422,3 +477,58 @@ def cached_dataset(out: pathlib.Path, art: Artefact, make):
     ds = dataclasses.replace(ds, meta={**ds.meta, "fingerprint": art.fingerprint})
     ds.save(path)
     return ds
+
+
+def cached_dances(out: pathlib.Path, art: Artefact, sim_cfg, n_trials: int, *, key, progress: bool):
+    """Dances of ``sim_cfg``'s subjects, each paper sequence ``n_trials`` times, simulated with
+    ``key`` (the one way both commands simulate), cached as ``out/<art.name>``."""
+    import sim
+    from danceestim.knowledge import PAPER_SEQUENCES
+
+    return cached_dataset(out, art, lambda: sim.simulate(
+        list(sim_cfg.subjects), PAPER_SEQUENCES, n_trials, key=key, decimate=sim_cfg.decimate,
+        chunk_size=sim_cfg.chunk_size, progress=progress))
+
+
+# ---------------------------------------------------------------------------- compiles
+BACKEND_COMPILE = "backend_compile"
+"""``jax.monitoring`` reports every XLA program a process builds under an event whose name
+contains this (``/jax/core/compile/backend_compile_duration``), loads from the persistent
+compilation cache included; ``/jax/compilation_cache/cache_hits`` counts the loads."""
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+_TOTALS = {"programs": 0, "cache_hits": 0, "seconds": 0.0}
+_LISTENING = False
+
+
+def _on_duration(event: str, duration: float, **_) -> None:
+    if BACKEND_COMPILE in event:
+        _TOTALS["programs"] += 1
+        _TOTALS["seconds"] += float(duration)
+
+
+def _on_event(event: str, **_) -> None:
+    if event == _CACHE_HIT:
+        _TOTALS["cache_hits"] += 1
+
+
+class CompileCount:
+    """The XLA programs this process built since the count started, from ``jax.monitoring``
+    (listeners registered once per process: JAX has no public way to remove them)."""
+
+    def __init__(self):
+        global _LISTENING
+        if not _LISTENING:
+            import jax
+
+            jax.monitoring.register_event_duration_secs_listener(_on_duration)
+            jax.monitoring.register_event_listener(_on_event)
+            _LISTENING = True
+        self._start = dict(_TOTALS)
+
+    def so_far(self) -> dict[str, Any]:
+        """``{"compiled", "loaded_from_cache", "compile_s"}``: programs XLA compiled, programs
+        read from the persistent cache, and the seconds both took."""
+        programs = _TOTALS["programs"] - self._start["programs"]
+        hits = _TOTALS["cache_hits"] - self._start["cache_hits"]
+        return {"compiled": programs - hits, "loaded_from_cache": hits,
+                "compile_s": round(_TOTALS["seconds"] - self._start["seconds"], 3)}

@@ -37,6 +37,7 @@ import itertools
 import os
 import pathlib
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -45,14 +46,16 @@ from tqdm.auto import tqdm
 
 import sim
 from danceestim import files, hmm
-from danceestim.data import Dataset
 from danceestim.calculator import candidate_log_probs, tails_for_windows
-from danceestim.estimator import StepEstimator, decide, subject_positions, training_set
+from danceestim.data import Dataset
+from danceestim.estimator import StepEstimator, subject_positions, training_set
+from danceestim.evaluator import decide
 from danceestim.features import windows_for
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import summarize
 from experiments import figures, runs
 from experiments.configs import GRID_KEYS, SweepConfig, to_dict
+from experiments.paper import fit_subject_nn
 
 KIND = "sweep"
 FIELDS = ["subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective", "success", "stop",
@@ -72,11 +75,6 @@ def _cell_key(row) -> tuple:
 
 def _nn_key(row) -> tuple:
     return (str(row["subject"]), float(row["kappa"]))
-
-
-def groups_of(cfg: SweepConfig) -> list[tuple[int, int]]:
-    """The trained groups as ``(T, N)`` pairs."""
-    return cfg.groups()
 
 
 def grid_keys(cfg: SweepConfig) -> list[tuple]:
@@ -101,13 +99,10 @@ def artefacts(cfg: SweepConfig) -> dict[str, runs.Artefact]:
     """What determines each cached or resumable output of this sweep (grid coordinates are per row)."""
     flat = runs.flatten(to_dict(cfg))
     pick = lambda *keys: {k: flat[k] for k in keys}  # noqa: E731
-    dances = ("seed", "sim.subjects", "sim.decimate", "sim.chunk_size")  # chunk_size: batching changes rounding
-    sim_keys = dances + ("sim.train_trials", "sim.test_trials")
+    sim_keys = runs.DANCE_KEYS + ("sim.train_trials", "sim.test_trials")
     hmm_keys = tuple(k for k in flat if k.startswith("hmm."))
     nn_keys = tuple(k for k in flat if k.startswith("nn."))
-    arts = [
-        runs.Artefact("train.npz", ("train.npz",), pick(*dances, "sim.train_trials")),
-        runs.Artefact("test.npz", ("test.npz",), pick(*dances, "sim.test_trials")),
+    arts = runs.dance_artefacts(flat) + [
         runs.Artefact("cells.csv", ("cells.csv",), pick(*sim_keys, "hmm.cov_floor", "hmm.n_iter", "hmm.offset", "hmm.seed")),
         runs.Artefact("nn_tradeoff.csv", ("nn_tradeoff.csv",), pick(*sim_keys, *nn_keys)),
         runs.Artefact("population.csv", ("population.csv", "skill.png"),
@@ -145,8 +140,8 @@ def _rows_verify(path: pathlib.Path, fields: list[str], fp: str, key) -> bool:
 
 def _verifiers(cfg: SweepConfig):
     return {
-        "train.npz": lambda paths, a: runs.dataset_fingerprint(paths[0]) == a.fingerprint,
-        "test.npz": lambda paths, a: runs.dataset_fingerprint(paths[0]) == a.fingerprint,
+        "train.npz": runs.carries_fingerprint,
+        "test.npz": runs.carries_fingerprint,
         "cells.csv": lambda paths, a: _rows_verify(paths[0], CELL_FIELDS, a.fingerprint, _cell_key),
         "nn_tradeoff.csv": lambda paths, a: _rows_verify(paths[0], NN_FIELDS, a.fingerprint, _nn_key),
         "population.csv": lambda paths, a: all(p.name != "population.csv" or _rows_verify(
@@ -196,7 +191,7 @@ class CellWriter:
         self.close()
 
 
-def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, n_states: int | None = None):
+def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, *, n_states: int | None = None):
     """Train every (T_effective, M) for one (T, N), all subjects, in one baum_welch call.
 
     Returns ``params`` with batch ``[n_teff, n_M, S, 12]`` and the subject ids.
@@ -225,46 +220,64 @@ def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, n_states: int
     return params, subs
 
 
-def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, subject_names, todo: set,
-                n_states: int | None = None):
-    """All (kappa, L) cells of one trained group from one scoring pass per T_effective."""
+@jax.jit
+def _decide_cells(tails, prev, n_last, log_kappa):
+    """The Calculator's candidates and the Evaluator for every cell of one scoring pass:
+    ``tails [B, n_M, 12, N]``, ``prev [B]``, L grid ``[nL]``, ``log kappa [nk]`` ->
+    decisions ``[n_M, nL, nk, B]`` (one compiled program per group shape)."""
+    def one(tails_m, l_):  # [B, 12, N], L -> [nk, B]
+        lp = jax.vmap(candidate_log_probs, (0, 0, None))(tails_m, prev, l_)
+        return jax.vmap(lambda k: decide(lp, prev, k))(log_kappa)
+
+    return jax.vmap(lambda t_m: jax.vmap(lambda l_: one(t_m, l_))(n_last))(jnp.moveaxis(tails, 1, 0))
+
+
+def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, subject_names, todo: set, *,
+                n_states: int | None = None) -> list[dict]:
+    """The ``todo`` cells of one trained group (``params [n_teff, n_M, S, 12]``): per
+    T_effective one scoring pass (:func:`group_decisions`), then each cell's counts per
+    subject (:func:`cell_rows`)."""
     n_states = n_segments if n_states is None else n_states
     table = test.transitions()
-    kappas = np.asarray(cfg.kappa, np.float64)
-    log_k = jnp.asarray(np.log(kappas), jnp.float32)
-    ls = [l for l in cfg.n_last if l <= n_states]
+    pos = np.asarray(subject_positions(np.asarray(subs), table.subject))  # each window against its own subject
+    ls = [l_ for l_ in cfg.n_last if l_ <= n_states]
     rows = []
     for i, te in enumerate(cfg.t_effective):
         w = windows_for(test, table, t_effective=te, n_segments=n_segments, offset=cfg.hmm.offset)  # as trained
-        pos = np.asarray(subject_positions(np.asarray(subs), table.subject))
-        tail = tails_for_windows(params[i], w, pos)  # [B, n_M, 12, N]: each window, its own subject
-        prev = jnp.asarray(table.prev)
-        for j, m in enumerate(cfg.n_mix):
-            for l_ in ls:
-                lp = jax.vmap(candidate_log_probs, (0, 0, None))(tail[:, j], prev, l_)
-                dec = np.asarray(jax.vmap(lambda k: decide(lp, jnp.asarray(table.prev), k))(log_k))  # [n_kappa, B]
-                for ki, kap in enumerate(kappas):
-                    for s in subs:
-                        name = subject_names[s]
-                        row = {"subject": name, "kappa": float(kap), "n_last": l_, "n_mix": m, "n_states": n_states,
-                               "n_segments": n_segments, "t_effective": float(te)}
-                        if _cell_key(row) not in todo:
-                            continue
-                        sel = table.subject == s
-                        row.update(summarize(dec[ki][sel], table.select(sel)))
-                        rows.append(row)
+        dec = group_decisions(cfg, params[i], w, pos, table.prev, ls)
+        coords = {"n_states": n_states, "n_segments": n_segments, "t_effective": float(te)}
+        rows += cell_rows(cfg, dec, table, subs, subject_names, ls, coords, todo)
+    return rows
+
+
+def group_decisions(cfg: SweepConfig, params, windows, subject_pos, prev, n_last: list[int]) -> np.ndarray:
+    """Decisions ``[n_M, nL, n_kappa, B]`` of every (M, L, kappa) for the windows of one
+    T_effective, from one scoring pass (``params [n_M, S, 12]``)."""
+    tails = tails_for_windows(params, windows, subject_pos)  # [B, n_M, 12, N]
+    log_k = jnp.asarray(np.log(np.asarray(cfg.kappa, np.float64)), jnp.float32)
+    return np.asarray(_decide_cells(tails, jnp.asarray(prev), jnp.asarray(n_last), log_k))
+
+
+def cell_rows(cfg: SweepConfig, dec: np.ndarray, table, subs, subject_names, n_last: list[int], coords: dict,
+              todo: set) -> list[dict]:
+    """One row per ``todo`` cell: its coordinates and the Table I/II counts of its subject's
+    transitions under decisions ``dec [n_M, nL, n_kappa, B]`` (rows in grid order)."""
+    rows = []
+    grid = itertools.product(enumerate(cfg.n_mix), enumerate(n_last), enumerate(cfg.kappa), subs)
+    for (j, m), (li, l_), (ki, kap), s in grid:
+        row = {"subject": subject_names[s], "kappa": float(kap), "n_last": l_, "n_mix": m, **coords}
+        if _cell_key(row) in todo:
+            sel = table.subject == s
+            row.update(summarize(dec[j, li, ki][sel], table.select(sel)))
+            rows.append(row)
     return rows
 
 
 def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool) -> dict:
     """Under the lock, before any work: refuse a folder holding another run, drop what the
     current grid does not have, record the run (``run.json``, ``config.json``)."""
-    runs.clean_temp_files(folder, OUTPUTS + (runs.RECORD_NAME,))
-    if fresh:
-        runs.check_kind(folder, KIND, display=display)
-        runs.remove_outputs(folder, OUTPUTS)
     arts = artefacts(cfg)
-    rec = runs.check_folder(folder, KIND, arts.values(), display=display, verify=_verifiers(cfg))
+    rec = runs.claim_folder(folder, KIND, OUTPUTS, arts.values(), display=display, fresh=fresh, verify=_verifiers(cfg))
     keys = set(grid_keys(cfg))
     cells_path = folder / "cells.csv"
     if cells_path.exists():
@@ -281,64 +294,59 @@ def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool) 
     if rec is not None and rec.get("grid") != grid:  # summary and figures of the old grid
         for p in runs.matching(folder, FIGURES + ("summary.json",)):
             p.unlink()
-    runs.write_record(folder, KIND, arts.values(), grid=grid)
-    files.write_json(folder / "config.json", to_dict(cfg))
+    runs.record_run(folder, KIND, arts.values(), to_dict(cfg), grid=grid)
     return arts
 
 
 def run_sweep(cfg: SweepConfig, out, *, progress: bool = True, fresh: bool = False) -> dict:
-    """Run (or resume) the sweep into ``out``; see the module docstring.
-
-    Raises:
-        ValueError: a bad config (before anything runs), or :class:`experiments.runs.RunError`:
-            ``out`` cannot be written, is in use by another run, or holds another run's results.
-    """
-    cfg.validate()
-    folder = runs.check_writable(out)
-    with runs.RunLock(folder, display=str(out)):
-        arts = _prepare(cfg, folder, str(out), fresh)
-        return _run(cfg, folder, arts, progress)
+    """Run (or resume) the sweep into ``out`` (see the module docstring); returns the contents
+    of ``summary.json``. Errors before any work: see :func:`experiments.runs.run_in_folder`."""
+    return runs.run_in_folder(cfg, out, _prepare, _run, progress=progress, fresh=fresh)
 
 
 def _run(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: bool) -> dict:
     t_start = time.perf_counter()
-    key = jax.random.key(cfg.seed)
-    k_train, k_test, k_pop = jax.random.split(key, 3)
-    s = cfg.sim
-    sim_kw = dict(decimate=s.decimate, chunk_size=s.chunk_size, progress=progress)
-    train = runs.cached_dataset(out, arts["train.npz"], lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.train_trials, key=k_train, **sim_kw))
-    test = runs.cached_dataset(out, arts["test.npz"], lambda: sim.simulate(list(s.subjects), PAPER_SEQUENCES, s.test_trials, key=k_test, **sim_kw))
+    compiles = runs.CompileCount()
+    k_train, k_test, k_pop = jax.random.split(jax.random.key(cfg.seed), 3)
+    train = runs.cached_dances(out, arts["train.npz"], cfg.sim, cfg.sim.train_trials, key=k_train, progress=progress)
+    test = runs.cached_dances(out, arts["test.npz"], cfg.sim, cfg.sim.test_trials, key=k_test, progress=progress)
     t_sim = time.perf_counter() - t_start
-    cells_path = out / "cells.csv"
-    cells_fp = arts["cells.csv"].fingerprint
+    summary = run_grid(cfg, train, test, out / "cells.csv", arts["cells.csv"].fingerprint, progress=progress)
+    summary.update(simulate_s=t_sim, grid_total_s=time.perf_counter() - t_start)  # simulation + every grid cell
+    if cfg.population > 0:
+        summary["population"] = run_population(cfg, out, key=k_pop, progress=progress, art=arts["population.csv"])
+    nn_tradeoff(cfg, train, test, out, art=arts["nn_tradeoff.csv"])
+    make_sweep_figures(cfg, out)
+    summary["compiles"] = compiles.so_far()
+    summary["total_s"] = time.perf_counter() - t_start
+    files.write_json(out / "summary.json", summary)
+    return summary
+
+
+def run_grid(cfg: SweepConfig, train: Dataset, test: Dataset, cells_path: pathlib.Path, cells_fp: str, *,
+             progress: bool) -> dict:
+    """Train and score every group that still misses cells in ``cells.csv`` (its rows appended
+    and fsynced group by group); returns the counts of ``summary.json``: cells of the grid,
+    done, reused from the file, computed now, and the groups trained now as ``[T, N]``."""
     all_keys = set(grid_keys(cfg))
     done = read_done(cells_path) & all_keys
-    reused = len(done)
-    groups = groups_of(cfg)
-    n_compiled = 0
-    bar = tqdm(groups, desc="sweep groups (T, N)", disable=not progress)
+    reused, computed, trained = len(done), 0, []
+    groups = cfg.groups()
     with CellWriter(cells_path) as writer:
-        for t, ns in bar:
+        for t, ns in tqdm(groups, desc="sweep groups (T, N)", disable=not progress):
             todo = {k for k in all_keys - done if k[4] == ns and k[5] == t}
             if not todo:
                 continue
-            params, subs = train_group(cfg, train, t, ns)
-            rows = score_group(cfg, test, params, subs, t, train.subject_names, todo, ns)
+            params, subs = train_group(cfg, train, t, n_states=ns)
+            rows = score_group(cfg, test, params, subs, t, train.subject_names, todo, n_states=ns)
             for r in rows:
                 r["fingerprint"] = runs.row_fingerprint(cells_fp, _cell_key(r))
             writer.write(rows)
             done |= {_cell_key(r) for r in rows}
-            n_compiled += len(cfg.n_mix) + 2  # init_paper per M, one baum_welch, one scoring pass
-    summary = {"cells": len(all_keys), "cells_done": len(done & all_keys), "cells_reused": reused,
-               "groups": len(groups), "compiled_programs_this_run": n_compiled, "simulate_s": t_sim,
-               "grid_total_s": time.perf_counter() - t_start}  # simulation + every grid cell
-    if cfg.population > 0:
-        summary["population"] = run_population(cfg, out, k_pop, progress, arts["population.csv"])
-    nn_tradeoff(cfg, train, test, out, arts["nn_tradeoff.csv"])
-    make_sweep_figures(cfg, out)
-    summary["total_s"] = time.perf_counter() - t_start
-    files.write_json(out / "summary.json", summary)
-    return summary
+            computed += len(rows)
+            trained.append([t, ns])
+    return {"cells": len(all_keys), "cells_done": len(done & all_keys), "cells_reused": reused,
+            "cells_computed": computed, "groups": len(groups), "groups_trained": trained}
 
 
 def saved_note(cfg: SweepConfig, out) -> str:
@@ -367,7 +375,7 @@ def _pop_key(row) -> tuple:
     return (str(row["subject"]), round(float(row["skill"]), 9))
 
 
-def run_population(cfg: SweepConfig, out: pathlib.Path, key, progress: bool, art: runs.Artefact | None = None) -> dict:
+def run_population(cfg: SweepConfig, out: pathlib.Path, *, key, progress: bool, art: runs.Artefact | None = None) -> dict:
     """Success rate against skill for a sampled population, at the config's hyperparameters
     (``population.csv``, reused when it carries this run's fingerprint)."""
     art = artefacts(cfg)["population.csv"] if art is None else art
@@ -401,13 +409,13 @@ NN_FIELDS = ["subject", "method", "kappa", "success", "stop", "mistake", "transi
              "successful_sequences", "rate_method1", "rate_method2", "fingerprint"]
 
 
-def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Path, art: runs.Artefact | None = None) -> None:
+def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Path, *,
+                art: runs.Artefact | None = None) -> None:
     """The NN baseline's STOP/mistake trade-off over the same kappa values (``nn_tradeoff.csv``).
 
     One NN per subject; the file is rewritten (atomically) after each subject, so an interrupt
-    loses at most the subject in progress. Rows of the current kappa grid are reused."""
-    from danceestim.baselines import NeuralNetwork
-
+    loses at most the subject in progress. Rows of the current kappa grid are reused. The NN
+    is the paper's (:func:`experiments.paper.fit_subject_nn`) with the sweep's ``nn`` config."""
     art = artefacts(cfg)["nn_tradeoff.csv"] if art is None else art
     path = out / "nn_tradeoff.csv"
     kappas = [float(k) for k in cfg.kappa]
@@ -420,7 +428,7 @@ def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Pa
     for s, name in enumerate(train.subject_names):
         if all(r is not None for r in by_subject[name]):
             continue
-        nn = NeuralNetwork(dataclasses.replace(cfg.nn, seed=cfg.nn.seed + s)).fit(train.select(train.subject == s))
+        nn = fit_subject_nn(cfg.nn, train, s)
         sel = table.subject == s
         sub = table.select(sel)
         rows = []
@@ -439,64 +447,88 @@ def _write_nn(path: pathlib.Path, by_subject: dict) -> None:
     files.write_csv(path, [r for rs in by_subject.values() for r in rs if r is not None], NN_FIELDS)
 
 
-def load_cells(path) -> list[dict]:
-    with open(path) as fh:
-        return list(csv.DictReader(fh))
+class Reference(NamedTuple):
+    """The cell the sweep's figures are drawn around: the config's ``hmm`` value of each
+    coordinate where the grid has it, else the grid's first (for (T, N): its last group)."""
+
+    n_segments: int
+    n_states: int
+    t_effective: float
+    n_mix: int
+    n_last: int
+    kappa: float
+
+
+def reference_cell(cfg: SweepConfig) -> Reference:
+    groups = cfg.groups()
+    ref = (cfg.hmm.n_segments, cfg.hmm.states)
+    t, n = ref if ref in groups else groups[-1]
+    pick = lambda value, grid: value if value in grid else grid[0]  # noqa: E731
+    return Reference(t, n, pick(cfg.hmm.t_effective, cfg.t_effective), pick(cfg.hmm.n_mix, cfg.n_mix),
+                     pick(cfg.hmm.n_last, cfg.n_last), pick(cfg.hmm.kappa, cfg.kappa))
+
+
+def _at(row, **coords) -> bool:
+    """Whether a CSV row has every given coordinate (numbers compared to 1e-9)."""
+    return all(abs(float(row[k]) - v) < 1e-9 for k, v in coords.items())
+
+
+def _stop_mistake(rows) -> tuple[np.ndarray, np.ndarray]:
+    """STOP and mistake rates [%] of rows, in increasing kappa."""
+    rows = sorted(rows, key=lambda r: float(r["kappa"]))
+    n = np.array([float(r["transitions"]) for r in rows])
+    return (100 * np.array([float(r["stop"]) for r in rows]) / n, 100 * np.array([float(r["mistake"]) for r in rows]) / n)
 
 
 def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:
-    """Heat maps and the trade-off plot from the cells of the current grid only."""
+    """Heat maps (kappa x L, M x N per subject) and the STOP/mistake trade-off, from the cells
+    of the current grid only, around :func:`reference_cell`."""
     out = pathlib.Path(out)
     keys = set(grid_keys(cfg))
-    rows = [r for r in load_cells(out / "cells.csv") if _cell_key(r) in keys] if (out / "cells.csv").exists() else []
+    rows = [r for r in read_rows(out / "cells.csv")[1] if _cell_key(r) in keys] if (out / "cells.csv").exists() else []
     if not rows:
         return
-    num = lambda r, k: float(r[k])  # noqa: E731
+    ref = reference_cell(cfg)
     subjects = [s for s in cfg.sim.subjects if any(r["subject"] == s for r in rows)]
-    groups = groups_of(cfg)
-    ref = (cfg.hmm.n_segments, cfg.hmm.states)
-    t_ref, n_ref = ref if ref in groups else groups[-1]
-    te_ref = cfg.hmm.t_effective if cfg.hmm.t_effective in cfg.t_effective else cfg.t_effective[0]
-    m_ref = cfg.hmm.n_mix if cfg.hmm.n_mix in cfg.n_mix else cfg.n_mix[0]
-    l_ref = cfg.hmm.n_last if cfg.hmm.n_last in cfg.n_last else cfg.n_last[0]
-    k_ref = cfg.hmm.kappa if cfg.hmm.kappa in cfg.kappa else cfg.kappa[0]
-    n_axis = [ns for _, ns in groups]
-    l_idx = {int(l_): i for i, l_ in enumerate(cfg.n_last)}
-    k_idx = {float(k): i for i, k in enumerate(cfg.kappa)}
-    m_idx = {int(m): i for i, m in enumerate(cfg.n_mix)}
-    n_idx = {int(n): i for i, n in enumerate(n_axis)}
-
-    def at(r, t=None, n=None, m=None, te=None, l_=None, k=None):
-        return ((t is None or int(r["n_segments"]) == t) and (n is None or int(r["n_states"]) == n)
-                and (m is None or int(r["n_mix"]) == m) and (te is None or abs(num(r, "t_effective") - te) < 1e-9)
-                and (l_ is None or int(r["n_last"]) == l_) and (k is None or abs(num(r, "kappa") - k) < 1e-9))
-
     for subj in subjects:
         sr = [r for r in rows if r["subject"] == subj]
-        # kappa x L at the reference M, (T, N), T_effective
-        mat = np.full((len(cfg.n_last), len(cfg.kappa)), np.nan)
-        for r in sr:
-            if at(r, t=t_ref, n=n_ref, m=m_ref, te=te_ref):
-                mat[l_idx[int(r["n_last"])], k_idx[num(r, "kappa")]] = num(r, "rate_method1")
-        figures.heatmap(out / f"heat_kappa_L_{subj}.png", mat, [f"{k:g}" for k in cfg.kappa], [str(l) for l in cfg.n_last],
-                        "kappa", "L", f"subject {subj}: M={m_ref}, T={t_ref}, N={n_ref}, T_eff={te_ref}s")
-        mat = np.full((len(n_axis), len(cfg.n_mix)), np.nan)
-        for r in sr:
-            if at(r, l_=l_ref, k=k_ref, te=te_ref) and int(r["n_states"]) in n_idx:
-                mat[n_idx[int(r["n_states"])], m_idx[int(r["n_mix"])]] = num(r, "rate_method1")
-        figures.heatmap(out / f"heat_M_N_{subj}.png", mat, [str(m) for m in cfg.n_mix], [str(n) for n in n_axis],
-                        "M", "N" + (" = T" if not cfg.n_states else f" (T={cfg.hmm.n_segments})"),
-                        f"subject {subj}: kappa={k_ref:g}, L={l_ref}, T_eff={te_ref}s")
+        heat_kappa_l(cfg, out, subj, sr, ref)
+        heat_m_n(cfg, out, subj, sr, ref)
     curves = {}
     for subj in subjects:
-        sr = [r for r in rows if r["subject"] == subj and at(r, t=t_ref, n=n_ref, m=m_ref, te=te_ref, l_=l_ref)]
-        sr.sort(key=lambda r: num(r, "kappa"))
-        n = np.array([num(r, "transitions") for r in sr])
-        curves[f"{subj} (hmm)"] = (100 * np.array([num(r, "stop") for r in sr]) / n, 100 * np.array([num(r, "mistake") for r in sr]) / n)
+        at_ref = dict(n_segments=ref.n_segments, n_states=ref.n_states, n_mix=ref.n_mix, t_effective=ref.t_effective,
+                      n_last=ref.n_last)
+        curves[f"{subj} (hmm)"] = _stop_mistake([r for r in rows if r["subject"] == subj and _at(r, **at_ref)])
     if (out / "nn_tradeoff.csv").exists():
-        nn_rows = [r for r in load_cells(out / "nn_tradeoff.csv") if float(r["kappa"]) in k_idx]
+        kappas = {float(k) for k in cfg.kappa}
+        nn_rows = [r for r in read_rows(out / "nn_tradeoff.csv")[1] if float(r["kappa"]) in kappas]
         for subj in subjects:
-            sr = sorted([r for r in nn_rows if r["subject"] == subj], key=lambda r: num(r, "kappa"))
-            n = np.array([num(r, "transitions") for r in sr])
-            curves[f"{subj} (nn)"] = (100 * np.array([num(r, "stop") for r in sr]) / n, 100 * np.array([num(r, "mistake") for r in sr]) / n)
+            curves[f"{subj} (nn)"] = _stop_mistake([r for r in nn_rows if r["subject"] == subj])
     figures.tradeoff(out / "tradeoff_stop_mistake.png", curves, "STOP vs mistakes as kappa grows (per subject and method)")
+
+
+def heat_kappa_l(cfg: SweepConfig, out: pathlib.Path, subj: str, rows: list[dict], ref: Reference) -> None:
+    """Success over kappa x L at the reference M, (T, N) and T_effective (``heat_kappa_L_<s>.png``)."""
+    l_idx = {int(l_): i for i, l_ in enumerate(cfg.n_last)}
+    k_idx = {float(k): i for i, k in enumerate(cfg.kappa)}
+    mat = np.full((len(cfg.n_last), len(cfg.kappa)), np.nan)
+    for r in rows:
+        if _at(r, n_segments=ref.n_segments, n_states=ref.n_states, n_mix=ref.n_mix, t_effective=ref.t_effective):
+            mat[l_idx[int(r["n_last"])], k_idx[float(r["kappa"])]] = float(r["rate_method1"])
+    figures.heatmap(out / f"heat_kappa_L_{subj}.png", mat, [f"{k:g}" for k in cfg.kappa], [str(l_) for l_ in cfg.n_last],
+                    "kappa", "L", f"subject {subj}: M={ref.n_mix}, T={ref.n_segments}, N={ref.n_states}, "
+                    f"T_eff={ref.t_effective}s")
+
+
+def heat_m_n(cfg: SweepConfig, out: pathlib.Path, subj: str, rows: list[dict], ref: Reference) -> None:
+    """Success over M x N at the reference kappa, L and T_effective (``heat_M_N_<s>.png``)."""
+    n_axis = [ns for _, ns in cfg.groups()]
+    m_idx = {int(m): i for i, m in enumerate(cfg.n_mix)}
+    n_idx = {int(n): i for i, n in enumerate(n_axis)}
+    mat = np.full((len(n_axis), len(cfg.n_mix)), np.nan)
+    for r in rows:
+        if _at(r, n_last=ref.n_last, kappa=ref.kappa, t_effective=ref.t_effective) and int(r["n_states"]) in n_idx:
+            mat[n_idx[int(r["n_states"])], m_idx[int(r["n_mix"])]] = float(r["rate_method1"])
+    figures.heatmap(out / f"heat_M_N_{subj}.png", mat, [str(m) for m in cfg.n_mix], [str(n) for n in n_axis],
+                    "M", "N" + (" = T" if not cfg.n_states else f" (T={cfg.hmm.n_segments})"),
+                    f"subject {subj}: kappa={ref.kappa:g}, L={ref.n_last}, T_eff={ref.t_effective}s")

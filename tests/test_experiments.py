@@ -1,4 +1,7 @@
-"""The experiments: CLI end to end on a tiny setting, sweep resume, notebook, bad arguments."""
+"""The experiments: CLI end to end on a tiny setting, sweep resume, notebook, bad arguments.
+
+The end-to-end runs take 15-60 s each on 2 cores and are marked ``slow``
+(``python -m pytest -m "not slow"`` leaves them out); ``test_bad_arguments`` is the quick CLI check."""
 
 import csv
 import json
@@ -10,6 +13,7 @@ from nbclient import NotebookClient
 
 from experiments import cli
 
+
 def _rows(path):
     with open(path) as fh:
         return list(csv.DictReader(fh))
@@ -17,9 +21,10 @@ def _rows(path):
 
 TINY = ["--set", "sim.subjects=A,C", "--set", "sim.train_trials=3", "--set", "hmm.n_mix=1", "--set", "hmm.n_iter=3",
         "--set", "nn.epochs=40", "--set", "nn.widths=8", "--set", "nn.learning_rates=0.01",
-        "--set", "discriminative_steps=3", "--no-progress"]
+        "--set", "hmm_mmi_steps=3", "--no-progress"]
 
 
+@pytest.mark.slow
 def test_paper_cli_end_to_end(tmp_path, capsys):
     out = tmp_path / "paper"
     assert cli.main(["paper", "--out", str(out), "--seed", "4"] + TINY) == 0
@@ -38,6 +43,9 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
     assert len(_rows(out / "table1.csv")) == 8
     printed = capsys.readouterr().out
     assert "Table II" in printed
+    config = json.loads((out / "config.json").read_text())  # one value of the fine-tuning's steps
+    assert config["hmm_mmi_steps"] == 3 and config["hmm"]["discriminative_steps"] == 0
+    assert res["compiles"]["compiled"] + res["compiles"]["loaded_from_cache"] > 0  # counted, not estimated
 
 
 def test_bad_arguments(tmp_path, capsys):
@@ -58,13 +66,15 @@ SWEEP = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim
          "--set", "t_effective=0.3", "--no-progress"]
 
 
+@pytest.mark.slow
 def test_sweep_resumes_without_loss_or_duplicates(tmp_path):
     out = tmp_path / "sweep"
     assert cli.main(["sweep", "--out", str(out)] + SWEEP) == 0
     full = _rows(out / "cells.csv")
     assert len(full) == 2 * 2 * 2 * 2  # kappa x L x M x N, one subject, one T_effective
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["cells"] == summary["cells_done"] == 16
+    assert summary["cells"] == summary["cells_done"] == summary["cells_computed"] == 16
+    assert summary["groups_trained"] == [[4, 4], [5, 5]]
     # interrupt: drop the N=5 group and leave a torn half-line behind
     lines = (out / "cells.csv").read_text().splitlines(keepends=True)
     kept = [lines[0]] + [l for l in lines[1:] if ",5,5," not in l]
@@ -75,18 +85,32 @@ def test_sweep_resumes_without_loss_or_duplicates(tmp_path):
     keys = [(r["kappa"], r["n_last"], r["n_mix"], r["n_states"], r["n_segments"]) for r in again]
     assert len(keys) == len(set(keys)) == 16
     assert sorted(map(str, again)) == sorted(map(str, full))  # same cells, same numbers
-    assert json.loads((out / "summary.json").read_text())["compiled_programs_this_run"] == 4  # only N=5 redone
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["groups_trained"] == [[5, 5]]  # only the N=5 group was trained and scored again
+    assert (summary["cells_reused"], summary["cells_computed"]) == (8, 8)
     for f in ["heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"]:
         assert (out / f).exists()
 
 
+@pytest.mark.slow
 def test_notebook_runs():
     path = pathlib.Path(__file__).parent.parent / "experiments" / "notebooks" / "parameter_study.ipynb"
     nb = nbformat.read(path, as_version=4)
     NotebookClient(nb, timeout=600, kernel_name="python3").execute()
-    assert any("rates" in "".join(c.get("source", "")) for c in nb.cells)
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o.get("output_type") == "error"]
+    printed = "".join(o.get("text", "") for o in outputs if o.get("output_type") == "stream")
+    rates = {}  # the last cell prints "subject <name> L=<l>: <rate> <rate> ..." per subject and L
+    for line in printed.splitlines():
+        if line.startswith("subject "):
+            head, values = line.split(":")
+            rates[head] = [float(v) for v in values.split()]
+    assert set(rates) == {f"subject {s} L={l_}" for s in "AC" for l_ in (1, 2, 3)}, printed
+    assert all(len(r) == 4 and all(0.0 <= v <= 100.0 for v in r) for r in rates.values())
+    assert any("image/png" in o.get("data", {}) for o in outputs)  # the figure was drawn
 
 
+@pytest.mark.slow
 def test_sweep_fixed_t_general_init(tmp_path):
     """N != T: T fixed at hmm.n_segments, N varied, init_left_to_right."""
     out = tmp_path / "sweep_n"

@@ -14,6 +14,7 @@ import pathlib
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import time
@@ -234,6 +235,79 @@ def test_changed_grid_keeps_shared_cells(env, reference, tmp_path):
     assert ds.meta["fingerprint"] == runs.dataset_fingerprint(reference / "train.npz")
 
 
+# ---------------------------------------------------------------------------- the compilation cache
+def _cache_env(xdg: pathlib.Path, **extra) -> dict:
+    """The CLI's own environment: no explicit JAX cache settings, the user cache in ``xdg``."""
+    e = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE"))}
+    e.update(XDG_CACHE_HOME=str(xdg), PYTHONUNBUFFERED="1", **extra)
+    e["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 --xla_cpu_enable_concurrency_optimized_scheduler=false"
+    return e
+
+
+def _compiles(out: pathlib.Path) -> dict:
+    return json.loads((out / "summary.json").read_text())["compiles"]
+
+
+@pytest.mark.slow
+def test_cli_compile_cache_is_private_reused_and_optional(tmp_path):
+    args = MINI + ["--set", "n_segments=4"]
+    xdg = tmp_path / "xdg"
+    for name in ("first", "second"):  # the same work in a new process and folder
+        r = _run(_cache_env(xdg), ["sweep", "--out", tmp_path / name] + args)
+        assert r.returncode == 0, r.stderr
+    cache = xdg / "danceestim" / "jax"
+    assert stat.S_IMODE(cache.stat().st_mode) == stat.S_IMODE(cache.parent.stat().st_mode) == 0o700
+    assert any(cache.iterdir())
+    first, second = _compiles(tmp_path / "first"), _compiles(tmp_path / "second")
+    assert first["compiled"] > 0 and second["loaded_from_cache"] > 0
+    assert second["compiled"] == 0  # compiled once: the second process loads every program
+    assert (tmp_path / "first" / "cells.csv").read_text() == (tmp_path / "second" / "cells.csv").read_text()
+    # --no-compile-cache: the user cache is never created (a resumed run: little work)
+    off = tmp_path / "off"
+    r = _run(_cache_env(off), ["sweep", "--out", tmp_path / "second", "--no-compile-cache"] + args)
+    assert r.returncode == 0, r.stderr
+    assert not off.exists() and _compiles(tmp_path / "second")["loaded_from_cache"] == 0
+    # an explicit JAX_COMPILATION_CACHE_DIR wins over the default folder
+    explicit = tmp_path / "explicit"
+    r = _run(_cache_env(off, JAX_COMPILATION_CACHE_DIR=str(explicit)), ["sweep", "--out", tmp_path / "second"] + args)
+    assert r.returncode == 0, r.stderr
+    assert not off.exists() and any(explicit.iterdir())
+    # a cache folder others can write to is refused: one warning line, the run goes on
+    shared = tmp_path / "shared"
+    (shared / "danceestim").mkdir(parents=True)
+    (shared / "danceestim").chmod(0o777)
+    r = _run(_cache_env(shared), ["sweep", "--out", tmp_path / "second"] + args)
+    assert r.returncode == 0, r.stderr
+    warning = [line for line in r.stderr.splitlines() if "compilation cache" in line]
+    assert warning == [f"danceestim: warning: compilation cache off: {shared / 'danceestim'} can be written by "
+                       "others (mode 777)"]
+    assert not (shared / "danceestim" / "jax").exists()
+
+
+def test_cache_folder_follows_xdg(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.cache_folder() == tmp_path / "xdg" / "danceestim" / "jax"
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    for unset in ("", "relative/cache"):  # unset or not absolute: ~/.cache (the XDG rule)
+        monkeypatch.setenv("XDG_CACHE_HOME", unset)
+        assert cli.cache_folder() == tmp_path / "home" / ".cache" / "danceestim" / "jax"
+
+
+def test_cache_folder_must_be_private(tmp_path):
+    folder = tmp_path / "user-cache" / "danceestim" / "jax"
+    assert cli._private_folder(folder) is None  # created: user cache, danceestim and jax, mode 0700
+    for f in (folder, folder.parent, folder.parent.parent):
+        assert stat.S_IMODE(f.stat().st_mode) == 0o700
+    for f, mode in ((folder, 0o770), (folder.parent, 0o702)):
+        f.chmod(mode)
+        assert cli._private_folder(folder) == f"{f} can be written by others (mode {mode:o})"
+        f.chmod(0o700)
+    assert cli._private_folder(folder) is None
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert cli._private_folder(a_file / "danceestim" / "jax").startswith("cannot create")
+
+
 # ---------------------------------------------------------------------------- the lock
 _HOLDER = ("import sys, time\n"
            "from experiments.runs import RunLock, FolderBusy\n"
@@ -335,7 +409,8 @@ def test_exception_releases_lock(tmp_path):
     (["paper", "--set", "hmm.n_last=9"], "hmm.n_last must be in 1..8, got 9"),
     (["sweep", "--set", "hmm.n_segments=2.5"], "bad value for 'hmm.n_segments': expected an integer, got '2.5'"),
     (["sweep", "--set", "n_mix='2'"], "bad value for 'n_mix': expected an integer, got \"'2'\""),
-    (["paper", "--set", "discriminative=maybe"], "bad value for 'discriminative': expected true or false, got 'maybe'"),
+    (["paper", "--set", "hmm_mmi_steps=maybe"], "bad value for 'hmm_mmi_steps': expected an integer, got 'maybe'"),
+    (["paper", "--set", "hmm.discriminative_steps=5"], "the fine-tuned variant \"hmm_mmi\" takes hmm_mmi_steps"),
     (["paper", "--set", "hmm.kappa=inf"], "bad value for 'hmm.kappa': expected a finite number, got 'inf'"),
     (["sweep", "--set", "t_effective=0.3,1.5"], "t_effective = 1.5 s is longer than 1 s"),
     (["paper", "--set", "hmm.t_effective=0.8", "--set", "hmm.offset=-0.3"], "the windows would not fit the steps"),
@@ -350,7 +425,7 @@ def test_exception_releases_lock(tmp_path):
     (["sweep", "--set", "population=-1"], "population must be >= 0"),
     (["sweep", "--seed", "-1"], "seed must be >= 0"),
     (["paper", "--set", "nn.val_fraction=1"], "nn.val_fraction must be < 1"),
-    (["paper", "--set", "discriminative_steps=0"], "discriminative_steps must be >= 1"),
+    (["paper", "--set", "hmm_mmi_steps=-1"], "hmm_mmi_steps must be >= 0"),
     (["sweep", "--show-config", "--set", "sim.train_trials=2", "--set", "n_mix=3"], "fewer than the largest n_mix = 3"),
     (["paper", "--show-config", "--set", "hmm.n_segments=3"], "hmm.n_last must be in 1..3, got 4"),
 ])
@@ -377,8 +452,8 @@ def test_run_functions_validate_first(tmp_path):
     bad = dataclasses.replace(configs.default_config(), sim=configs.SimConfig(test_trials=0))
     with pytest.raises(ValueError, match="sim.test_trials must be >= 1"):
         paper.run_paper(bad, tmp_path / "p", progress=False)
-    bad = dataclasses.replace(configs.default_config(), discriminative=1)
-    with pytest.raises(ValueError, match="discriminative must be true or false"):
+    bad = dataclasses.replace(configs.default_config(), hmm_mmi_steps=True)
+    with pytest.raises(ValueError, match="hmm_mmi_steps must be an integer, got bool True"):
         bad.validate()
     assert not (tmp_path / "s").exists() and not (tmp_path / "p").exists()
 
