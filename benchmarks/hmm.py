@@ -5,29 +5,42 @@ V = 15, 20 EM iterations) and score 10,000 windows against all 12 models.
 
 Prints a table and writes JSON (``--out``, default ``results/bench_hmm.json``): compile and run
 times (medians over ``--repeats``), ratios to each peer, and GFLOP/s against a measured
-float32 matmul peak. Each peer gets its strongest honest setup: dynamax as
+float32 matmul peak. danceestim is timed through its public functions as a user calls them:
+``jax.jit(partial(hmm.baum_welch, n_iter=...))`` and ``jax.jit(hmm.final_state_log_posterior)``
+(compiled with ``.lower(...).compile()``, so compile and run are timed apart), and the
+estimator's host-level scoring ``calculator.tails_for_windows`` (eq. 13 tails of every window). Each peer gets its strongest honest setup: dynamax as
 ``jax.jit(jax.vmap(fit_em))`` over the 12 models; hmmlearn fitted with ``lengths``; hmmlearn's
 scoring is timed on a subset of windows (one ``score`` call per window and model) and scaled.
 
-Run: ``python benchmarks/hmm.py [--repeats 5] [--hmmlearn-windows 200]``.
+Run: ``python benchmarks/hmm.py [--repeats 5] [--hmmlearn-windows 200]``; ``--windows`` and
+``--skip-hmmlearn`` make a quick check.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import platform
 import time
 import warnings
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
 
-from _common import median_seconds, write_json
-from danceestim import hmm
-from danceestim.hmm import inference, learning
+configure_xla()  # the deadlock precaution; one host device (nothing here is sharded)
 
-K, N, M, D, T, V, ITERS, W = 12, 10, 3, 6, 10, 15, 20, 10_000
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import _common  # noqa: E402  (from this folder, before it leaves the path)
+
+_common.drop_own_folder_from_path()  # this file is benchmarks/hmm.py; benchmarks/sim.py would shadow sim
+
+from _common import median_seconds, write_json  # noqa: E402
+from danceestim import hmm  # noqa: E402
+from danceestim.calculator import tails_for_windows  # noqa: E402
+
+K, N, M, D, T, V, ITERS = 12, 10, 3, 6, 10, 15, 20
 
 
 def _compile(jitted, *args, **kw):
@@ -44,7 +57,7 @@ def matmul_peak(repeats):
     return 2 * 2048**3 / t / 1e9
 
 
-def flops():
+def flops(W):
     tri = D * (D + 1) + 2 * D  # whitening FMAs (lower-triangular) + squared norm
     score = W * K * T * N * M * tri + W * K * T * N * 3 * 4
     e_step = V * T * N * M * tri + V * T * N * 3 * 8
@@ -56,10 +69,12 @@ def flops():
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--windows", type=int, default=10_000, help="windows scored against all 12 models")
     ap.add_argument("--hmmlearn-windows", type=int, default=200)
     ap.add_argument("--skip-hmmlearn", action="store_true")
     ap.add_argument("--out", default="results/bench_hmm.json")
     args = ap.parse_args(argv)
+    W = args.windows
     rng = np.random.default_rng(0)
     curve = 5 * np.sin(np.linspace(0, np.pi, T)[None, None, :, None] + rng.uniform(0, 6, (K, 1, 1, D)))
     train = (curve + rng.normal(size=(K, V, T, D))).astype(np.float32)
@@ -72,14 +87,20 @@ def main(argv=None):
 
     # ---------------------------------------------------------------- danceestim
     trj = jnp.asarray(train)
-    fit_c, fit_compile = _compile(learning._baum_welch_jit, p0, trj, None, ITERS, None, learning.DEFAULT_COV_FLOOR)
-    fit_run = median_seconds(lambda: fit_c(p0, trj, None, None, learning.DEFAULT_COV_FLOOR), args.repeats)
-    fitted, _ = fit_c(p0, trj, None, None, learning.DEFAULT_COV_FLOOR)
-    wj = jnp.asarray(windows)[:, None]
-    sc_c, sc_compile = _compile(inference._final_log_post_jit, fitted, wj, None)
-    sc_run = median_seconds(lambda: sc_c(fitted, wj, None), args.repeats)
-    res["danceestim"] = dict(fit_compile_s=fit_compile, fit_run_s=fit_run, score_compile_s=sc_compile, score_run_s=sc_run)
+    fit_c, fit_compile = _compile(jax.jit(functools.partial(hmm.baum_welch, n_iter=ITERS)), p0, trj)
+    fit_run = median_seconds(lambda: fit_c(p0, trj), args.repeats)
+    fitted, _ = fit_c(p0, trj)
+    wj = jnp.asarray(windows)[:, None]  # [W, 1, T, D] against the 12 models
+    sc_c, sc_compile = _compile(jax.jit(hmm.final_state_log_posterior), fitted, wj)
+    sc_run = median_seconds(lambda: sc_c(fitted, wj), args.repeats)
+    t0 = time.perf_counter()
+    jax.block_until_ready(tails_for_windows(fitted, windows))  # host-level: compiles on its first call
+    tails_first = time.perf_counter() - t0
+    tails_run = median_seconds(lambda: tails_for_windows(fitted, windows), args.repeats)
+    res["danceestim"] = dict(fit_compile_s=fit_compile, fit_run_s=fit_run, score_compile_s=sc_compile, score_run_s=sc_run,
+                             tails_for_windows_first_call_s=tails_first, tails_for_windows_run_s=tails_run)
     rows.append(("danceestim", fit_compile, fit_run, sc_compile, sc_run))
+    rows.append(("  tails_for_windows", 0.0, 0.0, max(tails_first - tails_run, 0.0), tails_run))
 
     # ---------------------------------------------------------------- dynamax
     try:
@@ -139,7 +160,7 @@ def main(argv=None):
         res["hmmlearn"] = dict(fit_run_s=h_fit, score_run_s=h_score, score_note=f"timed on {nw} windows, scaled to {W}")
         rows.append(("hmmlearn", 0.0, h_fit, 0.0, h_score))
 
-    fit_f, score_f = flops()
+    fit_f, score_f = flops(W)
     peak = matmul_peak(args.repeats)
     res["roofline"] = dict(fit_gflop=fit_f / 1e9, score_gflop=score_f / 1e9, matmul_peak_gflops=peak,
                            fit_gflops=fit_f / fit_run / 1e9, score_gflops=score_f / sc_run / 1e9)

@@ -1,38 +1,36 @@
 """Sweep cost: grid size vs wall time and number of XLA compiles, and what dominates.
 
 Runs ``experiments.sweep.run_sweep`` on grids of growing size over the same simulated data
-(simulated once, cached in the output folder, timed separately), counting backend compiles
-and their total duration with ``jax.monitoring``. Prints a table and writes
+(simulated once, cached in the output folder, timed separately), with the XLA flags the CLI
+sets (one host device per core, at most 8) and no persistent compilation cache, so every
+program is compiled: the run's own count of XLA compiles and their duration
+(``summary.json``'s ``compiles``, from ``jax.monitoring``). Prints a table and writes
 ``results/bench_sweep.json``.
 
-Run: ``python benchmarks/sweep.py``.
+Run: ``python benchmarks/sweep.py``; a quick check: ``python benchmarks/sweep.py --grids tiny
+--set sim.subjects=A --set sim.train_trials=3 --set sim.test_trials=2``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import pathlib
 import shutil
 import tempfile
 import time
 
+from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
+
+configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # as the CLI
+
 import _common  # noqa: E402  (from this folder, before it leaves the path)
 
 _common.drop_own_folder_from_path()  # benchmarks/sim.py would shadow the sim package
 
-import jax
-
-from experiments import sweep
-from experiments.configs import SweepConfig
-
-_COMPILES = {"n": 0, "s": 0.0}
-
-
-def _listener(event, duration, **_):
-    if event == "/jax/core/compile/backend_compile_duration":
-        _COMPILES["n"] += 1
-        _COMPILES["s"] += duration
+from experiments import sweep  # noqa: E402
+from experiments.configs import apply_overrides, default_sweep_config  # noqa: E402
 
 
 GRIDS = {
@@ -47,10 +45,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="results/bench_sweep.json")
     ap.add_argument("--grids", nargs="+", default=["tiny", "small", "default", "large"])
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override the base sweep config (as danceestim sweep --set)")
     args = ap.parse_args(argv)
-    jax.monitoring.register_event_duration_secs_listener(_listener)
     work = pathlib.Path(tempfile.mkdtemp(prefix="bench_sweep_"))
-    base = SweepConfig()
+    base = apply_overrides(default_sweep_config(), args.overrides)
     # simulate once (cached), so each grid below is timed on the same data
     t0 = time.perf_counter()
     sweep.run_sweep(dataclasses.replace(base, **GRIDS["tiny"]), work / "data", progress=False)
@@ -62,15 +61,16 @@ def main(argv=None):
         out.mkdir()
         for f in ("train.npz", "test.npz"):
             shutil.copy(work / "data" / f, out / f)
-        _COMPILES.update(n=0, s=0.0)
         t0 = time.perf_counter()
         summary = sweep.run_sweep(cfg, out, progress=False)
         wall = time.perf_counter() - t0
+        compiles = summary["compiles"]
         rows.append(dict(grid=name, cells=summary["cells"], groups=summary["groups"], wall_s=wall,
-                         compiles=_COMPILES["n"], compile_s=_COMPILES["s"],
-                         cells_per_s=summary["cells"] / wall, dominant="compile" if _COMPILES["s"] > wall / 2 else "run"))
+                         compiles=compiles["compiled"], compile_s=compiles["compile_s"], cells_per_s=summary["cells"] / wall,
+                         dominant="compile" if compiles["compile_s"] > wall / 2 else "run"))
         print(rows[-1], flush=True)
-    print(f"\nsimulation (train + test, 3 subjects, compile included): {sim_s:.1f} s (first run; cached after)")
+    print(f"\nsimulation (train + test, {len(base.sim.subjects)} subjects, compile included): {sim_s:.1f} s "
+          "(first run; cached after)")
     print(f"{'grid':>8s} {'cells':>6s} {'T groups':>8s} {'wall s':>7s} {'compiles':>8s} {'compile s':>9s} {'cells/s':>8s} dominant")
     for r in rows:
         print(f"{r['grid']:>8s} {r['cells']:6d} {r['groups']:8d} {r['wall_s']:7.1f} {r['compiles']:8d} {r['compile_s']:9.1f} "
