@@ -8,7 +8,7 @@ and thousands of dances planned and simulated.
   models (S in ``--subjects``), and 10,000 windows x 12 models with dynamax's
   ``marginal_log_prob`` as the peer;
 * plan + simulate: ``sim.plan_worlds`` for ``--dances`` worlds (cold: first call; warm:
-  second), then ``sim.run_worlds`` for ``--physics-s`` seconds of every dance (compile timed
+  second), then ``sim.rollout.run_worlds`` for ``--physics-s`` seconds of every dance (compile timed
   separately), in physics steps per second.
 
 Public functions are timed as a user would call them: ``jax.jit(f).lower(...).compile()`` of
@@ -38,6 +38,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+import sim  # noqa: E402
 from sim import rollout  # noqa: E402
 from danceestim import PAPER_SEQUENCES, hmm  # noqa: E402
 from danceestim.calculator import tails_for_windows  # noqa: E402
@@ -128,15 +129,13 @@ def sim_rows(args):
         subjects = ["A", "B", "C"]
         trials = max(1, n // len(subjects))
         t0 = time.perf_counter()
-        plan = rollout.plan_worlds(subjects, seqs, trials, key=jax.random.key(1))
+        plan = sim.plan_worlds(subjects, seqs, trials, key=jax.random.key(1))
         cold = time.perf_counter() - t0
         t0 = time.perf_counter()
-        plan = rollout.plan_worlds(subjects, seqs, trials, key=jax.random.key(2))
+        plan = sim.plan_worlds(subjects, seqs, trials, key=jax.random.key(2))
         warm = time.perf_counter() - t0
-        tps, keys = plan[2], plan[3]
-        w = len(tps) if isinstance(tps, list) else jax.tree.leaves(tps)[0].shape[0]
-        batch = tps if not isinstance(tps, list) else jax.tree.map(lambda *x: jnp.stack(x), *tps)
-        keys = keys if not isinstance(keys, list) else jnp.stack(keys)
+        batch, keys = plan.trials, plan.noise_keys
+        w = jax.tree.leaves(batch)[0].shape[0]
         n_blocks = int(round(args.physics_s * 100))  # 100 Hz records, 10 physics steps each
         t0 = time.perf_counter()
         jax.block_until_ready(rollout.run_worlds(batch, keys, n_blocks, 10))
