@@ -168,7 +168,7 @@ def _private_folder(path: pathlib.Path) -> str | None:
     return None
 
 
-def use_compile_cache(enabled: bool = True) -> str | None:
+def use_compile_cache(*, enabled: bool = True) -> str | None:
     """Turn JAX's persistent compilation cache on (before the first compile), storing every
     program; returns its folder, or None where it stays off (``enabled`` False, or a default
     folder that is not private: one warning line on stderr)."""
@@ -278,7 +278,7 @@ def main(argv=None) -> int:
 
 def _compile_cache(args) -> None:
     if _PROGRAM:  # the process is ours and JAX has compiled nothing yet (else left alone)
-        use_compile_cache(not args.no_compile_cache)
+        use_compile_cache(enabled=not args.no_compile_cache)
 
 
 def _main(args, resume: str) -> int:

@@ -61,7 +61,7 @@ def _checked(prefix: str, section) -> None:
         raise ValueError(f"{prefix}.{msg}" if first and first.group() in names else f"{prefix}: {msg}") from None
 
 
-def _int(name: str, v, lo: int | None = None, hi: int | None = None) -> int:
+def _int(name: str, v, *, lo: int | None = None, hi: int | None = None) -> int:
     if isinstance(v, bool) or not isinstance(v, int):
         raise ValueError(f"{name} must be an integer, got {type(v).__name__} {v!r}")
     if lo is not None and v < lo:
@@ -71,7 +71,7 @@ def _int(name: str, v, lo: int | None = None, hi: int | None = None) -> int:
     return v
 
 
-def _real(name: str, v, lo: float | None = None, lo_open: bool = False, hi: float | None = None) -> float:
+def _real(name: str, v, *, lo: float | None = None, lo_open: bool = False, hi: float | None = None) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f"{name} must be a number, got {type(v).__name__} {v!r}")
     if not math.isfinite(v):

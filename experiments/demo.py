@@ -15,7 +15,7 @@ import numpy as np
 from danceestim import WALTZ, files, hmm
 
 
-def make_data(rng, n_models=12, v=15, t=10, d=6):
+def make_data(rng, *, n_models=12, v=15, t=10, d=6):
     """Each model: a distinct smooth mean curve over T segments plus noise."""
     phase = rng.uniform(0, 2 * np.pi, size=(n_models, 1, 1, d))
     curve = 10 * np.sin(np.linspace(0, np.pi, t)[None, None, :, None] + phase)

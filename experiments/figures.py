@@ -58,7 +58,7 @@ def outcome_grid(path, subject: str, table: Transitions, decisions: dict[str, np
     _save(fig, path)
 
 
-def fy_overlay(path, data: dict[str, Dataset], before=1.0, after=0.5):
+def fy_overlay(path, data: dict[str, Dataset], *, before=1.0, after=0.5):
     """Fig. 12/13-like: Fy around CCR->CCL vs CCR->RT, mean and trial spread, per subject."""
     fig, axes = plt.subplots(1, len(data), figsize=(5 * len(data), 3.6), squeeze=False)
     for ax, (name, ds) in zip(axes[0], data.items()):

@@ -65,12 +65,12 @@ def digest(obj: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
+def flatten(d: Mapping, *, prefix: str = "") -> dict[str, Any]:
     """``{"sim": {"seed": 1}}`` -> ``{"sim.seed": 1}`` (tuples become lists, as in JSON)."""
     out: dict[str, Any] = {}
     for k, v in d.items():
         if isinstance(v, Mapping):
-            out.update(flatten(v, f"{prefix}{k}."))
+            out.update(flatten(v, prefix=f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = json.loads(json.dumps(v))
     return out

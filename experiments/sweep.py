@@ -4,13 +4,14 @@ How the grid is computed (few compiled programs, one scoring pass per trained gr
 
 * kappa and L need no retraining: one forward pass gives the final-state posterior over all N
   states, hence every L (reverse cumulative logsumexp), and the Evaluator is vectorised over
-  kappa. Every (kappa, L) cell of a trained model set comes from one call.
+  kappa. Every (M, L, kappa) cell of a trained model set comes from one scoring pass and one
+  compiled decision program.
 * M is padded: a model with M < M_max components gets M_max - M extra components of weight
   exactly zero, which Baum-Welch keeps at zero (no responsibility ever reaches them), so it is
   the same model. All M values and all T_effective values of one T train together, all
   subjects too: ``[n_teff x n_M, S, 12]`` models in one ``baum_welch`` call.
 * N = T changes the window shape, so each T is one group: ``len(n_segments)`` training
-  programs and as many scoring programs in all. With ``n_states`` given, T stays at
+  programs and as many scoring and decision programs in all. With ``n_states`` given, T stays at
   ``hmm.n_segments`` and each N is a group, initialised by ``init_left_to_right``.
 
 Results are one tidy CSV (``cells.csv``), one row per (subject, kappa, L, M, N, T_effective),

@@ -260,18 +260,19 @@ def test_cli_compile_cache_is_private_reused_and_optional(tmp_path):
     assert any(cache.iterdir())
     first, second = _compiles(tmp_path / "first"), _compiles(tmp_path / "second")
     assert first["compiled"] > 0 and second["loaded_from_cache"] > 0
-    assert second["compiled"] == 0  # compiled once: the second process loads every program
+    assert second["compiled"] == 0, (first, second)  # compiled once: the second process loads every program
     assert (tmp_path / "first" / "cells.csv").read_text() == (tmp_path / "second" / "cells.csv").read_text()
-    # --no-compile-cache: the user cache is never created (a resumed run: little work)
+    # --no-compile-cache: our cache folder is never created (a resumed run: little work; the
+    # user cache itself may appear: matplotlib keeps its font list there)
     off = tmp_path / "off"
     r = _run(_cache_env(off), ["sweep", "--out", tmp_path / "second", "--no-compile-cache"] + args)
     assert r.returncode == 0, r.stderr
-    assert not off.exists() and _compiles(tmp_path / "second")["loaded_from_cache"] == 0
+    assert not (off / "danceestim").exists() and _compiles(tmp_path / "second")["loaded_from_cache"] == 0
     # an explicit JAX_COMPILATION_CACHE_DIR wins over the default folder
     explicit = tmp_path / "explicit"
     r = _run(_cache_env(off, JAX_COMPILATION_CACHE_DIR=str(explicit)), ["sweep", "--out", tmp_path / "second"] + args)
     assert r.returncode == 0, r.stderr
-    assert not off.exists() and any(explicit.iterdir())
+    assert not (off / "danceestim").exists() and any(explicit.iterdir())
     # a cache folder others can write to is refused: one warning line, the run goes on
     shared = tmp_path / "shared"
     (shared / "danceestim").mkdir(parents=True)
