@@ -77,7 +77,7 @@ def bench_mjx(batch, steps, repeats, decimate=10):
     n_blocks = steps // decimate
     # single device, one jit(vmap) (compile timed by lower().compile())
     t0 = time.perf_counter()
-    compiled = ro._rollout_batch.lower(m, tp, ks, n_blocks, decimate, geometry()).compile()
+    compiled = ro._batch_runner().lower(m, tp, ks, n_blocks=n_blocks, decimate=decimate, geom=geometry()).compile()
     compile_1 = time.perf_counter() - t0
     run_1 = _common.median_seconds(lambda: compiled(m, tp, ks), repeats)
     # all host devices (shard_map + lax.map groups), as sim.simulate runs it

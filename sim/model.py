@@ -8,6 +8,7 @@ upper body's centre of mass is) is read from the *compiled* model, as MJX's own 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import importlib.resources
@@ -15,7 +16,7 @@ import importlib.resources
 import mujoco
 import numpy as np
 
-__all__ = ["ASSET", "Geometry", "geometry", "ids", "mj_model", "mjx_model"]
+__all__ = ["ASSET", "Geometry", "geometry", "ids", "mj_model", "for_mjx", "mjx_model"]
 
 ASSET = "ms_dancer.xml"
 
@@ -101,8 +102,26 @@ def geometry() -> Geometry:
     return Geometry.from_model(mj_model())
 
 
+def for_mjx(model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of ``model`` with the options that make MJX cheaper and change nothing MuJoCo
+    computes for it.
+
+    * ``jacobian = sparse``: MJX then factors the mass matrix with the sparse ``L^T D L`` that
+      MuJoCo always uses (its dense default is a LAPACK Cholesky call per world and step);
+      without constraint rows the Jacobian setting has no other effect.
+    * ``eulerdamp`` disabled when no DOF has damping: MuJoCo's ``mj_Euler`` skips implicit
+      damping then anyway, while MJX's ``euler`` would refactor ``M + h diag(0)``.
+    """
+    m = copy.copy(model)
+    m.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
+    if not np.any(m.dof_damping > 0):
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    return m
+
+
 @functools.lru_cache(maxsize=None)
 def mjx_model():
+    """The packaged model on MJX (:func:`for_mjx` of :func:`mj_model`; cached)."""
     from mujoco import mjx
 
-    return mjx.put_model(mj_model())
+    return mjx.put_model(for_mjx(mj_model()))

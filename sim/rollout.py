@@ -8,9 +8,10 @@ centre of mass), read from the compiled MJCF. Each physics step (1 kHz):
    velocity (``human.reference_pose``, differentiated);
 2. the coupling wrench from the robot's state -> ``xfrc_applied`` of the upper body;
 3. the Motion Generator's velocity command from the last F/T reading -> ``ctrl``;
-4. ``forward -> sensor_acc -> euler``: with no constraint rows MJX's ``forward`` returns before
-   the acceleration-stage sensors, so ``sensor_acc`` is called explicitly (the F/T sensor
-   would otherwise read 0).
+4. ``mjx.step`` from the MJX stages this model needs (``_mjx_step``: ``fwd_position ->
+   fwd_velocity -> fwd_actuation -> fwd_acceleration -> sensor_acc -> euler``; no constraint
+   rows, so no solver), on the model with MJX's cheap options (:func:`sim.model.for_mjx`).
+   Only the physics state and the sensor reading are carried from step to step.
 
 F/T is recorded as the mean over blocks of ``decimate`` physics steps (``decimate = 1``:
 raw 1 kHz). Sensor noise (white, per 1 kHz sample) is added after the scan, scaled by
@@ -20,6 +21,7 @@ bounded, one compile for all chunks); a progress bar shows the chunks.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from functools import partial
 from types import ModuleType
@@ -27,6 +29,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
@@ -90,12 +93,32 @@ def _control(
 
 
 def _mjx_step(m, d):
-    """``forward -> sensor_acc -> euler``. MJX's own code relies on implicit rank promotion,
-    so it is traced with it allowed (our code around it is checked with it raised)."""
+    """One physics step: ``mjx.step`` for a model without constraint rows, from the MJX stages
+    it needs, ``fwd_position -> fwd_velocity -> fwd_actuation -> fwd_acceleration ->
+    sensor_acc -> euler``.
+
+    ``mjx.forward`` runs the same stages plus ``sensor_pos``/``sensor_vel`` (skipped here when
+    the model has no position/velocity-stage sensors: this one has force and torque only,
+    acceleration-stage ones) and returns before the constraint solver and ``sensor_acc`` when
+    there are no constraint rows, hence the explicit ``sensor_acc`` (the F/T sensor would read
+    0). MJX's own code relies on implicit rank promotion, so it is traced with it allowed (our
+    code around it is checked with it raised).
+    """
     from mujoco import mjx
 
+    if d._impl.efc_J.shape[0] or m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
+        raise ValueError("the MJX step is built for models without constraint rows, integrated with Euler")
     with jax.numpy_rank_promotion("allow"):
-        return mjx.euler(m, mjx.sensor_acc(m, mjx.forward(m, d)))
+        d = mjx.fwd_position(m, d)
+        if np.any(m.sensor_needstage == mujoco.mjtStage.mjSTAGE_POS):
+            d = mjx.sensor_pos(m, d)
+        d = mjx.fwd_velocity(m, d)
+        if np.any(m.sensor_needstage == mujoco.mjtStage.mjSTAGE_VEL):
+            d = mjx.sensor_vel(m, d)
+        d = mjx.fwd_actuation(m, d)
+        d = mjx.fwd_acceleration(m, d)
+        d = mjx.sensor_acc(m, d.replace(qacc=d.qacc_smooth))
+        return mjx.euler(m, d)
 
 
 def _mjx_init(m, qpos3):
@@ -107,46 +130,100 @@ def _mjx_init(m, qpos3):
         return mjx.sensor_acc(m, mjx.forward(m, d))
 
 
+class _PhysState(NamedTuple):
+    """What one physics step needs of the last (a model without constraints, mocap bodies or
+    plugins): MuJoCo's physics state and the sensor reading the controller uses. Everything
+    else in ``mjx.Data`` is recomputed from it every step, so only this is carried through the
+    scan and XLA drops whatever the step computes that nothing reads."""
+
+    qpos: Float[Array, " nq"]
+    qvel: Float[Array, " nv"]
+    act: Float[Array, " na"]
+    sensordata: Float[Array, " nsensordata"]
+
+
 def _rollout_one(
     m, tp: human.TrialParams, noise_key: PRNGKeyArray, *, n_blocks: int, decimate: int, geom: Geometry
 ) -> Float[Array, "F D"]:
     """One world's recorded F/T (``F = n_blocks`` samples, noise added), in MJX."""
+    from mujoco import mjx
+
     upper = ids()["upper"]
     dt = m.opt.timestep
     d = _mjx_init(m, follower_pose(tp.start_poses[0]))
+    with jax.numpy_rank_promotion("allow"):
+        blank = mjx.make_data(m)  # constants: every field the step reads but the state is overwritten first
 
     def phys(carry, i):
-        d, filt = carry
+        s, filt = carry
         t = i.astype(jnp.float32) * dt
         hp, hv, rp, rv = _targets(geom, tp, t)
-        filt = controller.filter_sensor(filt, d.sensordata[:6], dt)
-        wrench, ctrl = _control(jnp, geom, hp, hv, rp, rv, d.qpos, d.qvel, filt, tp.stiffness, tp.damping)
-        d = _mjx_step(m, d.replace(xfrc_applied=d.xfrc_applied.at[upper].set(wrench), ctrl=ctrl))
-        return (d, filt), d.sensordata[:6]
+        filt = controller.filter_sensor(filt, s.sensordata[:6], dt)
+        wrench, ctrl = _control(jnp, geom, hp, hv, rp, rv, s.qpos, s.qvel, filt, tp.stiffness, tp.damping)
+        d = _mjx_step(m, blank.replace(qpos=s.qpos, qvel=s.qvel, act=s.act, ctrl=ctrl,
+                                       xfrc_applied=blank.xfrc_applied.at[upper].set(wrench)))
+        return (_PhysState(d.qpos, d.qvel, d.act, d.sensordata), filt), d.sensordata[:6]
 
     def block(carry, b):
         carry, s = lax.scan(phys, carry, b * decimate + jnp.arange(decimate))
         return carry, jnp.mean(s, axis=0)
 
-    _, out = lax.scan(block, (d, d.sensordata[:6]), jnp.arange(n_blocks))
+    state = _PhysState(d.qpos, d.qvel, d.act, d.sensordata)
+    _, out = lax.scan(block, (state, d.sensordata[:6]), jnp.arange(n_blocks))
     noise = jax.random.normal(noise_key, out.shape, out.dtype) * tp.sensor_noise / jnp.sqrt(float(decimate))
     return out + noise
 
 
-@partial(jax.jit, static_argnames=("n_blocks", "decimate", "geom"))
-def _rollout_batch(
+# XLA:CPU compile options for the rollout, measured on this model (jax.profiler, 2-core host):
+# * YNNPACK fusions off: on by default in this jaxlib, they ran the step's tiny per-world
+#   reductions (e.g. ``[W, 3, 6] -> [W, 6]``) at ~0.3 ms a call, a third of the whole step;
+# * the legacy elemental emitters instead of the fusion emitters: 20-30 % faster on the
+#   hundreds of small fusions of a step (float32 round-off differs, ~1e-5 N on the F/T).
+XLA_CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False}
+
+
+@functools.lru_cache(maxsize=None)
+def _compiler_options() -> dict:
+    """Those of :data:`XLA_CPU_OPTIONS` that this XLA knows, where the backend is the CPU."""
+    if jax.default_backend() != "cpu":
+        return {}
+    known = {}
+    for name, value in XLA_CPU_OPTIONS.items():
+        try:
+            jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(jnp.zeros(1)).compile()
+        except Exception:  # noqa: BLE001 -- an XLA without the option: its default
+            continue
+        known[name] = value
+    return known
+
+
+def _rollout_batch_impl(
     m, tps: human.TrialParams, keys: WorldKeys, n_blocks: int, decimate: int, geom: Geometry
 ) -> Float[Array, "W F D"]:
-    """``m``: the MJX model, passed as data (made outside any trace), shared by all worlds;
-    ``geom``: its geometry, static (constants of the compiled program)."""
     one = partial(_rollout_one, n_blocks=n_blocks, decimate=decimate, geom=geom)
     return jax.vmap(one, in_axes=(None, 0, 0))(m, tps, keys)
 
 
-LOCAL_BATCH = 128  # worlds per vmapped group inside a device (lax.map): keeps the state in cache
+@functools.lru_cache(maxsize=None)
+def _batch_runner():
+    return jax.jit(_rollout_batch_impl, static_argnames=("n_blocks", "decimate", "geom"),
+                   compiler_options=_compiler_options())
 
 
-def _sharded_runner(n_blocks: int, decimate: int, geom: Geometry):
+def _rollout_batch(
+    m, tps: human.TrialParams, keys: WorldKeys, n_blocks: int, decimate: int, geom: Geometry
+) -> Float[Array, "W F D"]:
+    """One ``jit(vmap)`` over worlds. ``m``: the MJX model, passed as data (made outside any
+    trace), shared by all worlds; ``geom``: its geometry, static (constants of the compiled
+    program)."""
+    return _batch_runner()(m, tps, keys, n_blocks=n_blocks, decimate=decimate, geom=geom)
+
+
+LOCAL_BATCH = 256  # worlds per vmapped group inside a device (lax.map): measured at 1,024 worlds on 2
+# host devices, 256 and 512 ran ~10 % faster than 128 and 64 (the per-op cost is shared by more worlds)
+
+
+def _sharded_runner(n_blocks: int, decimate: int, geom: Geometry, local_batch: int):
     """``shard_map`` over the host's devices (``--xla_force_host_platform_device_count``)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
@@ -154,9 +231,10 @@ def _sharded_runner(n_blocks: int, decimate: int, geom: Geometry):
     one = partial(_rollout_one, n_blocks=n_blocks, decimate=decimate, geom=geom)
 
     def local(m, tps, keys):
-        return lax.map(lambda a: one(m, a[0], a[1]), (tps, keys), batch_size=LOCAL_BATCH)
+        return lax.map(lambda a: one(m, a[0], a[1]), (tps, keys), batch_size=local_batch)
 
-    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P("w"), P("w")), out_specs=P("w"), check_vma=False))
+    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P("w"), P("w")), out_specs=P("w"), check_vma=False),
+                 compiler_options=_compiler_options())
     rep, part = NamedSharding(mesh, P()), NamedSharding(mesh, P("w"))
     return lambda m, tps, keys: fn(jax.device_put(m, rep), jax.device_put(tps, part), jax.device_put(keys, part))
 
@@ -174,17 +252,17 @@ def run_worlds(tps: human.TrialParams, keys: WorldKeys, n_blocks: int, decimate:
         decimate: physics steps per recorded sample.
 
     With several CPU devices (set ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
-    before JAX starts; the CLI does) the worlds are split over them with ``shard_map``;
-    otherwise one ``jit(vmap)``. The model is the packaged one (:func:`sim.model.mjx_model`)
-    with its :func:`sim.model.geometry`.
+    before JAX starts; the CLI does) the worlds are split over them with ``shard_map``, in
+    groups of :data:`LOCAL_BATCH` per device; otherwise one ``jit(vmap)``. The model is the
+    packaged one (:func:`sim.model.mjx_model`) with its :func:`sim.model.geometry`.
     """
     m, geom = mjx_model(), geometry()
     n_dev = jax.local_device_count()
     w = jax.tree.leaves(tps)[0].shape[0]
     if n_dev > 1 and w % n_dev == 0:
-        key = (n_blocks, decimate, n_dev, geom)
+        key = (n_blocks, decimate, n_dev, geom, LOCAL_BATCH)
         if key not in _RUNNERS:
-            _RUNNERS[key] = _sharded_runner(n_blocks, decimate, geom)
+            _RUNNERS[key] = _sharded_runner(n_blocks, decimate, geom, LOCAL_BATCH)
         return _RUNNERS[key](m, tps, keys)
     return _rollout_batch(m, tps, keys, n_blocks, decimate, geom)
 

@@ -15,7 +15,7 @@ from danceestim.data import Dataset
 from danceestim.features import extract_windows
 from danceestim.knowledge import measure_duration, sequence_start_poses
 from sim import controller, human, rollout
-from sim.model import ASSET, Geometry, geometry, ids, mj_model
+from sim.model import ASSET, Geometry, for_mjx, geometry, ids, mj_model, mjx_model
 
 # MJX runs in float32, native MuJoCo in float64: on a ~300 N signal (the upper body's weight
 # in Fz) float32 round-off accumulated over thousands of steps gave ~1e-3 N here; 2e-2 leaves
@@ -33,8 +33,8 @@ SHORT = [["CCL", "NT"]]
 
 
 def test_one_mjx_step_matches_mj_step():
-    """``rollout._mjx_step`` (forward -> sensor_acc -> euler) is ``mujoco.mj_step``: qpos, qvel
-    and the F/T reading after one step from a random state, servo command and push."""
+    """``rollout._mjx_step`` (MJX's stages, on the rollout's model) is ``mujoco.mj_step``: qpos,
+    qvel and the F/T reading after one step from a random state, servo command and push."""
     m = mj_model()
     rng = np.random.default_rng(1)
     d = mujoco.MjData(m)
@@ -42,7 +42,7 @@ def test_one_mjx_step_matches_mj_step():
     d.qvel[:] = rng.uniform(-0.5, 0.5, m.nv)
     d.ctrl[:] = rng.uniform(-0.3, 0.3, m.nu)  # velocity servo commands (some hit the force limit)
     d.xfrc_applied[ids(m)["upper"]] = rng.uniform(-30.0, 30.0, 6)  # N and N m on the upper body
-    after = jax.jit(rollout._mjx_step)(mjx.put_model(m), mjx.put_data(m, d))
+    after = jax.jit(rollout._mjx_step)(mjx_model(), mjx.put_data(for_mjx(m), d))
     mujoco.mj_step(m, d)
     assert np.abs(d.qvel).max() > 0.1 and np.abs(d.sensordata[:2]).max() > 5.0  # a non-trivial step
     for name in ("qpos", "qvel"):
@@ -52,6 +52,26 @@ def test_one_mjx_step_matches_mj_step():
         want = d.sensordata[part]
         np.testing.assert_allclose(np.asarray(after.sensordata[part]), want, rtol=0.0,
                                    atol=STEP_TOL * np.abs(want).max(), err_msg=f"sensordata[{part}]")
+
+
+def test_mjx_options_leave_mujoco_unchanged():
+    """``for_mjx``'s options (sparse Jacobian; no implicit Euler damping, the model has none)
+    change nothing MuJoCo computes: 300 native steps are bit for bit the same."""
+    m = mj_model()
+    fast = for_mjx(m)
+    assert fast.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE and not np.any(m.dof_damping)
+    assert fast.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP and m.opt.jacobian != fast.opt.jacobian
+    runs = []
+    for model in (m, fast):
+        d = mujoco.MjData(model)
+        out = []
+        for i in range(300):
+            d.ctrl[:] = 0.3 * np.sin(0.01 * i + np.arange(3))
+            d.xfrc_applied[ids(model)["upper"]] = 20.0 * np.cos(0.02 * i + np.arange(6))
+            mujoco.mj_step(model, d)
+            out.append(np.concatenate([d.qpos, d.qvel, d.sensordata]))
+        runs.append(np.array(out))
+    np.testing.assert_array_equal(runs[0], runs[1])
 
 
 def test_mjx_matches_native_mj_step():
