@@ -1,7 +1,8 @@
 """Rollout throughput of the dance model: MJX vs mujoco.rollout (2 threads) vs a native loop.
 
-Physics steps per second (compile timed separately, medians over repeats) at several batch
-sizes, in one process. MJX runs the full closed loop (leader, coupling, Motion Generator,
+Physics steps per second (compile timed separately; MJX and mujoco.rollout timed in
+interleaved rounds, medians over them; the ratio is the median of the per-round ratios) at
+several batch sizes, in one process. MJX runs the full closed loop (leader, coupling, Motion Generator,
 F/T recording decimated 10x). ``mujoco.rollout`` gets the same model with open-loop controls
 and ``xfrc_applied`` (the closed loop cannot be expressed as an open-loop control sequence),
 on 2 threads; the native loop is ``mj_step`` plus the same controller in Python, 1 thread.
@@ -10,14 +11,22 @@ Planning (``sim.plan_worlds``: every world's trial parameters) is timed for 1,00
 worlds: the first call of each size in the process (cold; the backend-compile seconds in it
 counted by JAX's monitoring events and reported apart) and the median of later calls (warm).
 
+``--profile`` adds the share of the closed loop's XLA time per MJX stage (``jax.profiler``
+trace of one ``jit(vmap)`` call on one device; the stages are named scopes in
+``sim.rollout``), the profile behind the step's design.
+
 Run: ``python benchmarks/sim.py [--batches 1 256 1024 4096] [--steps 1000] [--plan-worlds 1000
-10000]``; writes ``results/bench_sim.json``.
+10000] [--profile]``; writes ``results/bench_sim.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import glob
 import os
+import re
+import tempfile
 import time
 
 # Two host devices (one per core) so the MJX rollout can shard_map over them; must be set
@@ -69,38 +78,76 @@ def bench_plan(n_worlds, repeats):
     return cold, compiled, warm
 
 
-def bench_mjx(batch, steps, repeats, decimate=10):
+STAGES = ("leader", "controller", "fwd_position", "fwd_velocity", "fwd_actuation", "fwd_acceleration", "sensor_acc",
+          "euler")
+
+
+def profile_stages(batch, steps, decimate=10):
+    """Share of the closed loop's XLA thunk time per stage (one traced call, one device): the
+    named scopes of ``sim.rollout`` (leader, controller, the MJX stages); the rest is the loop
+    itself and the recording. Tracing adds a cost per thunk: read the shares, not the times."""
+    tp0, key0 = _one_world()
+    tp = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tp0)
+    ks = jax.random.split(key0, batch)
+    m = mjx_model()
+    compiled = ro._batch_runner().lower(m, tp, ks, n_blocks=steps // decimate, decimate=decimate,
+                                        geom=geometry()).compile()
+    jax.block_until_ready(compiled(m, tp, ks))
+    scope = {}
+    for line in compiled.as_text().splitlines():
+        hit = re.match(r'\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name="([^"]+)"', line)
+        if hit:
+            found = re.search(r"\b(" + "|".join(STAGES) + r")\b", hit.group(2))
+            scope[hit.group(1)] = found.group(1) if found else "loop, recording"
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp):
+            jax.block_until_ready(compiled(m, tp, ks))
+        data = jax.profiler.ProfileData.from_file(glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)[0])
+    ns = collections.Counter()
+    for plane in data.planes:
+        for line in plane.lines:
+            for ev in line.events:
+                if ev.name in scope:
+                    ns[scope[ev.name]] += ev.duration_ns
+    total = sum(ns.values())
+    return {k: v / total for k, v in ns.most_common()}
+
+
+def bench_batch(batch, steps, repeats, decimate=10, nthread=2):
+    """MJX (one device; all host devices as ``sim.simulate`` runs it) and ``mujoco.rollout``
+    (``nthread`` threads) at one batch size: compiled and warmed first, then timed in
+    interleaved rounds (one call of each per round), so that load from other work on a shared
+    machine hits all three alike. Returns compile times, median run times and the median over
+    rounds of the rollout/MJX time ratio."""
     tp0, key0 = _one_world()
     tp = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tp0)
     ks = jax.random.split(key0, batch)
     m = mjx_model()
     n_blocks = steps // decimate
-    # single device, one jit(vmap) (compile timed by lower().compile())
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # single device, one jit(vmap) (compile timed by lower().compile())
     compiled = ro._batch_runner().lower(m, tp, ks, n_blocks=n_blocks, decimate=decimate, geom=geometry()).compile()
     compile_1 = time.perf_counter() - t0
-    run_1 = _common.median_seconds(lambda: compiled(m, tp, ks), repeats)
-    # all host devices (shard_map + lax.map groups), as sim.simulate runs it
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # all host devices (shard_map + lax.map groups): first call minus a later one
     jax.block_until_ready(ro.run_worlds(tp, ks, n_blocks, decimate))
     first = time.perf_counter() - t0
-    run_all = _common.median_seconds(lambda: ro.run_worlds(tp, ks, n_blocks, decimate), repeats)
-    return compile_1, run_1, max(first - run_all, 0.0), run_all
 
-
-def bench_rollout(batch, steps, repeats, nthread=2):
-    m = mj_model()
-    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    mm = mj_model()
+    datas = [mujoco.MjData(mm) for _ in range(nthread)]
     spec = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
-    size = mujoco.mj_stateSize(m, spec)
-    rng = np.random.default_rng(0)
-    control = rng.normal(scale=0.1, size=(batch, steps, size))
-    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state0 = np.zeros((batch, mujoco.mj_stateSize(m, full)))
+    control = np.random.default_rng(0).normal(scale=0.1, size=(batch, steps, mujoco.mj_stateSize(mm, spec)))
+    state0 = np.zeros((batch, mujoco.mj_stateSize(mm, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
     with mj_rollout.Rollout(nthread=nthread) as r:
-        r.rollout(m, datas, state0, control, control_spec=spec)  # warm-up
-        run = _common.median_seconds(lambda: r.rollout(m, datas, state0, control, control_spec=spec), repeats)
-    return run
+        fns = {"mjx_1dev": lambda: compiled(m, tp, ks), "mjx": lambda: ro.run_worlds(tp, ks, n_blocks, decimate),
+               "rollout": lambda: r.rollout(mm, datas, state0, control, control_spec=spec)}
+        fns["rollout"]()  # warm-up
+        times = {k: [] for k in fns}
+        for _ in range(repeats):
+            for k, fn in fns.items():
+                times[k].append(_common.median_seconds(fn, 1))
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    ratio = float(np.median(np.array(times["rollout"]) / np.array(times["mjx"])))
+    return dict(mjx_1dev_compile_s=compile_1, mjx_1dev_run_s=med["mjx_1dev"], mjx_compile_s=max(first - med["mjx"], 0.0),
+                mjx_run_s=med["mjx"], rollout2_run_s=med["rollout"], ratio_mjx_vs_rollout2=ratio)
 
 
 def bench_native(steps, repeats):
@@ -127,6 +174,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--plan-worlds", type=int, nargs="*", default=[1000, 10000])
+    ap.add_argument("--profile", action="store_true", help="trace the closed loop: time share per MJX stage")
+    ap.add_argument("--profile-batch", type=int, default=256)
     ap.add_argument("--out", default="results/bench_sim.json")
     args = ap.parse_args(argv)
     plan_rows = []
@@ -137,23 +186,28 @@ def main(argv=None):
     for r in plan_rows:
         print(f"{r['worlds']:11d} {r['cold_s']:8.3f} {r['cold_compile_s']:11.3f} {r['warm_s']:8.3f} "
               f"{1e3 * r['warm_s'] / r['worlds']:13.4f}")
+    profile = None
+    if args.profile:
+        profile = profile_stages(args.profile_batch, args.steps)
+        print(f"closed loop, {args.profile_batch} worlds, one device: share of XLA time per stage")
+        for k, v in profile.items():
+            print(f"  {k:18s} {100 * v:5.1f} %")
     rows = []
     native = bench_native(args.steps, args.repeats)
     native_sps = args.steps / native
     native_phys_sps = args.steps / bench_native_physics(args.steps, args.repeats)
     for b in args.batches:
-        c1, r1, c, r = bench_mjx(b, args.steps, args.repeats)
-        rr = bench_rollout(b, args.steps, args.repeats)
-        rows.append(dict(batch=b, mjx_compile_s=c, mjx_run_s=r, mjx_steps_per_s=b * args.steps / r,
-                         mjx_1dev_compile_s=c1, mjx_1dev_steps_per_s=b * args.steps / r1, devices=jax.local_device_count(),
-                         rollout2_run_s=rr, rollout2_steps_per_s=b * args.steps / rr,
-                         native_steps_per_s=native_sps, native_physics_steps_per_s=native_phys_sps, ratio_mjx_vs_rollout2=(b * args.steps / r) / (b * args.steps / rr)))
+        t = bench_batch(b, args.steps, args.repeats)
+        sps = lambda sec: b * args.steps / sec  # noqa: E731
+        rows.append(dict(batch=b, **t, mjx_steps_per_s=sps(t["mjx_run_s"]), mjx_1dev_steps_per_s=sps(t["mjx_1dev_run_s"]),
+                         devices=jax.local_device_count(), rollout2_steps_per_s=sps(t["rollout2_run_s"]),
+                         native_steps_per_s=native_sps, native_physics_steps_per_s=native_phys_sps))
         print(rows[-1], flush=True)
     print(f"{'batch':>6s} {'MJX compile s':>13s} {'MJX steps/s':>12s} {'MJX 1-dev steps/s':>17s} {'rollout(2) steps/s':>18s} {'native steps/s':>14s} {'mj_step loop':>12s} {'MJX/rollout':>11s}")
     for r in rows:
         print(f"{r['batch']:6d} {r['mjx_compile_s']:13.2f} {r['mjx_steps_per_s']:12.3g} {r['mjx_1dev_steps_per_s']:17.3g} "
               f"{r['rollout2_steps_per_s']:18.3g} {r['native_steps_per_s']:14.3g} {r['native_physics_steps_per_s']:12.3g} {r['ratio_mjx_vs_rollout2']:11.2f}")
-    _common.write_json(args.out, dict(steps=args.steps, rows=rows, plan=plan_rows, cpu_count=os.cpu_count(), jax=jax.__version__,
+    _common.write_json(args.out, dict(steps=args.steps, rows=rows, plan=plan_rows, profile=profile, cpu_count=os.cpu_count(), jax=jax.__version__,
                                       mujoco=mujoco.__version__))
 
 

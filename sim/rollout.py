@@ -108,17 +108,23 @@ def _mjx_step(m, d):
 
     if d._impl.efc_J.shape[0] or m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
         raise ValueError("the MJX step is built for models without constraint rows, integrated with Euler")
+    needs = {int(x) for x in np.asarray(m.sensor_needstage)}
+    stages = [mjx.fwd_position, mjx.sensor_pos, mjx.fwd_velocity, mjx.sensor_vel, mjx.fwd_actuation,
+              mjx.fwd_acceleration, _qacc_smooth, mjx.sensor_acc, mjx.euler]
+    if int(mujoco.mjtStage.mjSTAGE_POS) not in needs:
+        stages.remove(mjx.sensor_pos)
+    if int(mujoco.mjtStage.mjSTAGE_VEL) not in needs:
+        stages.remove(mjx.sensor_vel)
     with jax.numpy_rank_promotion("allow"):
-        d = mjx.fwd_position(m, d)
-        if np.any(m.sensor_needstage == mujoco.mjtStage.mjSTAGE_POS):
-            d = mjx.sensor_pos(m, d)
-        d = mjx.fwd_velocity(m, d)
-        if np.any(m.sensor_needstage == mujoco.mjtStage.mjSTAGE_VEL):
-            d = mjx.sensor_vel(m, d)
-        d = mjx.fwd_actuation(m, d)
-        d = mjx.fwd_acceleration(m, d)
-        d = mjx.sensor_acc(m, d.replace(qacc=d.qacc_smooth))
-        return mjx.euler(m, d)
+        for stage in stages:
+            with jax.named_scope(stage.__name__):  # names the stage's ops in jax.profiler traces
+                d = stage(m, d)
+    return d
+
+
+def _qacc_smooth(m, d):
+    """What ``mjx.forward`` does after ``fwd_acceleration`` when there are no constraint rows."""
+    return d.replace(qacc=d.qacc_smooth)
 
 
 def _mjx_init(m, qpos3):
@@ -157,9 +163,11 @@ def _rollout_one(
     def phys(carry, i):
         s, filt = carry
         t = i.astype(jnp.float32) * dt
-        hp, hv, rp, rv = _targets(geom, tp, t)
-        filt = controller.filter_sensor(filt, s.sensordata[:6], dt)
-        wrench, ctrl = _control(jnp, geom, hp, hv, rp, rv, s.qpos, s.qvel, filt, tp.stiffness, tp.damping)
+        with jax.named_scope("leader"):
+            hp, hv, rp, rv = _targets(geom, tp, t)
+        with jax.named_scope("controller"):
+            filt = controller.filter_sensor(filt, s.sensordata[:6], dt)
+            wrench, ctrl = _control(jnp, geom, hp, hv, rp, rv, s.qpos, s.qvel, filt, tp.stiffness, tp.damping)
         d = _mjx_step(m, blank.replace(qpos=s.qpos, qvel=s.qvel, act=s.act, ctrl=ctrl,
                                        xfrc_applied=blank.xfrc_applied.at[upper].set(wrench)))
         return (_PhysState(d.qpos, d.qvel, d.act, d.sensordata), filt), d.sensordata[:6]
