@@ -76,9 +76,14 @@ def reference_log_probs(
     return candidate_log_probs(tail_log_probs(params, window), prev, n_last)
 
 
-def bucket_size(n: int, minimum: int = 8) -> int:
-    """Padded batch size for ``n`` items: the next power of two (at least ``minimum``)."""
-    return max(minimum, 1 << max(0, int(n) - 1).bit_length())
+def bucket_size(n: int, minimum: int = 8, step: int = 1024) -> int:
+    """Padded batch size for ``n`` items: the next power of two (at least ``minimum``) up to
+    ``step``, then the next multiple of ``step`` (so 10,000 windows pad to 10,240, not 16,384:
+    few programs, at most 10 % padding above ``step``)."""
+    n = max(int(n), 1)
+    if n <= step:
+        return max(minimum, 1 << (n - 1).bit_length())
+    return -(-n // step) * step
 
 
 @jax.jit
