@@ -95,9 +95,9 @@ def profile_stages(batch, steps, decimate=10):
     jax.block_until_ready(compiled(m, tp, ks))
     scope = {}
     for line in compiled.as_text().splitlines():
-        hit = re.match(r'\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name="([^"]+)"', line)
-        if hit:
-            found = re.search(r"\b(" + "|".join(STAGES) + r")\b", hit.group(2))
+        hit = re.match(r'\s*(?:ROOT )?%?([\w.\-]+) = (?:\([^)]*\)|\S+) ([\w\-]+)\(.*?op_name="([^"]+)"', line)
+        if hit and hit.group(2) not in ("while", "conditional", "call"):  # leaf thunks only: no double counting
+            found = re.search(r"\b(" + "|".join(STAGES) + r")\b", hit.group(3))
             scope[hit.group(1)] = found.group(1) if found else "loop, recording"
     with tempfile.TemporaryDirectory() as tmp:
         with jax.profiler.trace(tmp):
