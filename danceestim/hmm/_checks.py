@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from danceestim.validation import check_float_dtype, check_int, check_int_array, is_concrete
+from danceestim.validation import check_finite_array, check_float_dtype, check_int, check_int_array, is_concrete
 
 PROB_ATOL = 1e-4  # float32 probabilities summed over ~10 entries: a few ulps, with margin
 LOGPROB_ATOL = 1e-4  # |log sum p - 0| for normalised log-probability rows, same margin
@@ -33,15 +33,6 @@ def magnitude_limit(dtype) -> float:
     against components ~1e-9 times narrower than the data (float32: 4.3e9; float64: 1e77).
     """
     return float(np.finfo(dtype).max) ** 0.25
-
-
-def check_finite(name: str, x) -> None:
-    if not is_concrete(x):
-        return
-    h = np.asarray(x)
-    if not np.all(np.isfinite(h)):
-        bad = int(np.size(h) - np.count_nonzero(np.isfinite(h)))
-        raise ValueError(f"{name} contains {bad} NaN/inf value(s)")
 
 
 def check_max_jump(max_jump) -> int:
@@ -150,9 +141,9 @@ def check_params(params, what: str = "params") -> None:
             f"{what}.log_trans: transition {i}->{j} lies outside the left-to-right band "
             f"(allowed: i <= j <= i + {max_jump}); its log-probability must be -inf"
         )
-    check_finite(f"{what}.means", h["means"])
+    check_finite_array(f"{what}.means", h["means"])
     chol = h["chol"]
-    check_finite(f"{what}.chol", chol)
+    check_finite_array(f"{what}.chol", chol)
     if np.any(np.triu(chol, 1) != 0):
         raise ValueError(f"{what}.chol must be lower triangular (Cholesky factors); its strict upper part is not zero")
     diag = np.diagonal(chol, axis1=-2, axis2=-1)

@@ -20,7 +20,7 @@ from jax.scipy.linalg import solve_triangular
 
 from danceestim.hmm.params import HMMParams
 
-__all__ = ["Prepared", "prepare", "component_log_probs", "log_trans_band", "band_to_dense"]
+__all__ = ["Prepared", "prepare", "component_log_probs", "log_trans_band"]
 
 
 class Prepared(NamedTuple):
@@ -41,16 +41,6 @@ def log_trans_band(log_trans: jax.Array, max_jump: int) -> jax.Array:
     j = i + jnp.arange(max_jump + 1)[None, :]
     vals = jnp.take_along_axis(log_trans, jnp.minimum(j, n - 1), axis=-1)
     return jnp.where(j < n, vals, -jnp.inf)
-
-
-def band_to_dense(band: jax.Array, fill=-jnp.inf) -> jax.Array:
-    """Inverse of :func:`log_trans_band` for one model: ``[N, J+1] -> [N, N]``."""
-    n, width = band.shape
-    i = jnp.arange(n)[:, None]
-    d = jnp.arange(n)[None, :] - i
-    inside = (d >= 0) & (d < width)
-    vals = jnp.take_along_axis(band, jnp.clip(d, 0, width - 1), axis=-1)
-    return jnp.where(inside, vals, fill)
 
 
 def prepare(params: HMMParams) -> Prepared:
