@@ -27,9 +27,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jaxtyping import Array, Float, Int
 
-from danceestim.hmm import HMMParams, score_final_states
+from danceestim.hmm import HMMParams, _kernels, score_final_states
 from danceestim.knowledge import N_TRANSITIONS, candidate_table
 from danceestim.shapes import ArrayLike
 
@@ -87,10 +88,36 @@ def bucket_size(n: int, minimum: int = 8, step: int = 1024) -> int:
 
 
 @jax.jit
-def _tails_grouped(params, windows):
-    """``params [S, *Q, 12]``, ``windows [S, Bg, T, D]`` -> ``[S, Bg, *Q, 12, N]``."""
-    per_subject = jax.vmap(lambda p, w: jax.vmap(lambda x: tail_log_probs(p, x))(w))
-    return per_subject(params, windows)
+def _tails_grouped(params: HMMParams, windows: jax.Array) -> jax.Array:
+    """:func:`tail_log_probs` of each group's windows under its own models: ``params [S, *P]``,
+    ``windows [S, Bg, T, D]`` -> ``[S, *P, N, Bg]`` (windows minor; see :func:`_pick`). Computed batch-minor by the engine's
+    ``filter_many`` (vmapping ``tail_log_probs`` leaves the short state axis minor, where
+    XLA:CPU does not vectorise the forward step's shifts); the same values (tested)."""
+    batch = params.batch_shape
+    flat = jax.tree.map(lambda x: x.reshape(batch[:1] + (-1,) + x.shape[len(batch):]), params)
+    ll, log_post = _kernels.filter_many(flat, windows)  # [S, P, B], [N, S, P, B]
+    n = log_post.shape[0]
+    # Running log-sum of the last l posteriors, l = 1..N (not differentiated here;
+    # tail_log_probs keeps the gradient-safe masked form). A scan over states, not a Python
+    # chain: fused into one loop, each element of the chain's l-th step would recompute the
+    # steps before it (measured 74 ms against ~2 ms for 10,000 x 12 windows).
+    def add(run, x):
+        run = jnp.logaddexp(run, x)
+        return run, run
+
+    _, rest = lax.scan(add, log_post[n - 1], log_post[n - 2:: -1])
+    run = jnp.concatenate([log_post[n - 1][None], rest])  # [N(l), S, P, B]
+    tail = jnp.moveaxis(run + ll[None], 0, -2)  # [S, P, N, B]: windows stay minor
+    return tail.reshape(batch + tail.shape[-2:])
+
+
+@jax.jit
+def _pick(tails: jax.Array, group: jax.Array, slot: jax.Array) -> jax.Array:
+    """``tails [S, *P, N, Bg]`` -> ``[B, *P, N]``: each window's row, by group and slot. A
+    program of its own: fused into ``_tails_grouped``, the transpose to windows-major would
+    recompute the tail chain per output element in scalar code (XLA:CPU drops optimisation
+    barriers, measured 67 ms against 1 ms materialised for 10,000 x 12 windows)."""
+    return tails[group, ..., slot]
 
 
 def tails_for_windows(
@@ -130,5 +157,5 @@ def tails_for_windows(
     grid[:] = order[0] if b else 0
     grid[subject_pos, slot] = np.arange(b)
     grouped = windows[grid] if b else np.zeros((n_groups, width) + windows.shape[1:], windows.dtype)
-    out = _tails_grouped(params, jnp.asarray(grouped))  # [S, width, *Q, 12, N]
-    return out[jnp.asarray(subject_pos), jnp.asarray(slot)]
+    out = _tails_grouped(params, jnp.asarray(grouped))  # [S, *Q, 12, N, width]
+    return _pick(out, jnp.asarray(subject_pos), jnp.asarray(slot))

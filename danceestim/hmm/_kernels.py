@@ -83,6 +83,53 @@ def filter_one(params: HMMParams, obs: jax.Array, length) -> tuple[jax.Array, ja
     return ll, final - ll
 
 
+def filter_many(params: HMMParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """:func:`filter_one` for ``G`` groups of ``P`` models, each group scoring its own ``B``
+    full-length sequences, laid out batch-minor.
+
+    ``params`` has batch shape ``[G, P]``, ``obs`` is ``[G, B, T, D]``; returns ``(log P(O)
+    [G, P, B], log P(q_T = i | O) [N, G, P, B])``. Same arithmetic as :func:`filter_one` (each
+    model's own centring, the same whitening order, the log-space recursion), arranged for the
+    CPU vectoriser: under ``vmap`` the batch axes lead and the state axis (N ~ 8) is the minor
+    one, so the banded shifts of each forward step and the short reductions over D and M run
+    as scalar code. Here every intermediate is ``[..., G, P, B]`` with the sequences minor, and
+    the state, mixture and feature axes are leading axes combined elementwise (measured 3-5x
+    faster than the vmapped kernel for 10,000 windows x 12 models). Not differentiated
+    (training uses :func:`estep`, gradients :func:`filter_one`).
+    """
+    prep = jax.vmap(jax.vmap(prepare))(params)
+    dtype = params.means.dtype
+    d = obs.shape[-1]
+    width = params.max_jump + 1
+    x = jnp.transpose(obs.astype(dtype), (2, 3, 0, 1))[:, :, :, None, :]  # [T, D, G, 1, B]
+    xc = x - jnp.moveaxis(prep.center, -1, 0)[None, ..., None]  # [T, D, G, P, B]: own centre (exact)
+    u = jnp.transpose(prep.inv_chol, (4, 5, 2, 3, 0, 1))[..., None]  # [D, D, N, M, G, P, 1]
+    wm = jnp.transpose(prep.white_means, (4, 2, 3, 0, 1))[..., None]  # [D, N, M, G, P, 1]
+    xs = xc[:, :, None, None]  # [T, D, 1, 1, G, P, B]
+    acc = jnp.zeros((), dtype)
+    for e in range(d):  # U is lower-triangular: D (D + 1) / 2 fused multiply-adds
+        z = -wm[e][None]
+        for k in range(e + 1):
+            z = z + u[e, k][None] * xs[:, k]
+        acc = acc + z * z  # [T, N, M, G, P, B]
+    log_cb = jnp.transpose(prep.log_norm, (2, 3, 0, 1))[None, ..., None] - 0.5 * acc
+    log_b = lse_leading([log_cb[:, :, m] for m in range(log_cb.shape[2])])  # [T, N, G, P, B]
+    band_into = jax.vmap(jax.vmap(_band_into))(prep.band)  # [G, P, J+1, N]
+    into = jnp.transpose(band_into, (2, 3, 0, 1))[..., None]  # [J+1, N, G, P, 1]
+    n = log_b.shape[1]
+
+    def step(log_alpha, t):  # log_alpha [N, G, P, B]; the band's shifts are along a leading axis
+        pad = jnp.full((width - 1,) + log_alpha.shape[1:], -jnp.inf, dtype)
+        padded = jnp.concatenate([pad, log_alpha])
+        pred = lse_leading([padded[width - 1 - j: width - 1 - j + n] + into[j] for j in range(width)])
+        return pred + lax.dynamic_index_in_dim(log_b, t, keepdims=False), None
+
+    first = jnp.moveaxis(prep.log_init, -1, 0)[..., None] + log_b[0]
+    final, _ = lax.scan(step, first, jnp.arange(1, log_b.shape[0]))  # log_b indexed, not sliced
+    ll = lse_leading([final[i] for i in range(n)])
+    return ll, final - ll[None]
+
+
 def estep(params: HMMParams, obs: jax.Array, length):
     """E-step statistics of one sequence by the *scaled* forward-backward algorithm.
 

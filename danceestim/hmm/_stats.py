@@ -7,6 +7,7 @@ relative to, the exact constrained covariance projection, one safe log and one l
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import jax.numpy as jnp
@@ -40,13 +41,19 @@ def lse_leading(x: Float[Array, "K *rest"] | Sequence[Float[Array, "*rest"]]) ->
 
     Slices of a short leading axis are combined elementwise, which XLA fuses and vectorises
     over the long trailing axes; a reduction over a short *last* axis does not vectorise.
-    All ``-inf`` gives ``-inf`` (double-where: no NaN). A list of equal-shape arrays is stacked.
+    All ``-inf`` gives ``-inf`` (double-where: no NaN). A list of equal-shape arrays is combined
+    as a chain of elementwise ops (no stack, no reduction), which fuses into its consumer.
     """
-    x = jnp.stack(x) if isinstance(x, (list, tuple)) else x
-    m = jnp.max(x, axis=0)
-    finite = jnp.isfinite(m)
-    ms = jnp.where(finite, m, 0.0)
-    total = jnp.sum(jnp.exp(x - ms[None]), axis=0)
+    if isinstance(x, (list, tuple)):  # a chain of elementwise ops: one loop fusion, no reduction
+        m = functools.reduce(jnp.maximum, x)
+        finite = jnp.isfinite(m)
+        ms = jnp.where(finite, m, 0.0)
+        total = functools.reduce(jnp.add, [jnp.exp(y - ms) for y in x])
+    else:
+        m = jnp.max(x, axis=0)
+        finite = jnp.isfinite(m)
+        ms = jnp.where(finite, m, 0.0)
+        total = jnp.sum(jnp.exp(x - ms[None]), axis=0)
     return jnp.where(finite, ms + jnp.log(jnp.where(finite, total, 1.0)), m)
 
 
