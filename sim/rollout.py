@@ -40,7 +40,7 @@ from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int
 from sim import controller, human
 from sim._shapes import Scalar, WorldKeys
-from sim.model import Geometry, geometry, ids, mj_model, mjx_model
+from sim.model import Geometry, for_mjx, geometry, ids, mj_model, mjx_model
 
 __all__ = ["simulate", "WorldPlan", "plan_worlds", "run_worlds"]
 
@@ -232,7 +232,9 @@ LOCAL_BATCH = 256  # worlds per vmapped group inside a device (lax.map): measure
 
 
 def _sharded_runner(n_blocks: int, decimate: int, geom: Geometry, local_batch: int):
-    """``shard_map`` over the host's devices (``--xla_force_host_platform_device_count``)."""
+    """``shard_map`` over every device (``jax.devices()``): the host's devices
+    (``--xla_force_host_platform_device_count``) and, after ``jax.distributed.initialize``, the
+    other processes' too (:mod:`sim.distributed`)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
     mesh = Mesh(np.array(jax.devices()), ("w",))
@@ -244,7 +246,38 @@ def _sharded_runner(n_blocks: int, decimate: int, geom: Geometry, local_batch: i
     fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P("w"), P("w")), out_specs=P("w"), check_vma=False),
                  compiler_options=_compiler_options())
     rep, part = NamedSharding(mesh, P()), NamedSharding(mesh, P("w"))
-    return lambda m, tps, keys: fn(jax.device_put(m, rep), jax.device_put(tps, part), jax.device_put(keys, part))
+    if jax.process_count() == 1:
+        return lambda m, tps, keys: fn(jax.device_put(m, rep), jax.device_put(tps, part), jax.device_put(keys, part))
+    from jax.experimental import multihost_utils
+
+    def run(m, tps, keys):  # every process holds all inputs: each puts its own devices' slices, then all gather
+        out = fn(_global(m, rep), _global(tps, part), _global(keys, part))
+        return multihost_utils.process_allgather(out, tiled=True)
+
+    return run
+
+
+def _global(tree, sharding):
+    """A global array of every leaf (the same value in every process; each process places only
+    its own devices' slices: no cross-process check or transfer, unlike ``device_put``)."""
+
+    def put(x):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):  # typed keys: place the raw words, wrap them back
+            return jax.random.wrap_key_data(put(jax.random.key_data(x)), impl=jax.random.key_impl(x))
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+    return jax.tree.map(put, tree)
+
+
+@functools.lru_cache(maxsize=None)
+def _process_mjx_model():
+    """:func:`sim.model.mjx_model` on this process's first device (``mjx.put_model`` puts it on
+    ``jax.devices()[0]``: under ``jax.distributed``, process 0's device, which the others cannot
+    read)."""
+    from mujoco import mjx
+
+    return mjx.put_model(for_mjx(mj_model()), device=jax.local_devices()[0])
 
 
 _RUNNERS: dict = {}
@@ -261,11 +294,14 @@ def run_worlds(tps: human.TrialParams, keys: WorldKeys, n_blocks: int, decimate:
 
     With several CPU devices (set ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
     before JAX starts; the CLI does) the worlds are split over them with ``shard_map``, in
-    groups of :data:`LOCAL_BATCH` per device; otherwise one ``jit(vmap)``. The model is the
-    packaged one (:func:`sim.model.mjx_model`) with its :func:`sim.model.geometry`.
+    groups of :data:`LOCAL_BATCH` per device; otherwise one ``jit(vmap)``. Under
+    ``jax.distributed`` (:mod:`sim.distributed`) the devices are every process's: each process
+    passes the same worlds, simulates its own devices' share and gets all of them back (an
+    all-gather). The model is the packaged one (:func:`sim.model.mjx_model`) with its
+    :func:`sim.model.geometry`.
     """
-    m, geom = mjx_model(), geometry()
-    n_dev = jax.local_device_count()
+    m, geom = (mjx_model() if jax.process_count() == 1 else _process_mjx_model()), geometry()
+    n_dev = jax.device_count()  # every process's (jax.distributed); the host's otherwise
     w = jax.tree.leaves(tps)[0].shape[0]
     if n_dev > 1 and w % n_dev == 0:
         key = (n_blocks, decimate, n_dev, geom, LOCAL_BATCH)
@@ -459,8 +495,8 @@ def _run_chunks(plan: WorldPlan, n_blocks: int, decimate: int, *, backend: str, 
     size = chunk_size if backend == "mjx" else 1
     chunks = [list(range(a, min(a + size, r))) for a in range(0, r, size)]
     width = min(chunk_size, r)
-    width += (-width) % jax.local_device_count()  # split evenly over host devices
-    show = (len(chunks) > 1) if progress is None else progress
+    width += (-width) % jax.device_count()  # split evenly over the devices (of every process)
+    show = ((len(chunks) > 1) if progress is None else progress) and jax.process_index() == 0
     with tqdm(total=r, desc=f"simulate ({backend})", unit="dance", disable=not show) as bar:
         for idx in chunks:
             if backend == "mjx":
