@@ -83,6 +83,29 @@ def filter_one(params: HMMParams, obs: jax.Array, length) -> tuple[jax.Array, ja
     return ll, final - ll
 
 
+def minor_component_log_probs(prep: Prepared, x: jax.Array, to_cols) -> jax.Array:
+    """:func:`component_log_probs` batch-minor: ``[T, N, M, *C]`` for frames ``x [T, D, *C]``.
+
+    ``prep`` holds the models on its leading axes ``[*Pm]``; ``to_cols`` maps an array
+    ``[..., *Pm]`` (model axes moved last) to one that broadcasts against the columns ``C``
+    (e.g. adds a trailing window axis). Each model's own centre is subtracted first (exact for
+    offset data), then the lower-triangular whitening is unrolled into fused multiply-adds.
+    """
+    nb = prep.center.ndim - 1  # model axes
+    last = lambda a, k: jnp.moveaxis(a, tuple(range(nb)), tuple(range(a.ndim - nb, a.ndim)))  # noqa: E731
+    d = x.shape[1]
+    xc = x - to_cols(last(prep.center, 1))[None]  # [T, D, *C]
+    u = to_cols(last(prep.inv_chol, 4))  # [N, M, D, D, ...]
+    wm = to_cols(last(prep.white_means, 3))  # [N, M, D, ...]
+    acc = jnp.zeros((), x.dtype)
+    for e in range(d):  # U is lower-triangular: D (D + 1) / 2 fused multiply-adds
+        z = -wm[:, :, e][None]
+        for k in range(e + 1):
+            z = z + u[:, :, e, k][None] * xc[:, k][:, None, None]
+        acc = acc + z * z  # [T, N, M, *C]
+    return to_cols(last(prep.log_norm, 2))[None] - 0.5 * acc
+
+
 def filter_many(params: HMMParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
     """:func:`filter_one` for ``G`` groups of ``P`` models, each group scoring its own ``B``
     full-length sequences, laid out batch-minor.
@@ -99,20 +122,9 @@ def filter_many(params: HMMParams, obs: jax.Array) -> tuple[jax.Array, jax.Array
     """
     prep = jax.vmap(jax.vmap(prepare))(params)
     dtype = params.means.dtype
-    d = obs.shape[-1]
     width = params.max_jump + 1
     x = jnp.transpose(obs.astype(dtype), (2, 3, 0, 1))[:, :, :, None, :]  # [T, D, G, 1, B]
-    xc = x - jnp.moveaxis(prep.center, -1, 0)[None, ..., None]  # [T, D, G, P, B]: own centre (exact)
-    u = jnp.transpose(prep.inv_chol, (4, 5, 2, 3, 0, 1))[..., None]  # [D, D, N, M, G, P, 1]
-    wm = jnp.transpose(prep.white_means, (4, 2, 3, 0, 1))[..., None]  # [D, N, M, G, P, 1]
-    xs = xc[:, :, None, None]  # [T, D, 1, 1, G, P, B]
-    acc = jnp.zeros((), dtype)
-    for e in range(d):  # U is lower-triangular: D (D + 1) / 2 fused multiply-adds
-        z = -wm[e][None]
-        for k in range(e + 1):
-            z = z + u[e, k][None] * xs[:, k]
-        acc = acc + z * z  # [T, N, M, G, P, B]
-    log_cb = jnp.transpose(prep.log_norm, (2, 3, 0, 1))[None, ..., None] - 0.5 * acc
+    log_cb = minor_component_log_probs(prep, x, lambda a: a[..., None])  # [T, N, M, G, P, B]
     log_b = lse_leading([log_cb[:, :, m] for m in range(log_cb.shape[2])])  # [T, N, G, P, B]
     band_into = jax.vmap(jax.vmap(_band_into))(prep.band)  # [G, P, J+1, N]
     into = jnp.transpose(band_into, (2, 3, 0, 1))[..., None]  # [J+1, N, G, P, 1]
@@ -126,7 +138,7 @@ def filter_many(params: HMMParams, obs: jax.Array) -> tuple[jax.Array, jax.Array
 
     first = jnp.moveaxis(prep.log_init, -1, 0)[..., None] + log_b[0]
     final, _ = lax.scan(step, first, jnp.arange(1, log_b.shape[0]))  # log_b indexed, not sliced
-    ll = lse_leading([final[i] for i in range(n)])
+    ll = lse_leading(final)  # a reduce: as a fused chain each state would recompute it
     return ll, final - ll[None]
 
 
