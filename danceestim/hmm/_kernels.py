@@ -138,7 +138,7 @@ def filter_many(params: HMMParams, obs: jax.Array) -> tuple[jax.Array, jax.Array
 
     first = jnp.moveaxis(prep.log_init, -1, 0)[..., None] + log_b[0]
     final, _ = lax.scan(step, first, jnp.arange(1, log_b.shape[0]))  # log_b indexed, not sliced
-    ll = lse_leading(final)  # a reduce: as a fused chain each state would recompute it
+    ll = lse_leading([final[i] for i in range(final.shape[0])])
     return ll, final - ll[None]
 
 
