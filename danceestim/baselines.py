@@ -298,6 +298,20 @@ class NeuralNetwork:
         self.state = state
         return self
 
+    def online_core(self, rate_hz: float):
+        """The fitted network's online decision as a pytree (``danceestim.online.OnlineCore``):
+        the mean of the last ``t_instant`` seconds of the stream, then :func:`nn_decide`."""
+        from danceestim import online
+
+        self._check_fitted()
+        return online.nn_core(self.state, rate_hz, self.config.t_instant)
+
+    def online(self, rate_hz: float):
+        """A streaming ``danceestim.online.OnlineEstimator`` of the fitted network."""
+        from danceestim import online
+
+        return online.OnlineEstimator(self.online_core(rate_hz), n_features=int(self.state.mean.shape[-1]) - len(Step))
+
     def _check_fitted(self):
         if self.state is None:
             raise ValueError("NeuralNetwork is not fitted: call fit() first")

@@ -409,6 +409,31 @@ class StepEstimator:
             dec = dec[0]
         return dec
 
+    def online_core(self, rate_hz: float, *, kappa: Any = None, n_last: Any = None):
+        """The fitted estimator's online decision as a pytree (``danceestim.online.OnlineCore``)
+        for F/T streams at ``rate_hz``: what a simulated robot carries into its control loop."""
+        from danceestim import online
+
+        self._check_ready()
+        spec = online.online_spec(self.config, rate_hz)
+        return online.hmm_core(self.params, self.subjects, spec, kappa=self.config.kappa if kappa is None else kappa,
+                               n_last=self.config.n_last if n_last is None else n_last)
+
+    def online(self, rate_hz: float, *, subject: Any = None, kappa: Any = None, n_last: Any = None):
+        """A streaming ``danceestim.online.OnlineEstimator`` of this fitted estimator for F/T
+        samples at ``rate_hz`` (``subject=`` picks a per-subject estimator's models)."""
+        from danceestim import online
+
+        core = self.online_core(rate_hz, kappa=kappa, n_last=n_last)
+        if self.subjects is not None:
+            if subject is None:
+                raise ValueError("this estimator was fitted per subject: pass subject=")
+            check_int_array("subject", subject)
+            if int(subject) not in self.subjects:
+                raise ValueError(f"no models for subject {int(subject)}; fitted: {list(self.subjects)}")
+            subject = int(subject)
+        return online.OnlineEstimator(core, subject=subject, n_features=self.params.n_features)
+
     def predict(self, dataset: Dataset, table: Transitions | None = None, **kw) -> np.ndarray:
         """Decisions for every transition of ``dataset`` (the methods' common interface)."""
         table = dataset.transitions() if table is None else table

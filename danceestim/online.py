@@ -1,0 +1,411 @@
+"""Online CAST: the Step Estimator as a streaming component of the robot's control loop.
+
+The robot pushes one F/T sample a control period and asks for a decision at each step
+boundary. The pure core (traceable: usable inside a ``lax.scan``, vmappable over worlds):
+
+* :class:`OnlineSpec` (static geometry: rate, the Feature Extractor's segment edges, lag) from
+  :func:`online_spec`;
+* :class:`Stream` (a pytree: a ring buffer of the last ``t_effective`` seconds, plus the lag
+  of a negative ``offset``) from :func:`init_stream`; :func:`push` writes one sample, O(D);
+* :func:`stream_window` the Feature Extractor on the buffer (``[T, D]`` segment means);
+* :class:`OnlineCore` a fitted method's decision as a pytree (``StepEstimator.online_core``,
+  ``NeuralNetwork.online_core``) and :func:`core_decide`: for the HMM, the Calculator over only
+  the previous step's ``K <= 3`` candidate models and the Evaluator, with ``kappa`` and ``L``
+  as data, so one compiled program serves any of them.
+
+Host side: ``StepEstimator.online(rate_hz)`` (or ``NeuralNetwork.online``) gives an
+:class:`OnlineEstimator` (``push``, ``decide``, ``reset``) backed by an ahead-of-time compiled
+executable; :func:`export_decider` writes the fitted decision function with ``jax.export`` to
+one file that :func:`load_decider` (needing only ``jax`` and ``numpy``) turns back into a
+callable.
+
+The ring buffer is written sample by sample and the segment means are summed from it at
+decision time (a decision is rare: once a step), so no running sum drifts over a long dance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from danceestim import files
+from jax.scipy.special import logsumexp
+
+from danceestim.hmm import _kernels
+from danceestim.hmm._stats import lse_leading
+from danceestim.hmm.emissions import component_log_probs, prepare
+from danceestim.errors import FormatError, MissingFileError
+from danceestim.evaluator import check_kappa, check_l, decide as evaluator_decide
+from danceestim.features import segment_edges
+from danceestim.knowledge import STOP, Step, candidate_table
+from danceestim.validation import check_real
+
+__all__ = [
+    "OnlineSpec",
+    "Stream",
+    "online_spec",
+    "init_stream",
+    "push",
+    "stream_window",
+    "OnlineCore",
+    "hmm_core",
+    "nn_core",
+    "core_decide",
+    "prepare_models",
+    "OnlineEstimator",
+    "LoadedDecider",
+    "export_decider",
+    "load_decider",
+    "EXPORT_FORMAT",
+]
+
+EXPORT_FORMAT = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class OnlineSpec:
+    """Static geometry of the streaming Feature Extractor (hashable: a ``jit`` static arg).
+
+    Attributes:
+        rate_hz: the stream's sample rate.
+        edges: ``T + 1`` segment edges in samples from the window start (as ``features``).
+        lag: samples between the window's end and the newest sample (``-offset * rate``).
+    """
+
+    rate_hz: float
+    edges: tuple[int, ...]
+    lag: int = 0
+
+    @property
+    def window(self) -> int:
+        return self.edges[-1]
+
+    @property
+    def length(self) -> int:
+        """Ring buffer length: the window plus the lag."""
+        return self.edges[-1] + self.lag
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.edges) - 1
+
+
+def online_spec(config, rate_hz: float) -> OnlineSpec:
+    """The :class:`OnlineSpec` of an :class:`~danceestim.EstimatorConfig` at ``rate_hz``.
+
+    The same segment edges as the offline Feature Extractor; a window that ends before the
+    boundary (``offset < 0``) becomes a lag. A window ending after it cannot be streamed.
+    """
+    rate_hz = check_real("rate_hz", rate_hz, lo=0.0, lo_open=True)
+    edges = segment_edges(config.t_effective, config.n_segments, rate_hz)
+    shift = int(round(config.offset * rate_hz))
+    if shift > 0:
+        raise ValueError(
+            f"offset={config.offset} s puts the window's end {shift} samples after the boundary: "
+            "an online estimator cannot look ahead (use offset <= 0)"
+        )
+    return OnlineSpec(float(rate_hz), tuple(int(e) for e in edges), -shift)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Stream:
+    """The streaming buffer (a pytree). ``buf [length, D]`` ring, ``head`` the slot of the
+    next write, ``count`` the samples pushed so far (saturates at 2**30)."""
+
+    buf: Any
+    head: Any
+    count: Any
+
+
+def init_stream(spec: OnlineSpec, n_features: int = 6, dtype=jnp.float32) -> Stream:
+    """An empty stream (traceable)."""
+    return Stream(jnp.zeros((spec.length, n_features), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+
+def push(spec: OnlineSpec, stream: Stream, sample) -> Stream:
+    """Append one sample ``[D]``: one row written, O(D). Pure."""
+    buf = jax.lax.dynamic_update_index_in_dim(stream.buf, jnp.asarray(sample, stream.buf.dtype), stream.head, 0)
+    head = jnp.where(stream.head + 1 >= spec.length, 0, stream.head + 1).astype(jnp.int32)
+    return Stream(buf, head, jnp.minimum(stream.count + 1, 2**30).astype(jnp.int32))
+
+
+def ready(spec: OnlineSpec, stream: Stream):
+    """Whether enough samples were pushed for a full window (traceable bool)."""
+    return stream.count >= spec.length
+
+
+def stream_window(spec: OnlineSpec, stream: Stream):
+    """The Feature Extractor on the stream: ``[T, D]`` means of the window's segments (the
+    window ends ``lag`` samples before the newest one). Pure; meaningful once :func:`ready`."""
+    order = (stream.head + jnp.arange(spec.length)) % spec.length  # oldest first
+    chrono = stream.buf[order][: spec.window]  # [W, D]
+    return jnp.asarray(_segment_weights(spec), chrono.dtype) @ chrono
+
+
+def _decide_window(prep, prev, window, log_kappa, n_last):
+    """As :func:`decide`, from a window ``[T, D]`` and the 12 models' precomputed scoring
+    quantities ``prep`` (``hmm`` ``Prepared``, batch ``[12]``): the host wrapper and the
+    export, where the per-model work (inverse Cholesky factors) is done once, not per call."""
+    model_idx, _, valid = candidate_table()
+    cand = jax.tree.map(lambda x: x[jnp.asarray(model_idx)[prev]], prep)
+
+    lp = jax.vmap(lambda p: _tail_at(p, window, n_last))(cand)  # [K]
+    lp = jnp.where(jnp.asarray(valid)[prev], lp, -jnp.inf)
+    return evaluator_decide(lp, prev, log_kappa)
+
+
+def _tail_at(prep, window, n_last):
+    """Eq. 13 for one prepared model and L = ``n_last`` (data): ``log P(O) + log sum`` of the
+    last L final-state posteriors = ``logsumexp`` of the last L final forward variables."""
+    log_b = lse_leading(component_log_probs(prep, window.astype(prep.center.dtype)))  # [T, N]
+    # The forward recursion unrolled over T (a handful of frames): one fused program instead of
+    # a while loop, whose per-iteration dispatch dominated a decision (~150 us -> see
+    # benchmarks/online.py). Same arithmetic as the scan in _kernels.forward.
+    into = _kernels._band_into(prep.band)
+    final = prep.log_init + log_b[0]
+    for t in range(1, log_b.shape[0]):
+        final = _kernels.banded_predict(final, into) + log_b[t]
+    n = final.shape[0]
+    last = jnp.arange(n) >= n - n_last
+    return logsumexp(jnp.where(last, final, -jnp.inf))
+
+
+def prepare_models(params):
+    """The per-model scoring quantities of a subject's 12 models, computed once."""
+    return jax.vmap(prepare)(params)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class OnlineCore:
+    """A fitted method's online decision, as a pytree (what a simulated robot carries into its
+    ``lax.scan``; vmappable over worlds). Made by ``StepEstimator.online_core`` and
+    ``NeuralNetwork.online_core``; decided by :func:`core_decide`.
+
+    Attributes:
+        models: ``hmm``: the 12 models' precomputed scoring quantities (batch ``[12]`` or
+            ``[S, 12]``); ``nn``: the fitted ``NNState``.
+        subjects: ``[S]`` sorted subject ids of a per-subject estimator, else ``None``.
+        log_kappa: the Evaluator's threshold (data).
+        n_last: ``L`` (data; unused by ``nn``).
+        spec: the stream geometry (static): T_effective windows for ``hmm``, the
+            ``t_instant`` mean for ``nn``.
+        kind: ``"hmm"`` or ``"nn"`` (static).
+    """
+
+    models: Any
+    subjects: Any
+    log_kappa: Any
+    n_last: Any
+    spec: OnlineSpec = dataclasses.field(metadata=dict(static=True))
+    kind: str = dataclasses.field(metadata=dict(static=True))
+
+    def init_stream(self, n_features: int = 6) -> Stream:
+        """An empty stream of this core's geometry."""
+        dtype = self.models.center.dtype if self.kind == "hmm" else jnp.float32
+        return init_stream(self.spec, n_features, dtype)
+
+
+def hmm_core(params, subjects, spec: OnlineSpec, *, kappa: float, n_last: int) -> OnlineCore:
+    """The :class:`OnlineCore` of HMM models ``[12]`` (``subjects=None``) or ``[S, 12]``."""
+    batch = params.batch_shape
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[len(batch):]), params)
+    prep = jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), prepare_models(flat))
+    dtype = params.dtype
+    return OnlineCore(prep, None if subjects is None else jnp.asarray(subjects, jnp.int32),
+                      jnp.asarray(np.log(float(check_kappa(kappa))), dtype),
+                      jnp.asarray(int(check_l(n_last, params.n_states)), jnp.int32), spec, "hmm")
+
+
+def nn_core(state, rate_hz: float, t_instant: float) -> OnlineCore:
+    """The :class:`OnlineCore` of a fitted NN baseline (``NNState``): its input is the mean of
+    the last ``t_instant`` seconds, the same as ``features.extract_instant``."""
+    spec = OnlineSpec(float(rate_hz), tuple(int(e) for e in segment_edges(t_instant, 1, rate_hz)), 0)
+    return OnlineCore(state, None, jnp.log(jnp.asarray(state.kappa, jnp.float32)), jnp.asarray(1, jnp.int32), spec, "nn")
+
+
+def core_decide(core: OnlineCore, stream: Stream, prev, subject=None, *, log_kappa=None, n_last=None):
+    """The method's decision from the stream: a Step value or -1 (STOP). Pure, traceable;
+    ``log_kappa`` / ``n_last`` override the core's (data)."""
+    lk = core.log_kappa if log_kappa is None else log_kappa
+    window = stream_window(core.spec, stream)
+    if core.kind == "nn":
+        from danceestim.baselines import nn_log_probs
+
+        return evaluator_decide(nn_log_probs(core.models, window[0], prev), prev, lk)
+    prep = core.models
+    if core.subjects is not None:
+        pos = jnp.searchsorted(core.subjects, jnp.asarray(subject))
+        prep = jax.tree.map(lambda x: x[pos], prep)
+    return _decide_window(prep, prev, window, lk, core.n_last if n_last is None else n_last)
+
+
+class OnlineEstimator:
+    """A fitted method as a streaming component: ``push`` samples, ``decide`` at a boundary.
+
+    Made by ``StepEstimator.online(rate_hz)`` or ``NeuralNetwork.online(rate_hz)`` from an
+    :class:`OnlineCore`. The ring buffer lives on the host (``push`` is one row copy);
+    ``decide`` orders the buffer and runs one ahead-of-time compiled executable (Feature
+    Extractor, the candidates' forward passes, the Evaluator; kappa and L are arguments).
+    Checks per call are O(1) in the history: shape, dtype and finiteness of what is pushed.
+    """
+
+    def __init__(self, core: OnlineCore, *, subject: int | None = None, n_features: int = 6):
+        self.core = core
+        self.spec = core.spec
+        self.name = core.kind
+        self.subject = subject
+        self.kappa = float(np.exp(np.asarray(core.log_kappa, np.float64)))
+        self.n_last = int(core.n_last)
+        self._d = n_features
+        self._dtype = np.dtype(core.init_stream(n_features).buf.dtype)
+        spec = self.spec
+
+        def fn(prev, chrono, log_kappa, n_last):  # chrono [W + lag, D]: the buffer, oldest first
+            stream = Stream(chrono, jnp.zeros((), jnp.int32), jnp.asarray(spec.length, jnp.int32))
+            return core_decide(core, stream, prev, subject, log_kappa=log_kappa, n_last=n_last)
+
+        self._decide = jax.jit(fn).lower(
+            jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((spec.length, n_features), self._dtype),
+            jax.ShapeDtypeStruct((), self._dtype), jax.ShapeDtypeStruct((), jnp.int32),
+        ).compile()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every pushed sample (a new dance)."""
+        self._buf = np.zeros((self.spec.length, self._d), self._dtype)
+        self._head = 0
+        self.count = 0
+
+    def push(self, samples) -> None:
+        """Append ``[D]`` or ``[n, D]`` samples (float, finite), oldest first."""
+        x = np.asarray(samples)
+        if x.dtype.kind != "f":
+            raise TypeError(f"samples must be float32 or float64, got dtype {x.dtype}")
+        if x.ndim == 1:
+            x = x[None]
+        if x.ndim != 2 or x.shape[1] != self._d:
+            raise ValueError(f"samples must have shape [{self._d}] or [n, {self._d}], got {np.shape(samples)}")
+        if not np.isfinite(x).all():
+            raise ValueError("samples contain NaN/inf values")
+        n = len(x)
+        length = self.spec.length
+        if n >= length:
+            self._buf[:] = x[-length:]
+            self._head = 0
+        else:
+            first = min(n, length - self._head)
+            self._buf[self._head: self._head + first] = x[:first]
+            self._buf[: n - first] = x[first:]
+            self._head = (self._head + n) % length
+        self.count += n
+
+    def window(self) -> np.ndarray:
+        """The current window's samples ``[W, D]``, oldest first (without the lag)."""
+        if self.count < self.spec.length:
+            raise ValueError(
+                f"too short a stream: {self.count} samples pushed, a decision needs {self.spec.length} "
+                f"({self.spec.window} for t_effective at {self.spec.rate_hz:g} Hz"
+                + (f" plus a lag of {self.spec.lag})" if self.spec.lag else ")")
+            )
+        return np.concatenate([self._buf[self._head:], self._buf[: self._head]])[: self.spec.window]
+
+    def _chrono(self) -> np.ndarray:
+        self.window()  # the length check
+        return np.concatenate([self._buf[self._head:], self._buf[: self._head]])
+
+    def decide(self, prev, *, kappa: float | None = None, n_last: int | None = None) -> int:
+        """The next step after ``prev`` (a Step value, name or int): a Step value, or -1 (STOP)."""
+        prev = Step.parse(prev) if isinstance(prev, str) else prev
+        if isinstance(prev, bool) or not isinstance(prev, (int, np.integer)) or not 0 <= int(prev) < len(Step):
+            raise ValueError(f"unknown previous step {prev!r} (Step values are 0..{len(Step) - 1}: "
+                             f"{', '.join(s.name for s in Step)})")
+        kap = self.kappa if kappa is None else float(check_kappa(kappa))
+        nl = self.n_last if n_last is None else int(check_l(n_last, self._n_states()))
+        return int(self._decide(np.int32(prev), self._chrono(), self._dtype.type(np.log(kap)), np.int32(nl)))
+
+    def _n_states(self) -> int:
+        return self.core.models.log_init.shape[-1] if self.name == "hmm" else 1
+
+    def export(self, path) -> None:
+        """Write the fitted decision function to ``path`` (see :func:`export_decider`)."""
+        export_decider(self.core, path, subject=self.subject, n_features=self._d)
+
+
+def _segment_weights(spec: OnlineSpec) -> np.ndarray:
+    """``[T, W]``: ``1 / n_k`` on the samples of segment ``k`` (segment means as one matmul)."""
+    edges = np.asarray(spec.edges)
+    w = np.arange(spec.window)[None, :]
+    member = (w >= edges[:-1, None]) & (w < edges[1:, None])
+    return member / np.diff(edges)[:, None]
+
+
+def export_decider(core: OnlineCore, path, *, subject: int | None = None, n_features: int = 6) -> None:
+    """Serialise ``decide(prev, buffer [W + lag, D], log_kappa, n_last) -> step`` with the
+    fitted models baked in (``jax.export``), plus a JSON header, into one ``.npz`` file that
+    :func:`load_decider` reads with ``jax`` and ``numpy`` only."""
+    spec = core.spec
+    dtype = np.dtype(core.init_stream(n_features).buf.dtype)
+
+    def fn(prev, chrono, log_kappa, n_last):
+        stream = Stream(chrono, jnp.zeros((), jnp.int32), jnp.asarray(spec.length, jnp.int32))
+        return core_decide(core, stream, prev, subject, log_kappa=log_kappa, n_last=n_last)
+
+    exp = jax.export.export(jax.jit(fn))(
+        jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((spec.length, n_features), dtype),
+        jax.ShapeDtypeStruct((), dtype), jax.ShapeDtypeStruct((), jnp.int32),
+    )
+    n_states = core.models.log_init.shape[-1] if core.kind == "hmm" else 1
+    header = dict(format=EXPORT_FORMAT, kind="danceestim-online-decider", method=core.kind, rate_hz=spec.rate_hz,
+                  edges=list(spec.edges), lag=spec.lag, length=spec.length, n_features=n_features, dtype=dtype.name,
+                  kappa=float(np.exp(np.asarray(core.log_kappa, np.float64))), n_last=int(core.n_last),
+                  n_states=n_states, subject=subject, steps=[s_.name for s_ in Step], stop=int(STOP))
+    blob = np.frombuffer(bytes(exp.serialize()), np.uint8)
+    with files.atomic_open(path, "wb") as f:
+        np.savez(f, header=np.asarray(json.dumps(header)), exported=blob)
+
+
+class LoadedDecider:
+    """A decision function read by :func:`load_decider`: ``decider(prev, samples)`` with
+    ``samples [length, D]`` the last ``header['length']`` F/T samples, oldest first (the
+    window plus the lag of a negative offset)."""
+
+    def __init__(self, header: dict, exported):
+        self.header = header
+        self._exp = exported
+        self._dtype = np.dtype(header["dtype"])
+
+    def __call__(self, prev: int, samples, *, kappa: float | None = None, n_last: int | None = None) -> int:
+        h = self.header
+        w = np.asarray(samples, self._dtype)
+        if w.shape != (h["length"], h["n_features"]):
+            raise ValueError(f"samples must have shape [{h['length']}, {h['n_features']}], got {w.shape}")
+        if not np.isfinite(w).all():
+            raise ValueError("samples contain NaN/inf values")
+        kap = h["kappa"] if kappa is None else float(check_kappa(kappa))
+        nl = h["n_last"] if n_last is None else int(check_l(n_last, h["n_states"]))
+        return int(self._exp.call(np.int32(prev), w, self._dtype.type(np.log(kap)), np.int32(nl)))
+
+
+def load_decider(path) -> LoadedDecider:
+    """Read a file written by :func:`export_decider` (only ``jax`` and ``numpy`` are needed)."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise MissingFileError(f"{path}: no such decider file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(str(z["header"]))
+            blob = bytearray(z["exported"].tobytes())
+        if header.get("kind") != "danceestim-online-decider" or header.get("format") != EXPORT_FORMAT:
+            raise ValueError(f"not a format-{EXPORT_FORMAT} danceestim decider (header {header})")
+        exported = jax.export.deserialize(blob)
+    except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
+        raise FormatError(f"{path}: cannot read the decider: {e}") from None
+    return LoadedDecider(header, exported)
