@@ -11,6 +11,11 @@ cache folder (``$XDG_CACHE_HOME/danceestim/jax``, default ``~/.cache/danceestim/
 stored however small or quick to compile, so a second run loads what the first compiled. An
 explicit ``JAX_COMPILATION_CACHE_DIR`` is used instead; ``--no-compile-cache`` turns it off.
 
+Sharding (cluster job arrays): ``danceestim sweep --shard I/N`` runs only shard I of N of the
+sweep (into ``results/sweep/shard-I-of-N`` unless ``--out`` is given); ``danceestim sweep
+--merge [SHARD_FOLDER ...]`` joins finished shards (default: every ``<out>/shard-*-of-*``) into
+``--out`` (default ``results/sweep``): the files of one unsharded run.
+
 Every failure is one line on stderr, never a traceback: a bad setting or combination, an
 ``--out`` that cannot be written, a folder in use by another run or holding another run's
 results (``--fresh`` starts over there) exit with status 2 before any work; Ctrl-C (or
@@ -135,6 +140,7 @@ import shlex  # noqa: E402
 import stat  # noqa: E402
 
 CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+SWEEP_OUT = "results/sweep"
 
 
 def cache_folder() -> pathlib.Path:
@@ -204,12 +210,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--fresh", action="store_true", help="delete the outputs of an earlier paper run in --out first")
     s = sub.add_parser("sweep", help="grid over kappa, L, M, N, T_effective (and a population)")
-    s.add_argument("--out", default="results/sweep")
+    s.add_argument("--out", default=None,
+                   help=f"output folder (default {SWEEP_OUT}; with --shard I/N: {SWEEP_OUT}/shard-I-of-N)")
     s.add_argument("--seed", type=int, default=None)
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     s.add_argument("--show-config", action="store_true")
     s.add_argument("--no-progress", action="store_true")
     s.add_argument("--fresh", action="store_true", help="delete the outputs of an earlier sweep in --out first")
+    s.add_argument("--shard", default=None, metavar="I/N",
+                   help="run only shard I of N (1 <= I <= N) of the sweep, for a cluster job array: the work units "
+                        "(the groups (T, N) sorted, then each subject's NN trade-off, then the population) are dealt "
+                        "round-robin, unit k (from 0) to shard (k mod N) + 1; results go to --out, by default "
+                        f"{SWEEP_OUT}/shard-I-of-N; join the finished shards with --merge")
+    s.add_argument("--merge", nargs="*", default=None, metavar="SHARD_FOLDER",
+                   help="join the finished shards in these folders (none given: every shard-*-of-* folder in --out) "
+                        "into --out: the same cells.csv, nn_tradeoff.csv, population.csv, figures and summary.json "
+                        "as one unsharded run; the config is the shards' (no --set or --seed); shards that disagree, "
+                        "overlap or miss cells are refused")
     d = sub.add_parser("demo", help="a small demo of the HMM engine on generated data")
     d.add_argument("--out", default="results/demo")
     for cmd in (p, s, d):
@@ -234,7 +251,7 @@ def _error(command: str, msg) -> None:
     print(f"danceestim {command}: error: {text}", file=sys.stderr, flush=True)
 
 
-def _saved_note(command: str, cfg, out) -> str:
+def _saved_note(command: str, cfg, out, shard=None) -> str:
     try:
         if command == "paper":
             from experiments import paper
@@ -242,7 +259,7 @@ def _saved_note(command: str, cfg, out) -> str:
             return paper.saved_note(cfg, out)
         from experiments import sweep
 
-        return sweep.saved_note(cfg, out)
+        return sweep.saved_note(cfg, out, shard)
     except Exception:  # never let the report of an interrupt fail
         return f"see {out}"
 
@@ -250,6 +267,9 @@ def _saved_note(command: str, cfg, out) -> str:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     args = _parser().parse_args(argv)
+    if args.command == "sweep":
+        args.out_given, args.shard_spec = args.out is not None, None
+        args.out = SWEEP_OUT if args.out is None else args.out  # with --shard: see _main
     if args.command == "demo":
         _compile_cache(args)
         from experiments import demo
@@ -267,7 +287,8 @@ def main(argv=None) -> int:
         _close_progress_bars()
         what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
         cfg = getattr(exc, "config", cfg)
-        note = _saved_note(args.command, cfg, args.out) if cfg is not None else f"nothing saved yet in {args.out}"
+        note = (_saved_note(args.command, cfg, args.out, getattr(args, "shard_spec", None)) if cfg is not None
+                else f"nothing saved yet in {args.out}")
         print(f"{what}: {note}; resume with: {resume}", file=sys.stderr, flush=True)
         return 143 if isinstance(exc, _Terminated) else 130
     finally:
@@ -286,6 +307,8 @@ def _main(args, resume: str) -> int:
         _compile_cache(args)
         from experiments import configs
 
+    if args.command == "sweep" and args.merge is not None:
+        return _merge(args)
     base = configs.default_config() if args.command == "paper" else configs.default_sweep_config()
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     try:
@@ -293,6 +316,17 @@ def _main(args, resume: str) -> int:
     except ValueError as exc:
         _error(args.command, exc)
         return 2
+    if args.command == "sweep" and args.shard is not None:
+        with _INTERRUPTS.deferred():
+            from experiments import sweep
+        try:
+            args.shard_spec = sweep.Shard.parse(args.shard)
+            sweep.share_of(cfg, args.shard_spec)  # no more shards than units of work
+        except ValueError as exc:
+            _error(args.command, exc)
+            return 2
+        if not args.out_given:
+            args.out = os.path.join(args.out, args.shard_spec.folder_name)
     if args.show_config:
         print(json.dumps(configs.to_dict(cfg), indent=2))
         return 0
@@ -306,7 +340,7 @@ def _main(args, resume: str) -> int:
         else:
             with _INTERRUPTS.deferred():
                 from experiments import sweep
-            summary = sweep.run_sweep(cfg, args.out, progress=progress, fresh=args.fresh)
+            summary = sweep.run_sweep(cfg, args.out, progress=progress, fresh=args.fresh, shard=args.shard_spec)
             print(json.dumps(summary, indent=2))
     except (KeyboardInterrupt, _Terminated) as exc:
         exc.config = cfg  # for the report of what was saved
@@ -318,6 +352,41 @@ def _main(args, resume: str) -> int:
         _error(args.command, f"{exc}; what was saved is kept, resume with: {resume}")
         return 1
     print(f"results in {args.out}")
+    return 0
+
+
+def _merge(args) -> int:
+    """``danceestim sweep --merge [SHARD_FOLDER ...] --out OUT``: the config is the shards'."""
+    if args.shard is not None:
+        _error("sweep", "--merge joins shards, --shard runs one: give one of them")
+        return 2
+    if args.overrides or args.seed is not None:
+        _error("sweep", "--merge takes the config from the shards' config.json: drop --set and --seed")
+        return 2
+    with _INTERRUPTS.deferred():
+        from experiments import configs, sweep
+    folders = args.merge or sweep.find_shards(args.out)
+    if not folders:
+        _error("sweep", f"--merge: no shard folders given and none ({sweep.SHARD_FOLDERS}) in {args.out}")
+        return 2
+    cfg = None
+    try:
+        cfg, _ = sweep.load_shards(folders)  # the shards' config (merge_shards checks them all again)
+        if args.show_config:
+            print(json.dumps(configs.to_dict(cfg), indent=2))
+            return 0
+        summary = sweep.merge_shards(folders, args.out, progress=not args.no_progress, fresh=args.fresh)
+        print(json.dumps(summary, indent=2))
+    except (KeyboardInterrupt, _Terminated) as exc:
+        exc.config = cfg
+        raise
+    except ValueError as exc:
+        _error("sweep", exc)
+        return 2
+    except OSError as exc:
+        _error("sweep", f"{exc}; rerun the merge")
+        return 1
+    print(f"results in {args.out} (merged from {len(folders)} shards)")
     return 0
 
 

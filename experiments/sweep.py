@@ -28,15 +28,31 @@ run with other settings is refused before anything runs (``--fresh`` starts over
 grid (only ``kappa``, ``n_last``, ``n_mix``, ``n_segments``, ``n_states``, ``t_effective``)
 keeps the cells both grids share and computes the rest; cells of the old grid only are
 dropped, so ``config.json`` always describes exactly the results beside it.
+
+Sharding (cluster job arrays): ``run_sweep(..., shard=Shard(i, n))`` runs only shard i of n.
+The work units are, in this order, the groups (T, N) sorted, the NN trade-off of each subject
+(``sim.subjects`` order) and the population (if any); unit k (from 0) belongs to shard
+``k mod n + 1`` (:func:`work_units`, :func:`share_of`), so the shards are disjoint, balanced
+and together cover the grid. A shard's result rows and ``run.json`` carry its ``shard`` (a
+folder holding another shard's work, or an unsharded run's, is refused like any other stale
+run); it draws no heat maps or trade-off figure. :func:`merge_shards` checks that the shards
+agree (same config, same version, one folder per shard, all of them, each complete) and
+writes what one unsharded run writes: the same ``cells.csv`` (rows, columns, row order,
+fingerprints), ``nn_tradeoff.csv``, ``population.csv``, figures, ``summary.json``,
+``run.json``, ``config.json`` and the simulated dances, so the merged folder resumes as one.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import itertools
+import json
 import os
 import pathlib
+import re
+import shutil
 import time
 from typing import NamedTuple
 
@@ -55,7 +71,7 @@ from danceestim.features import windows_for
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import summarize
 from experiments import figures, runs
-from experiments.configs import GRID_KEYS, SweepConfig, to_dict
+from experiments.configs import GRID_KEYS, SweepConfig, default_sweep_config, to_dict
 from experiments.paper import fit_subject_nn
 
 KIND = "sweep"
@@ -78,13 +94,97 @@ def _nn_key(row) -> tuple:
     return (str(row["subject"]), float(row["kappa"]))
 
 
-def grid_keys(cfg: SweepConfig) -> list[tuple]:
-    """Every cell of the grid, in grid order (L values above a group's N are skipped)."""
+def grid_keys(cfg: SweepConfig, *, groups=None) -> list[tuple]:
+    """Every cell of the grid (or of its ``groups`` (T, N) only), in grid order (L values above
+    a group's N are skipped)."""
+    groups = cfg.groups() if groups is None else [tuple(g) for g in groups]
     return [
         _cell_key({"subject": n, "kappa": k, "n_last": l_, "n_mix": m, "n_states": ns, "n_segments": t, "t_effective": te})
-        for n, k, l_, m, (t, ns), te in itertools.product(cfg.sim.subjects, cfg.kappa, cfg.n_last, cfg.n_mix, cfg.groups(), cfg.t_effective)
+        for n, k, l_, m, (t, ns), te in itertools.product(cfg.sim.subjects, cfg.kappa, cfg.n_last, cfg.n_mix, groups, cfg.t_effective)
         if l_ <= ns
     ]
+
+
+def cell_order(cfg: SweepConfig) -> dict[tuple, int]:
+    """Each cell's row position in the ``cells.csv`` of one uninterrupted unsharded run: group by
+    group (``cfg.groups()`` order), then T_effective, M, L, kappa, subject (as
+    :func:`score_group` and :func:`cell_rows` write them)."""
+    order: dict[tuple, int] = {}
+    for t, ns in cfg.groups():
+        for te, m, l_, k, subj in itertools.product(cfg.t_effective, cfg.n_mix, [l_ for l_ in cfg.n_last if l_ <= ns],
+                                                    cfg.kappa, cfg.sim.subjects):
+            key = _cell_key({"subject": subj, "kappa": k, "n_last": l_, "n_mix": m, "n_states": ns, "n_segments": t,
+                             "t_effective": te})
+            order.setdefault(key, len(order))
+    return order
+
+
+# ---------------------------------------------------------------------------- shards
+class Shard(NamedTuple):
+    """Shard ``index`` of ``count`` (1 <= index <= count): ``--shard 2/4``."""
+
+    index: int
+    count: int
+
+    @classmethod
+    def parse(cls, text) -> "Shard":
+        """``"2/4"`` -> ``Shard(2, 4)``; anything else is a one-line ValueError."""
+        m = re.fullmatch(r"\s*([0-9]+)\s*/\s*([0-9]+)\s*", str(text))
+        if not m:
+            raise ValueError(f"bad --shard {str(text)!r}: expected I/N, shard I of N with whole numbers 1 <= I <= N "
+                             "(e.g. 2/4)")
+        i, n = int(m[1]), int(m[2])
+        if n < 1:
+            raise ValueError(f"bad --shard {str(text)!r}: the number of shards N must be at least 1")
+        if not 1 <= i <= n:
+            raise ValueError(f"bad --shard {str(text)!r}: shard I must be 1 to {n} (I/N with 1 <= I <= N)")
+        return cls(i, n)
+
+    @property
+    def spec(self) -> str:
+        return f"{self.index}/{self.count}"
+
+    @property
+    def folder_name(self) -> str:
+        """The default folder of the shard (under the sweep's ``--out``): ``shard-2-of-4``."""
+        return f"shard-{self.index}-of-{self.count}"
+
+
+SHARD_FOLDERS = "shard-*-of-*"
+"""Where ``--merge`` without folders looks for the shards (under ``--out``)."""
+
+
+def work_units(cfg: SweepConfig) -> list[tuple[str, object]]:
+    """The sweep's work in shard order: ``("group", (T, N))`` for the sorted groups, then
+    ``("nn", subject)`` for each subject's NN trade-off, then ``("population", None)``."""
+    units: list[tuple[str, object]] = [("group", tuple(g)) for g in sorted(cfg.groups())]
+    units += [("nn", s) for s in cfg.sim.subjects]
+    if cfg.population > 0:
+        units.append(("population", None))
+    return units
+
+
+class Share(NamedTuple):
+    """What one shard (or the whole run) computes."""
+
+    groups: list  # (T, N), in cfg.groups() order
+    nn_subjects: list  # in sim.subjects order
+    population: bool
+
+
+def share_of(cfg: SweepConfig, shard: Shard | None) -> Share:
+    """The work of ``shard`` (None: everything): unit k of :func:`work_units` goes to shard
+    ``k mod n + 1`` (a ValueError if there are fewer units than shards)."""
+    units = work_units(cfg)
+    if shard is not None:
+        if shard.count > len(units):
+            what = f"{len(cfg.groups())} groups (T, N), {len(cfg.sim.subjects)} NN trade-offs" + (
+                ", the population" if cfg.population > 0 else "")
+            raise ValueError(f"--shard {shard.spec}: this sweep has only {len(units)} units of work to share ({what}), "
+                             f"fewer than {shard.count} shards: use at most {len(units)}")
+        units = units[shard.index - 1::shard.count]
+    return Share([g for g in cfg.groups() if ("group", tuple(g)) in units],
+                 [s for s in cfg.sim.subjects if ("nn", s) in units], ("population", None) in units)
 
 
 def grid_of(cfg: SweepConfig) -> dict:
@@ -96,19 +196,23 @@ def grid_of(cfg: SweepConfig) -> dict:
 
 
 # ---------------------------------------------------------------------------- fingerprints
-def artefacts(cfg: SweepConfig) -> dict[str, runs.Artefact]:
-    """What determines each cached or resumable output of this sweep (grid coordinates are per row)."""
+def artefacts(cfg: SweepConfig, shard: Shard | None = None) -> dict[str, runs.Artefact]:
+    """What determines each cached or resumable output of this sweep (grid coordinates are per
+    row); a shard's result files carry its ``shard`` too (the dances are the same for all)."""
     flat = runs.flatten(to_dict(cfg))
-    pick = lambda *keys: {k: flat[k] for k in keys}  # noqa: E731
+    extra = {} if shard is None else {"shard": shard.spec}
+    pick = lambda *keys: {**{k: flat[k] for k in keys}, **extra}  # noqa: E731
     sim_keys = runs.DANCE_KEYS + ("sim.train_trials", "sim.test_trials")
     hmm_keys = tuple(k for k in flat if k.startswith("hmm."))
     nn_keys = tuple(k for k in flat if k.startswith("nn."))
+    share = share_of(cfg, shard)
     arts = runs.dance_artefacts(flat) + [
         runs.Artefact("cells.csv", ("cells.csv",), pick(*sim_keys, "hmm.cov_floor", "hmm.n_iter", "hmm.offset", "hmm.seed")),
-        runs.Artefact("nn_tradeoff.csv", ("nn_tradeoff.csv",), pick(*sim_keys, *nn_keys)),
+        runs.Artefact("nn_tradeoff.csv", ("nn_tradeoff.csv",), pick(*sim_keys, *nn_keys),
+                      produced=bool(share.nn_subjects)),
         runs.Artefact("population.csv", ("population.csv", "skill.png"),
                       pick("seed", "sim.decimate", "sim.chunk_size", "population", "population_trials", *hmm_keys),
-                      produced=cfg.population > 0),
+                      produced=share.population),
     ]
     for a in arts:
         a.kind = KIND
@@ -274,12 +378,13 @@ def cell_rows(cfg: SweepConfig, dec: np.ndarray, table, subs, subject_names, n_l
     return rows
 
 
-def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool) -> dict:
-    """Under the lock, before any work: refuse a folder holding another run, drop what the
-    current grid does not have, record the run (``run.json``, ``config.json``)."""
-    arts = artefacts(cfg)
+def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool, *, shard: Shard | None = None) -> dict:
+    """Under the lock, before any work: refuse a folder holding another run (or another
+    shard's), drop what the current grid (the shard's share of it) does not have, record the
+    run (``run.json`` with the shard, ``config.json``)."""
+    arts = artefacts(cfg, shard)
     rec = runs.claim_folder(folder, KIND, OUTPUTS, arts.values(), display=display, fresh=fresh, verify=_verifiers(cfg))
-    keys = set(grid_keys(cfg))
+    keys = set(grid_keys(cfg, groups=share_of(cfg, shard).groups))
     cells_path = folder / "cells.csv"
     if cells_path.exists():
         header, rows, torn = read_rows(cells_path)
@@ -295,44 +400,62 @@ def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool) 
     if rec is not None and rec.get("grid") != grid:  # summary and figures of the old grid
         for p in runs.matching(folder, FIGURES + ("summary.json",)):
             p.unlink()
-    runs.record_run(folder, KIND, arts.values(), to_dict(cfg), grid=grid)
+    extra = {} if shard is None else {"shard": shard.spec}
+    runs.record_run(folder, KIND, arts.values(), to_dict(cfg), grid=grid, **extra)
     return arts
 
 
-def run_sweep(cfg: SweepConfig, out, *, progress: bool = True, fresh: bool = False) -> dict:
-    """Run (or resume) the sweep into ``out`` (see the module docstring); returns the contents
-    of ``summary.json``. Errors before any work: see :func:`experiments.runs.run_in_folder`."""
-    return runs.run_in_folder(cfg, out, _prepare, _run, progress=progress, fresh=fresh)
+def run_sweep(cfg: SweepConfig, out, *, progress: bool = True, fresh: bool = False, shard: Shard | None = None) -> dict:
+    """Run (or resume) the sweep, or only its ``shard``, into ``out`` (see the module
+    docstring); returns the contents of ``summary.json``. Errors before any work: see
+    :func:`experiments.runs.run_in_folder`; more shards than units of work is a ValueError."""
+    cfg.validate()
+    share_of(cfg, shard)  # before the folder is touched
+    return runs.run_in_folder(cfg, out, functools.partial(_prepare, shard=shard), functools.partial(_run, shard=shard),
+                              progress=progress, fresh=fresh)
 
 
-def _run(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: bool) -> dict:
+def _run(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: bool, *, shard: Shard | None = None) -> dict:
     t_start = time.perf_counter()
     compiles = runs.CompileCount()
+    share = share_of(cfg, shard)
     k_train, k_test, k_pop = jax.random.split(jax.random.key(cfg.seed), 3)
-    train = runs.cached_dances(out, arts["train.npz"], cfg.sim, cfg.sim.train_trials, key=k_train, progress=progress)
-    test = runs.cached_dances(out, arts["test.npz"], cfg.sim, cfg.sim.test_trials, key=k_test, progress=progress)
+    train = test = None
+    if share.groups or share.nn_subjects:  # a shard with only the population needs no dances
+        train = runs.cached_dances(out, arts["train.npz"], cfg.sim, cfg.sim.train_trials, key=k_train, progress=progress)
+        test = runs.cached_dances(out, arts["test.npz"], cfg.sim, cfg.sim.test_trials, key=k_test, progress=progress)
     t_sim = time.perf_counter() - t_start
-    summary = run_grid(cfg, train, test, out / "cells.csv", arts["cells.csv"].fingerprint, progress=progress)
+    summary = {} if shard is None else {"shard": shard.spec, "share": _share_json(share)}
+    summary.update(run_grid(cfg, train, test, out / "cells.csv", arts["cells.csv"].fingerprint, progress=progress,
+                            groups=share.groups))
     summary.update(simulate_s=t_sim, grid_total_s=time.perf_counter() - t_start)  # simulation + every grid cell
-    if cfg.population > 0:
+    if share.population:
         summary["population"] = run_population(cfg, out, key=k_pop, progress=progress, art=arts["population.csv"])
-    nn_tradeoff(cfg, train, test, out, art=arts["nn_tradeoff.csv"])
-    make_sweep_figures(cfg, out)
+    if share.nn_subjects:
+        nn_tradeoff(cfg, train, test, out, art=arts["nn_tradeoff.csv"], subjects=share.nn_subjects)
+    if shard is None:  # a shard's figures would show its part only: the merge draws them
+        make_sweep_figures(cfg, out)
     summary["compiles"] = compiles.so_far()
     summary["total_s"] = time.perf_counter() - t_start
     files.write_json(out / "summary.json", summary)
     return summary
 
 
+def _share_json(share: Share) -> dict:
+    return {"groups": [list(g) for g in share.groups], "nn_subjects": list(share.nn_subjects),
+            "population": share.population}
+
+
 def run_grid(cfg: SweepConfig, train: Dataset, test: Dataset, cells_path: pathlib.Path, cells_fp: str, *,
-             progress: bool) -> dict:
-    """Train and score every group that still misses cells in ``cells.csv`` (its rows appended
-    and fsynced group by group); returns the counts of ``summary.json``: cells of the grid,
-    done, reused from the file, computed now, and the groups trained now as ``[T, N]``."""
-    all_keys = set(grid_keys(cfg))
+             progress: bool, groups=None) -> dict:
+    """Train and score every group (of ``groups`` (T, N), default all) that still misses cells
+    in ``cells.csv`` (its rows appended and fsynced group by group); returns the counts of
+    ``summary.json``: cells of the grid (or of those groups), done, reused from the file,
+    computed now, and the groups trained now as ``[T, N]``."""
+    groups = cfg.groups() if groups is None else [tuple(g) for g in groups]
+    all_keys = set(grid_keys(cfg, groups=groups))
     done = read_done(cells_path) & all_keys
     reused, computed, trained = len(done), 0, []
-    groups = cfg.groups()
     with CellWriter(cells_path) as writer:
         for t, ns in tqdm(groups, desc="sweep groups (T, N)", disable=not progress):
             todo = {k for k in all_keys - done if k[4] == ns and k[5] == t}
@@ -350,16 +473,16 @@ def run_grid(cfg: SweepConfig, train: Dataset, test: Dataset, cells_path: pathli
             "cells_computed": computed, "groups": len(groups), "groups_trained": trained}
 
 
-def saved_note(cfg: SweepConfig, out) -> str:
-    """What an interrupted sweep left in ``out`` (for the one-line interrupt message)."""
+def saved_note(cfg: SweepConfig, out, shard: Shard | None = None) -> str:
+    """What an interrupted sweep (or shard) left in ``out`` (for the one-line interrupt message)."""
     folder = pathlib.Path(out)
-    keys = grid_keys(cfg)
+    groups = share_of(cfg, shard).groups
+    keys = grid_keys(cfg, groups=groups)
     try:
         done = {_cell_key(r) for r in read_rows(folder / "cells.csv")[1]} & set(keys)
     except (OSError, ValueError, KeyError, TypeError, csv.Error):
         done = set()
     if done:
-        groups = cfg.groups()
         full = sum(all(k in done for k in keys if (k[5], k[4]) == g) for g in groups)
         return f"{full} of {len(groups)} groups ({len(done)} of {len(keys)} cells) saved in {out}"
     sims = [n for n in ("train.npz", "test.npz") if (folder / n).exists()]
@@ -400,6 +523,11 @@ def run_population(cfg: SweepConfig, out: pathlib.Path, *, key, progress: bool, 
             r["fingerprint"] = runs.row_fingerprint(art.fingerprint, _pop_key(r))
             rows.append(r)
         files.write_csv(path, rows, POPULATION_FIELDS)
+    return _skill_figure(out, rows)
+
+
+def _skill_figure(out: pathlib.Path, rows: list[dict]) -> dict:
+    """``skill.png`` from the population's rows; returns the population part of ``summary.json``."""
     skills = np.array([float(r["skill"]) for r in rows])
     rates = np.array([float(r["rate_method1"]) for r in rows])
     figures.skill_curve(out / "skill.png", skills, {"hmm": rates})
@@ -411,8 +539,9 @@ NN_FIELDS = ["subject", "method", "kappa", "success", "stop", "mistake", "transi
 
 
 def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Path, *,
-                art: runs.Artefact | None = None) -> None:
-    """The NN baseline's STOP/mistake trade-off over the same kappa values (``nn_tradeoff.csv``).
+                art: runs.Artefact | None = None, subjects=None) -> None:
+    """The NN baseline's STOP/mistake trade-off over the same kappa values (``nn_tradeoff.csv``),
+    for every subject (or the names in ``subjects``, a shard's share).
 
     One NN per subject; the file is rewritten (atomically) after each subject, so an interrupt
     loses at most the subject in progress. Rows of the current kappa grid are reused. The NN
@@ -423,11 +552,12 @@ def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Pa
     old = {}
     if path.exists() and _rows_verify(path, NN_FIELDS, art.fingerprint, _nn_key):
         old = {_nn_key(r): r for r in read_rows(path)[1]}
-    by_subject = {name: [old.get((name, k)) for k in kappas] for name in train.subject_names}
+    names = [n for n in train.subject_names if subjects is None or n in subjects]
+    by_subject = {name: [old.get((name, k)) for k in kappas] for name in names}
     changed = path.exists() and len(old) != sum(r is not None for rs in by_subject.values() for r in rs)
     table = test.transitions()
     for s, name in enumerate(train.subject_names):
-        if all(r is not None for r in by_subject[name]):
+        if name not in by_subject or all(r is not None for r in by_subject[name]):
             continue
         nn = fit_subject_nn(cfg.nn, train, s)
         sel = table.subject == s
@@ -533,3 +663,243 @@ def heat_m_n(cfg: SweepConfig, out: pathlib.Path, subj: str, rows: list[dict], r
     figures.heatmap(out / f"heat_M_N_{subj}.png", mat, [str(m) for m in cfg.n_mix], [str(n) for n in n_axis],
                     "M", "N" + (" = T" if not cfg.n_states else f" (T={cfg.hmm.n_segments})"),
                     f"subject {subj}: kappa={ref.kappa:g}, L={ref.n_last}, T_eff={ref.t_effective}s")
+
+
+# ---------------------------------------------------------------------------- merging shards
+def config_from_dict(d) -> SweepConfig:
+    """The :class:`SweepConfig` that ``config.json`` holds (``to_dict`` inverted, checked by a
+    round trip and ``validate()``); a RunError if it is not one of this version's."""
+    def build(default, value, prefix):
+        if not isinstance(value, dict):
+            raise runs.RunError(f"{prefix or 'the config'} is not a section")
+        names = [f.name for f in dataclasses.fields(default)]
+        odd = sorted(set(value) ^ set(names))
+        if odd:
+            raise runs.RunError(f"unknown or missing config keys {', '.join(prefix + k for k in odd)}")
+        kw = {}
+        for name in names:
+            cur, v = getattr(default, name), value[name]
+            if dataclasses.is_dataclass(cur):
+                kw[name] = build(cur, v, f"{prefix}{name}.")
+            else:
+                kw[name] = tuple(v) if isinstance(v, list) else v
+        return dataclasses.replace(default, **kw)
+
+    cfg = build(default_sweep_config(), d, "")
+    if to_dict(cfg) != d:
+        raise runs.RunError("the config does not round-trip")
+    try:
+        return cfg.validate()
+    except (TypeError, ValueError) as exc:
+        raise runs.RunError(f"invalid config: {exc}") from None
+
+
+class ShardFolder(NamedTuple):
+    folder: pathlib.Path
+    shard: Shard
+    display: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.display} (shard {self.shard.spec})"
+
+
+def find_shards(out) -> list[pathlib.Path]:
+    """The shard folders (``shard-I-of-N``) directly under ``out``, for ``--merge`` without folders."""
+    return [p for p in sorted(pathlib.Path(out).glob(SHARD_FOLDERS)) if p.is_dir()]
+
+
+def load_shards(folders) -> tuple[SweepConfig, list[ShardFolder]]:
+    """Read and check the shards' ``run.json`` and ``config.json``: sweep shards of this
+    version, one folder per shard, the same number of shards and config everywhere, none of
+    the shards missing. Returns the config and the shards in shard order; else a RunError."""
+    if not folders:
+        raise runs.RunError("no shard folders to merge")
+    found = []  # (ShardFolder, config dict)
+    for f in folders:
+        folder, display = pathlib.Path(f), str(f)
+        if not folder.is_dir():
+            raise runs.RunError(f"{display} is not a folder: no shard to merge there")
+        rec = runs.read_record(folder)
+        if rec is None:
+            raise runs.RunError(f"{display} holds no sweep shard (no readable {runs.RECORD_NAME})")
+        if rec.get("kind") != KIND:
+            raise runs.RunError(f"{display} holds a danceestim {rec.get('kind')} run, not a sweep shard")
+        if rec.get("shard") is None:
+            raise runs.RunError(f"{display} holds an unsharded sweep, not a shard (it was run without --shard)")
+        try:
+            shard = Shard.parse(rec["shard"])
+        except ValueError:
+            raise runs.RunError(f"{display}: its {runs.RECORD_NAME} names no valid shard ({rec['shard']!r})") from None
+        made = (rec.get("danceestim"), rec.get("format"))
+        if made != (runs.package_version(), runs.RUN_FORMAT):
+            raise runs.RunError(f"{display} (shard {shard.spec}) was made by danceestim {made[0]} (run format "
+                                f"{made[1]}); this is {runs.package_version()} (format {runs.RUN_FORMAT}): rerun that shard")
+        try:
+            config = json.loads((folder / "config.json").read_text())
+        except (OSError, ValueError):
+            raise runs.RunError(f"{display} (shard {shard.spec}) has no readable config.json") from None
+        found.append((ShardFolder(folder, shard, display), config))
+    counts = {sf.shard.count for sf, _ in found}
+    if len(counts) > 1:
+        raise runs.RunError("the shards disagree on the number of shards: " + ", ".join(sf.name for sf, _ in found))
+    first, first_config = found[0]
+    flat = runs.flatten(first_config)
+    for sf, config in found[1:]:
+        other = runs.flatten(config)
+        if other != flat:
+            a, b = runs.describe_difference(flat, other)
+            raise runs.RunError(f"the shards disagree on the config: {first.name} has {a}; {sf.name} has {b}")
+    seen: dict[int, ShardFolder] = {}
+    for sf, _ in found:
+        if sf.shard.index in seen:
+            raise runs.RunError(f"the shards overlap: shard {sf.shard.spec} is given twice "
+                                f"({seen[sf.shard.index].display} and {sf.display})")
+        if any(sf.folder.resolve() == o.folder.resolve() for o in seen.values()):
+            raise runs.RunError(f"the shards overlap: {sf.display} is given twice")
+        seen[sf.shard.index] = sf
+    try:
+        cfg = config_from_dict(first_config)
+    except runs.RunError as exc:
+        raise runs.RunError(f"{first.name}: config.json is not a sweep config of this version ({exc})") from None
+    n = counts.pop()
+    try:
+        share_of(cfg, Shard(n, n))
+    except ValueError as exc:
+        raise runs.RunError(f"{first.name}: {exc}") from None
+    missing = [Shard(i, n) for i in range(1, n + 1) if i not in seen]
+    if missing:
+        shares = [share_of(cfg, s) for s in missing]
+        what = [f"{sum(len(grid_keys(cfg, groups=sh.groups)) for sh in shares)} of {len(grid_keys(cfg))} cells"]
+        nn = [x for sh in shares for x in sh.nn_subjects]
+        what += [f"the NN trade-off of {', '.join(nn)}"] if nn else []
+        what += ["the population"] if any(sh.population for sh in shares) else []
+        raise runs.RunError(f"shard{'s' if len(missing) > 1 else ''} {', '.join(s.spec for s in missing)} missing "
+                            f"({len(missing)} of {n} shards: {', '.join(what)}): pass every shard's folder (run a "
+                            f"missing one with danceestim sweep --shard {missing[0].spec} and the shards' settings)")
+    return cfg, [seen[i] for i in sorted(seen)]
+
+
+def _shard_rows(sf: ShardFolder, name: str, fields: list[str], fp: str, key, expect: set, what: str) -> dict:
+    """The rows of one shard's result file by key: each must carry the shard's fingerprint and
+    belong to its share (``expect``), and every key of the share must be there."""
+    path = sf.folder / name
+    rows = []
+    if path.exists():
+        try:
+            header, rows, _ = read_rows(path)  # a torn last line is left out (its cell is then missing)
+        except (OSError, UnicodeDecodeError, csv.Error) as exc:
+            raise runs.RunError(f"{sf.name}: cannot read {name}: {exc}") from None
+        if header != fields:
+            raise runs.RunError(f"{sf.name}: {name} has other columns than this version writes")
+    got: dict[tuple, dict] = {}
+    for r in rows:
+        try:
+            k = key(r)
+            ok = r.get("fingerprint") == runs.row_fingerprint(fp, k)
+        except (KeyError, TypeError, ValueError):
+            k, ok = None, False
+        if not ok:
+            raise runs.RunError(f"{sf.name}: {name} has rows without this shard's fingerprint (made by another run, "
+                                f"shard or version)")
+        if k not in expect:
+            raise runs.RunError(f"{sf.name}: {name} holds {what} {k} outside the shard's share: the shards overlap")
+        if k in got:
+            raise runs.RunError(f"{sf.name}: {name} holds {what} {k} twice")
+        got[k] = r
+    lacking = len(expect) - len(got)
+    if lacking:
+        raise runs.RunError(f"{sf.name} is incomplete: {lacking} of its {len(expect)} {what}s missing from {name}; "
+                            f"finish it first (rerun its command: it resumes)")
+    return got
+
+
+def _merged_rows(cfg: SweepConfig, shards: list[ShardFolder]) -> tuple[dict, dict, list]:
+    """Every cell, NN trade-off row and population row of the shards, checked (see :func:`_shard_rows`)."""
+    cells, nn, pop = {}, {}, []
+    kappas = [float(k) for k in cfg.kappa]
+    for sf in shards:
+        share, arts = share_of(cfg, sf.shard), artefacts(cfg, sf.shard)
+        if runs.read_record(sf.folder).get("grid") != grid_of(cfg):
+            raise runs.RunError(f"{sf.name}: its {runs.RECORD_NAME} records another grid than its config.json")
+        cells.update(_shard_rows(sf, "cells.csv", CELL_FIELDS, arts["cells.csv"].fingerprint, _cell_key,
+                                 set(grid_keys(cfg, groups=share.groups)), "cell"))
+        if share.nn_subjects:
+            nn.update(_shard_rows(sf, "nn_tradeoff.csv", NN_FIELDS, arts["nn_tradeoff.csv"].fingerprint, _nn_key,
+                                  {(s, k) for s in share.nn_subjects for k in kappas}, "NN trade-off row"))
+        if share.population:
+            pop = _population_rows(sf, cfg, arts["population.csv"])
+    return cells, nn, pop
+
+
+def _population_rows(sf: ShardFolder, cfg: SweepConfig, art: runs.Artefact) -> list[dict]:
+    """The population's rows (written whole by the shard that owns it), checked."""
+    path = sf.folder / "population.csv"
+    if not path.exists():
+        raise runs.RunError(f"{sf.name} is incomplete: population.csv missing; finish it first (rerun its command: "
+                            f"it resumes)")
+    if not _rows_verify(path, POPULATION_FIELDS, art.fingerprint, _pop_key):
+        raise runs.RunError(f"{sf.name}: population.csv has rows without this shard's fingerprint (made by another "
+                            f"run, shard or version)")
+    rows = read_rows(path)[1]
+    if len(rows) != cfg.population:
+        raise runs.RunError(f"{sf.name} is incomplete: population.csv has {len(rows)} of {cfg.population} subjects; "
+                            f"finish it first (rerun its command: it resumes)")
+    return rows
+
+
+def merge_shards(folders, out, *, progress: bool = False, fresh: bool = False) -> dict:
+    """Join finished shards (their folders) into ``out``: what one unsharded run of their
+    config writes there (see the module docstring). Every check runs before ``out`` is
+    touched; ``out`` is then claimed like a sweep's folder (lock, stale results refused,
+    ``fresh``). Returns the contents of ``summary.json``; errors are RunErrors (one line)."""
+    cfg, shards = load_shards(folders)
+    target = pathlib.Path(out).resolve()
+    for sf in shards:
+        if sf.folder.resolve() == target:
+            raise runs.RunError(f"--out {out} is the folder of {sf.name}: merge into another folder")
+    rows = _merged_rows(cfg, shards)
+    work = functools.partial(_write_merged, shards=shards, rows=rows)
+    return runs.run_in_folder(cfg, out, _prepare, work, progress=progress, fresh=fresh)
+
+
+def _copy_dances(out: pathlib.Path, arts: dict, shards: list[ShardFolder]) -> None:
+    """The shards' simulated dances (all the same: the shard is not part of their fingerprint)
+    into ``out``, so that the merged folder resumes like an unsharded run's."""
+    for name in ("train.npz", "test.npz"):
+        fp = arts[name].fingerprint
+        if (out / name).exists() and runs.dataset_fingerprint(out / name) == fp:
+            continue
+        for sf in shards:
+            src = sf.folder / name
+            if src.exists() and runs.dataset_fingerprint(src) == fp:
+                with open(src, "rb") as fh_in, files.atomic_open(out / name, "wb") as fh_out:
+                    shutil.copyfileobj(fh_in, fh_out)
+                break
+
+
+def _write_merged(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: bool, *, shards: list[ShardFolder],
+                  rows: tuple) -> dict:
+    t_start = time.perf_counter()
+    cells, nn, pop = rows
+    _copy_dances(out, arts, shards)
+    order = cell_order(cfg)
+    refp = lambda r, fp, key: {**r, "fingerprint": runs.row_fingerprint(fp, key(r))}  # noqa: E731
+    fp = arts["cells.csv"].fingerprint
+    files.write_csv(out / "cells.csv", [refp(cells[k], fp, _cell_key) for k in sorted(cells, key=order.__getitem__)],
+                    CELL_FIELDS)
+    fp = arts["nn_tradeoff.csv"].fingerprint
+    files.write_csv(out / "nn_tradeoff.csv", [refp(nn[(s, float(k))], fp, _nn_key) for s in cfg.sim.subjects
+                                              for k in cfg.kappa], NN_FIELDS)
+    summary = {"cells": len(order), "cells_done": len(cells), "groups": len(cfg.groups()),
+               "merged_from": [{"folder": sf.display, "shard": sf.shard.spec, **_share_json(share_of(cfg, sf.shard))}
+                               for sf in shards]}
+    if cfg.population > 0:
+        fp = arts["population.csv"].fingerprint
+        pop = [refp(r, fp, _pop_key) for r in pop]
+        files.write_csv(out / "population.csv", pop, POPULATION_FIELDS)
+        summary["population"] = _skill_figure(out, pop)
+    make_sweep_figures(cfg, out)
+    summary["total_s"] = time.perf_counter() - t_start
+    files.write_json(out / "summary.json", summary)
+    return summary
