@@ -77,13 +77,16 @@ def reference_log_probs(
     return candidate_log_probs(tail_log_probs(params, window), prev, n_last)
 
 
-def bucket_size(n: int, minimum: int = 8, step: int = 1024) -> int:
+def bucket_size(n: int, minimum: int = 8, fine: int = 128, step: int = 1024) -> int:
     """Padded batch size for ``n`` items: the next power of two (at least ``minimum``) up to
-    ``step``, then the next multiple of ``step`` (so 10,000 windows pad to 10,240, not 16,384:
-    few programs, at most 10 % padding above ``step``)."""
+    ``fine``, then the next multiple of ``fine`` up to ``step``, then of ``step``. Few programs
+    (4 powers, 7 multiples of 128, then one per 1,024), and at most ~20 % padding above 128 items
+    (10,000 windows pad to 10,240; 16 subjects of ~625 windows each to 16 x 640, not 16 x 1,024)."""
     n = max(int(n), 1)
-    if n <= step:
+    if n <= fine:
         return max(minimum, 1 << (n - 1).bit_length())
+    if n <= step:
+        return -(-n // fine) * fine
     return -(-n // step) * step
 
 
