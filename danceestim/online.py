@@ -53,6 +53,7 @@ __all__ = [
     "init_stream",
     "push",
     "stream_window",
+    "ready",
     "OnlineCore",
     "hmm_core",
     "nn_core",
