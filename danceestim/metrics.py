@@ -8,7 +8,7 @@ from danceestim.data import Transitions, check_table
 from danceestim.validation import int_ids
 from danceestim.knowledge import STOP, Outcome, Step
 
-__all__ = ["Outcome", "outcomes", "summarize", "confusion", "format_table"]
+__all__ = ["Outcome", "outcomes", "summarize", "summarize_closed_loop", "confusion", "format_table"]
 
 
 def _check(decisions, truth) -> tuple[np.ndarray, np.ndarray]:
@@ -54,6 +54,52 @@ def summarize(decisions, table: Transitions) -> dict:
         "rate_method1": 100.0 * float(np.mean(o == Outcome.SUCCESS)) if n else float("nan"),
         "rate_method2": 100.0 * float(np.mean(seq_ok)) if len(dances) else float("nan"),
     }
+
+
+def summarize_closed_loop(decisions, table: Transitions, peak_force=None) -> dict:
+    """Tables I/II of closed-loop dances, where a decision has consequences.
+
+    Args:
+        decisions: ``[R, K-1]`` per dance the decision at the transition into step ``k+1``
+            (a Step value, -1 STOP, -2 never reached: the dance had halted before it), as
+            ``sim.simulate(..., estimator=...)`` returns them.
+        table: the dances' transitions (``dataset.transitions()``), or a selection of them.
+        peak_force: optional ``[R, K-1]`` peak interaction force after each transition (N).
+
+    Method 1 counts the transitions that were reached (``rate_method1``) and, as the
+    stricter reading, every transition with the never-reached ones failed
+    (``rate_method1_all``); method 2 counts a dance successful when every transition
+    succeeded (never-reached ones included, so a halted dance failed).
+    """
+    table = check_table(table)
+    d_all = int_ids("decisions", decisions, lo=-2, hi=len(Step) - 1)
+    if d_all.ndim != 2:
+        raise ValueError(f"decisions must have shape [R, K-1], got {d_all.shape}")
+    if len(table) and (table.rollout.max() >= d_all.shape[0] or table.index.max() >= d_all.shape[1]):
+        raise ValueError(f"decisions of shape {d_all.shape} do not cover the table's dances and transitions")
+    d = d_all[table.rollout, table.index]
+    reached = d != -2
+    o = np.where(reached, outcomes(np.where(reached, d, int(STOP)), table.next), -1)
+    dances = np.unique(table.rollout)
+    ok = np.array([np.all(o[table.rollout == r] == Outcome.SUCCESS) for r in dances])
+    n, n_reached = len(o), int(reached.sum())
+    out = {
+        "success": int(np.sum(o == Outcome.SUCCESS)),
+        "stop": int(np.sum(o == Outcome.STOP)),
+        "mistake": int(np.sum(o == Outcome.MISTAKE)),
+        "not_reached": int(n - n_reached),
+        "transitions": n,
+        "sequences": int(len(dances)),
+        "completed_sequences": int(ok.sum()),
+        "rate_method1": 100.0 * float(np.sum(o == Outcome.SUCCESS)) / n_reached if n_reached else float("nan"),
+        "rate_method1_all": 100.0 * float(np.mean(o == Outcome.SUCCESS)) if n else float("nan"),
+        "rate_method2": 100.0 * float(np.mean(ok)) if len(dances) else float("nan"),
+    }
+    if peak_force is not None:
+        f = np.asarray(peak_force, np.float64)[table.rollout, table.index]
+        for name, sel in (("success", o == Outcome.SUCCESS), ("mistake", o == Outcome.MISTAKE), ("stop", o == Outcome.STOP)):
+            out[f"peak_force_{name}_n"] = float(np.mean(f[sel])) if sel.any() else float("nan")
+    return out
 
 
 def confusion(decisions, truth) -> np.ndarray:

@@ -228,3 +228,23 @@ def test_no_recompile_when_b_changes_within_a_bucket(trained):
     # padding never changes a decision: the same windows one at a time
     one = np.stack([est.estimate(table.prev[b], w[b:b + 1], kappa=3.0, n_last=2)[0] for b in range(14)])
     np.testing.assert_array_equal(out[0, 1], one)
+
+
+def test_summarize_closed_loop_counts_never_reached():
+    """A halted dance: its later transitions are never reached (-2); method 1 counts the
+    reached ones (and, strictly, all), method 2 counts the dance failed."""
+    from danceestim.data import Transitions
+    from danceestim.metrics import summarize_closed_loop
+
+    table = Transitions(rollout=np.array([0, 0, 0, 1, 1, 1]), index=np.array([0, 1, 2, 0, 1, 2]),
+                        prev=np.array([0, 2, 1, 0, 2, 1]), next=np.array([2, 1, 3, 2, 1, 3]),
+                        boundary=np.array([10, 20, 30, 10, 20, 30]), subject=np.zeros(6, int), trial=np.array([0, 0, 0, 1, 1, 1]))
+    decisions = np.array([[2, 1, 3], [2, -1, -2]])  # dance 1 stops at its second transition
+    peak = np.array([[10.0, 12.0, 11.0], [10.0, 30.0, 0.0]])
+    r = summarize_closed_loop(decisions, table, peak)
+    assert (r["success"], r["stop"], r["mistake"], r["not_reached"]) == (4, 1, 0, 1)
+    assert r["rate_method1"] == pytest.approx(80.0) and r["rate_method1_all"] == pytest.approx(100 * 4 / 6)
+    assert r["rate_method2"] == pytest.approx(50.0) and r["completed_sequences"] == 1
+    assert r["peak_force_stop_n"] == pytest.approx(30.0) and np.isnan(r["peak_force_mistake_n"])
+    with pytest.raises(ValueError, match="cover"):
+        summarize_closed_loop(decisions[:1], table)
