@@ -47,6 +47,7 @@ __all__ = [
     "training_set",
     "fit",
     "estimate",
+    "decide_grid",
     "subject_models",
     "subject_positions",
     "evaluate",
@@ -219,9 +220,12 @@ def estimate(state: EstimatorState, prev: Int[ArrayLike, ""] | int, window: Floa
 
 
 @jax.jit
-def _decide_grid(tails, prev, n_last, log_kappa):
-    """``tails [B, 12, N]``, ``prev [B]``, L grid ``[nL]``, ``log kappa [nk]`` -> ``[nL, nk, B]``
-    decisions and ``[nL, B, K]`` reference log-probabilities."""
+def decide_grid(tails: Float[Array, "B 12 N"], prev: Int[Array, " B"], n_last: Int[Array, " nL"],
+                log_kappa: Float[Array, " nk"]) -> tuple[Int[Array, "nL nk B"], Float[Array, "nL B K"]]:
+    """The Calculator's candidates and the Evaluator for a grid of L and kappa from one scoring
+    pass: ``tails [B, 12, N]`` (``calculator.tails_for_windows``), ``prev [B]``, L grid
+    ``[nL]``, ``log kappa [nk]`` -> decisions ``[nL, nk, B]`` and reference log-probabilities
+    ``[nL, B, K]``. The estimator's and the sweep's one decision grid (vmap it over more axes)."""
     lp = jax.vmap(lambda l_: jax.vmap(candidate_log_probs, (0, 0, None))(tails, prev, l_))(n_last)
     dec = jax.vmap(lambda k: decide(lp, prev[None], k), out_axes=1)(log_kappa)
     return dec, lp
@@ -379,7 +383,7 @@ class StepEstimator:
         width = bucket_size(b)  # pad B: a new number of windows in the bucket does not recompile
         tails = jnp.concatenate([tails, jnp.zeros((width - b,) + tails.shape[1:], tails.dtype)])
         prev_p = jnp.asarray(np.concatenate([prev, np.zeros(width - b, np.int64)]), jnp.int32)
-        dec, lp = _decide_grid(tails, prev_p, jnp.asarray(ls, jnp.int32), jnp.asarray(np.log(kap), tails.dtype))
+        dec, lp = decide_grid(tails, prev_p, jnp.asarray(ls, jnp.int32), jnp.asarray(np.log(kap), tails.dtype))
         return np.asarray(dec[..., :b]), np.asarray(lp[:, :b])
 
     def reference_log_probs(self, prev: Any, windows: Shaped[ArrayLike, "B T D"], *, n_last: Any = None,

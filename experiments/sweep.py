@@ -63,10 +63,9 @@ from tqdm.auto import tqdm
 
 import sim
 from danceestim import files, hmm
-from danceestim.calculator import candidate_log_probs, tails_for_windows
+from danceestim.calculator import tails_for_windows
 from danceestim.data import Dataset
-from danceestim.estimator import StepEstimator, subject_positions, training_set
-from danceestim.evaluator import decide
+from danceestim.estimator import StepEstimator, decide_grid, subject_positions, training_set
 from danceestim.features import windows_for
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import summarize
@@ -327,14 +326,9 @@ def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, *, n_states: 
 
 @jax.jit
 def _decide_cells(tails, prev, n_last, log_kappa):
-    """The Calculator's candidates and the Evaluator for every cell of one scoring pass:
-    ``tails [B, n_M, 12, N]``, ``prev [B]``, L grid ``[nL]``, ``log kappa [nk]`` ->
-    decisions ``[n_M, nL, nk, B]`` (one compiled program per group shape)."""
-    def one(tails_m, l_):  # [B, 12, N], L -> [nk, B]
-        lp = jax.vmap(candidate_log_probs, (0, 0, None))(tails_m, prev, l_)
-        return jax.vmap(lambda k: decide(lp, prev, k))(log_kappa)
-
-    return jax.vmap(lambda t_m: jax.vmap(lambda l_: one(t_m, l_))(n_last))(jnp.moveaxis(tails, 1, 0))
+    """``estimator.decide_grid`` for every M of one scoring pass: ``tails [B, n_M, 12, N]`` ->
+    decisions ``[n_M, nL, nk, B]``."""
+    return jax.vmap(lambda t_m: decide_grid(t_m, prev, n_last, log_kappa)[0])(jnp.moveaxis(tails, 1, 0))
 
 
 def score_group(cfg: SweepConfig, test: Dataset, params, subs, n_segments: int, subject_names, todo: set, *,

@@ -221,9 +221,9 @@ def test_no_recompile_when_b_changes_within_a_bucket(trained):
     table = test.transitions()
     w = est.windows(test, table)
     est.estimate(table.prev[:9], w[:9], kappa=[1.0, 2.0], n_last=[1, 2])
-    before = (calculator._tails_grouped._cache_size(), estimator._decide_grid._cache_size())
+    before = (calculator._tails_grouped._cache_size(), estimator.decide_grid._cache_size())
     out = est.estimate(table.prev[:14], w[:14], kappa=[1.0, 3.0], n_last=[2, 1])
-    assert (calculator._tails_grouped._cache_size(), estimator._decide_grid._cache_size()) == before
+    assert (calculator._tails_grouped._cache_size(), estimator.decide_grid._cache_size()) == before
     assert out.shape == (2, 2, 14)
     # padding never changes a decision: the same windows one at a time
     one = np.stack([est.estimate(table.prev[b], w[b:b + 1], kappa=3.0, n_last=2)[0] for b in range(14)])
