@@ -280,8 +280,16 @@ def draw_trial(key: PRNGKeyArray, subject: Subject, steps: Sequence[int], k_max:
 
 
 def leader_pose(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
-    """The leader's planned world pose at time ``t`` (s, traceable)."""
-    k = jnp.clip(jnp.searchsorted(tp.start_times, t, side="right") - 1, 0, tp.steps.shape[0] - 1)
+    """The leader's planned world pose at time ``t`` (s, traceable); after the last step he
+    stands where it ended.
+
+    The step index is clipped to the world's own last step (``n_steps - 1``), not to the
+    padded plan's: a world padded to a longer batch sequence used to take its padding entry
+    after its end, i.e. its last step once more from its end pose, a 0.3-0.45 m jump of the
+    hands ``lag`` before the end (hundreds of newtons in the tail; fixed with the closed loop,
+    whose peak force of the last step it polluted). Worlds that are not padded are unchanged
+    bit for bit."""
+    k = jnp.clip(jnp.searchsorted(tp.start_times, t, side="right") - 1, 0, jnp.minimum(tp.n_steps, tp.steps.shape[0]) - 1)
     dur = jnp.maximum(tp.start_times[k + 1] - tp.start_times[k], 1e-6)
     phase = jnp.where(k < tp.n_steps, (t - tp.start_times[k]) / dur, 1.0)
     local = step_pose(tp.steps[k], jnp.clip(phase, 0.0, 1.0))
