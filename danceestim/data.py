@@ -33,12 +33,14 @@ __all__ = [
     "save_npz", "load_npz", "check_table",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: optional closed-loop arrays (decisions, executed, peak_force, detected); 1 still loads
+READABLE_VERSIONS = (1, 2)  # dataset files Dataset.load reads (version 1: open loop only, no closed-loop arrays)
 CHANNELS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 KINDS = ("dataset", "estimator")
 """The kinds of file :func:`save_npz` writes (the header's ``kind``)."""
 
 DATASET_ARRAYS = ("forces", "n_samples", "steps", "boundaries", "subject", "trial")
+CLOSED_LOOP_ARRAYS = ("decisions", "executed", "peak_force", "detected")
 _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a local file header / an empty archive
 _MAX_HEADER = 10_000_000  # bytes of JSON header we are willing to parse
 
@@ -170,7 +172,7 @@ def _read_members(path, what: str) -> dict[str, np.ndarray]:
     return {name: _parse_npy(data, f"{path}: member {name!r}") for name, data in raw.items()}
 
 
-def load_npz(path, version: int, what: str, *, required=()) -> tuple[dict, dict]:
+def load_npz(path, version: int | tuple[int, ...], what: str, *, required=()) -> tuple[dict, dict]:
     """``(header, arrays)`` from :func:`save_npz`.
 
     Checks, each failing with a :class:`FormatError` that names ``path``: the file is a
@@ -208,8 +210,10 @@ def load_npz(path, version: int, what: str, *, required=()) -> tuple[dict, dict]
     v = header["version"]
     if isinstance(v, bool) or not isinstance(v, int):
         raise FormatError(f"{path}: the format version must be an integer, got {v!r}")
-    if v != version:
-        raise FormatError(f"{path}: {what} format version {v} is not {version}")
+    versions = version if isinstance(version, tuple) else (version,)
+    if v not in versions:
+        want = " or ".join(str(x) for x in versions)
+        raise FormatError(f"{path}: {what} format version {v} is not {want}")
     missing = [k for k in required if k not in members]
     if missing:
         raise FormatError(
@@ -288,6 +292,15 @@ class Dataset:
         subject_names: names of the subjects (non-empty, unique, non-empty strings).
         seed: the seed the data was generated from (or -1).
         meta: free-form JSON-serialisable metadata (a dict).
+        decisions, executed, peak_force, detected: closed loop (``sim.simulate(...,
+            estimator=...)``) only, all four or none (``None`` for open-loop and real
+            recordings): ``decisions [R, K - 1]`` the robot's decision at the transition into
+            step ``k + 1`` (a Step value, -1 STOP, -2 never reached); ``executed [R, K]`` the
+            step the robot executed in each of the leader's steps (-1 where it stood);
+            ``peak_force [R, K - 1]`` float, the peak ``|F_xy|`` (N) of the interaction in the
+            step after each transition (NaN where never reached or padding); ``detected
+            [R, K - 1]`` the sample at which the robot found the step after transition ``k``
+            wrong (recover mode), -1 if never. Padding entries are -2 / -1 / NaN / -1.
 
     The constructor checks all of this (a ``TypeError`` for the wrong kind of value -- float
     or bool ids, complex or integer forces, a string rate; a ``ValueError`` for a bad value),
@@ -305,6 +318,10 @@ class Dataset:
     subject_names: tuple[str, ...]
     seed: int = -1
     meta: dict = dataclasses.field(default_factory=dict)
+    decisions: np.ndarray | None = None
+    executed: np.ndarray | None = None
+    peak_force: np.ndarray | None = None
+    detected: np.ndarray | None = None
 
     def __post_init__(self):
         def put(name, value):
@@ -363,6 +380,7 @@ class Dataset:
         for name, a in (("n_samples", n_samples), ("subject", subject), ("trial", trial),
                         ("steps", steps), ("boundaries", bounds)):
             put(name, a)
+        self._check_closed_loop(put, r, k)
         if r == 0:
             return
 
@@ -397,6 +415,34 @@ class Dataset:
                 f"got {bounds[i, : n[i] + 1].tolist()}"
             )
 
+    def _check_closed_loop(self, put, r: int, k: int) -> None:
+        given = [getattr(self, f) is not None for f in CLOSED_LOOP_ARRAYS]
+        if not any(given):
+            return
+        if not all(given):
+            missing = [f for f, g in zip(CLOSED_LOOP_ARRAYS, given) if not g]
+            raise ValueError(f"closed-loop fields come together ({', '.join(CLOSED_LOOP_ARRAYS)}); missing {missing}")
+        k1 = max(k - 1, 0)
+        spec = {"decisions": (-2, len(Step) - 1, (r, k1)), "executed": (-1, len(Step) - 1, (r, k)),
+                "detected": (-1, None, (r, k1))}
+        for name, (lo, hi, shape) in spec.items():
+            a = int_ids(name, getattr(self, name), lo=lo, hi=hi)
+            if a.shape != shape:
+                raise ValueError(f"{name} must have shape [{shape[0]}, {shape[1]}], got {a.shape}")
+            put(name, a)
+        pf = as_array("peak_force", self.peak_force)
+        check_float_dtype("peak_force", pf)
+        if pf.shape != (r, k1):
+            raise ValueError(f"peak_force must have shape [{r}, {k1}], got {pf.shape}")
+        if np.any(np.isinf(pf)) or np.any(pf < 0):
+            raise ValueError("peak_force must be >= 0 and finite (NaN where not evaluated)")
+        put("peak_force", pf)
+
+    @property
+    def closed_loop(self) -> bool:
+        """Whether this dataset has the closed loop's fields."""
+        return self.decisions is not None
+
     @property
     def n_rollouts(self) -> int:
         return int(np.shape(self.forces)[0])
@@ -414,10 +460,11 @@ class Dataset:
     def select(self, rollouts) -> "Dataset":
         """A dataset with only the given dance indices (or boolean mask)."""
         idx = np.arange(self.n_rollouts)[rollouts]
+        closed = {f: getattr(self, f)[idx] for f in CLOSED_LOOP_ARRAYS if getattr(self, f) is not None}
         return dataclasses.replace(
             self,
             forces=self.forces[idx], n_samples=self.n_samples[idx], steps=self.steps[idx],
-            boundaries=self.boundaries[idx], subject=self.subject[idx], trial=self.trial[idx],
+            boundaries=self.boundaries[idx], subject=self.subject[idx], trial=self.trial[idx], **closed,
         )
 
     def save(self, path) -> None:
@@ -425,13 +472,20 @@ class Dataset:
                       seed=int(self.seed), meta=self.meta)
         arrays = dict(forces=self.forces, n_samples=self.n_samples, steps=self.steps, boundaries=self.boundaries,
                       subject=self.subject, trial=self.trial)
+        if self.closed_loop:
+            arrays.update({f: getattr(self, f) for f in CLOSED_LOOP_ARRAYS})
         save_npz(path, header, arrays, kind="dataset", compressed=True)
 
     @classmethod
     def load(cls, path) -> "Dataset":
         """Read a file written by :meth:`save`; anything wrong with it (including arrays that
-        do not make a valid dataset) is a :class:`FormatError` naming the file."""
-        header, z = load_npz(path, FORMAT_VERSION, "dataset", required=DATASET_ARRAYS)
+        do not make a valid dataset) is a :class:`FormatError` naming the file. Version-1
+        files (before the closed-loop arrays) load as open-loop datasets."""
+        header, z = load_npz(path, READABLE_VERSIONS, "dataset", required=DATASET_ARRAYS)
+        present = [f for f in CLOSED_LOOP_ARRAYS if f in z]
+        if header["version"] < 2 and present:
+            raise FormatError(f"{path}: a version-1 dataset file cannot hold closed-loop arrays ({', '.join(present)})")
+        closed = {f: z[f] for f in present}
         names = header["subject_names"]
         if not isinstance(names, list):
             raise FormatError(f"{path}: the dataset header's subject_names must be a list, got {type(names).__name__}")
@@ -439,7 +493,7 @@ class Dataset:
             return cls(
                 forces=z["forces"], n_samples=z["n_samples"], steps=z["steps"], boundaries=z["boundaries"],
                 subject=z["subject"], trial=z["trial"], rate_hz=header["rate_hz"],
-                subject_names=tuple(names), seed=header["seed"], meta=header["meta"],
+                subject_names=tuple(names), seed=header["seed"], meta=header["meta"], **closed,
             )
         except FormatError:
             raise
