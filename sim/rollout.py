@@ -34,15 +34,18 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from danceestim import online
 from danceestim.data import Dataset
-from danceestim.knowledge import Step, check_sequence, follower_pose
+from danceestim.knowledge import HOLD_DISTANCE, STOP, Decision, Step, candidate_table, check_sequence, compose, \
+    follower_pose, step_pose
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int
 from sim import controller, human
 from sim._shapes import Scalar, WorldKeys
 from sim.model import Geometry, for_mjx, geometry, ids, mj_model, mjx_model
 
-__all__ = ["simulate", "WorldPlan", "plan_worlds", "run_worlds"]
+__all__ = ["simulate", "WorldPlan", "plan_worlds", "run_worlds", "ClosedLoop", "ClosedOut", "run_closed_worlds",
+           "closed_loop_summary", "ON_ERROR", "DETECT_FORCE_N", "DETECT_ARM_S"]
 
 TAIL_S = 0.5  # seconds simulated after the last step ends
 BUCKET_S = 2.0  # padded dance length is rounded up to a multiple of this (fewer compiles)
@@ -182,6 +185,250 @@ def _rollout_one(
     return out + noise
 
 
+# ----------------------------------------------------------------------------- closed loop, one world
+
+ON_ERROR = ("halt", "recover")
+DETECT_FORCE_N = 80.0  # N: recover mode's wrong-step detector (|F_xy| of the recorded F/T), see run_closed_worlds
+DETECT_ARM_S = 0.3  # s after the boundary: the detector is armed once the lead is released (0.25 s)
+_STAND = -1  # robot plan codes besides a step: standing with the reference frozen (STOP, halted, dance over)
+_YIELD = -2  # recover mode: stopped and yielding (reference = measured pose, pure admittance)
+_NOT_REACHED = int(Decision.NOT_REACHED)
+_HOLD_INV = (HOLD_DISTANCE, 0.0, -float(np.pi))  # leader pose = compose(follower pose, _HOLD_INV)
+
+
+class ClosedLoop(NamedTuple):
+    """Per-world inputs of a closed-loop rollout besides its trial parameters (``W`` leading
+    when batched).
+
+    Attributes:
+        bounds: ``[K + 1]`` int32, the recorded sample at which each step starts (the
+            Dataset's ``boundaries``: ``round(start_times * rate)``). The robot times its
+            boundaries by the music (the nominal ``start_times``) and decides at the first
+            sample it can: when sample ``bounds[k] - 1`` is recorded.
+        subject: the world's subject index (picks a per-subject estimator's models).
+    """
+
+    bounds: Array  # int32 [K + 1] ([W, K + 1] batched)
+    subject: Array  # int32 [] ([W])
+
+
+class ClosedOut(NamedTuple):
+    """What one closed-loop world returns (``W`` leading when batched).
+
+    Attributes:
+        forces: ``[F, 6]`` the recorded F/T (noise included: the stream the robot saw).
+        force_xy: ``[F]`` per recorded sample, the peak ``|F_xy|`` (N) of the coupling force
+            (the leader's hands on the robot) over its physics steps.
+        decisions: ``[K - 1]`` the decision at the transition into step ``k + 1`` (a Step
+            value, -1 STOP, -2 never reached).
+        executed: ``[K]`` the step the robot executed (started) in each of the leader's step
+            periods, -1 where it stood.
+        detected: ``[K - 1]`` recover mode: the sample at which the robot found the step it
+            executes after transition ``k`` wrong, -1 if never (always -1 in halt mode).
+    """
+
+    forces: Array
+    force_xy: Array
+    decisions: Array
+    executed: Array
+    detected: Array
+
+
+class _Robot(NamedTuple):
+    """The robot's own plan, carried through the scan: its current segment (the leader's step
+    period ``k`` by the music), what it does in it, from where, and its estimator stream."""
+
+    k: Array  # int32: segment = the boundary it started at
+    step: Array  # int32: the step it executes, or _STAND / _YIELD
+    pose: Array  # [3]: the leader-frame start pose of the segment (reference = follower of it)
+    belief: Array  # int32: what it takes the leader's step of this segment to be (prev at the next boundary)
+    alt: Array  # int32: its second guess (recover mode: what it believes after finding ``step`` wrong)
+    halted: Array  # bool: halt protocol, the dance has ended
+    next_step: Array  # int32: provisional next step (the decision one sample before the boundary)
+    next_pose: Array  # [3]: and its start pose (the end pose of the current step)
+    stream: online.Stream
+    decisions: Array  # [K - 1]
+    executed: Array  # [K]
+    detected: Array  # [K - 1]
+
+
+def _robot_reference(tp: human.TrialParams, robot: _Robot, t):
+    """The robot's reference pose at ``t``: the follower pose of its own plan, ``compose(start
+    pose, step_pose(executed step, phase))``, phase by the leader's nominal step period (the
+    same arithmetic as ``human.leader_pose``, so a correct plan is today's reference).
+
+    Past the nominal start of the next step but before its decision (when the rounded
+    boundary sample falls after ``start_times[k + 1]``: at most half a sample) it runs the
+    provisional next step, decided one sample earlier (almost always the same decision; a
+    standstill there instead put ~1e-2 N of velocity step into the consistency with open
+    loop)."""
+    kn = jnp.minimum(robot.k + 1, tp.steps.shape[0])
+    early = (robot.k + 1 < tp.n_steps) & (t >= tp.start_times[kn])
+    k = jnp.where(early, kn, robot.k)
+    step = jnp.where(early, robot.next_step, robot.step)
+    pose = jnp.where(early, robot.next_pose, robot.pose)
+    dur = jnp.maximum(tp.start_times[k + 1] - tp.start_times[k], 1e-6)
+    phase = (t - tp.start_times[k]) / dur
+    local = step_pose(jnp.maximum(step, 0), jnp.clip(phase, 0.0, 1.0))
+    local = jnp.where(step >= 0, local, jnp.zeros_like(local))
+    return follower_pose(compose(pose, local))
+
+
+def _candidate_scores(core: online.OnlineCore, stream: online.Stream, prev, subject):
+    """Per candidate of ``prev`` (``[K_max]``, ``-inf`` padding) the method's score that
+    ``online.core_decide`` thresholds: eq. 13 for the HMM, the log-probability for the NN.
+    Recover mode ranks them to know its second guess."""
+    window = online.stream_window(core.spec, stream)
+    if core.kind == "nn":
+        from danceestim.baselines import nn_log_probs
+
+        return nn_log_probs(core.models, window[0], prev)
+    prep = core.models
+    if core.subjects is not None:
+        pos = jnp.searchsorted(core.subjects, jnp.asarray(subject))
+        prep = jax.tree.map(lambda x: x[pos], prep)
+    model_idx, _, valid = candidate_table()
+    cand = jax.tree.map(lambda x: x[jnp.asarray(model_idx)[prev]], prep)
+    lp = jax.vmap(lambda p: online._tail_at(p, window, core.n_last))(cand)
+    return jnp.where(jnp.asarray(valid)[prev], lp, -jnp.inf)
+
+
+def _at_boundary(core, tp, loop: ClosedLoop, robot: _Robot, b, qpos, recover: bool) -> _Robot:
+    """At the start of recorded sample ``b``: if it is the next boundary ``k`` of the dance
+    (``0 < k < n``), the robot ends its segment and starts the next one.
+
+    It decides the next step from its stream (``prev`` = its belief of the step just danced),
+    and starts it from the end pose of its own plan (recover mode, after standing: from its
+    measured pose). Halt protocol: a STOP or a step other than the leader's ends the dance
+    (the simulator's bookkeeping, not the robot's knowledge); the robot executes the wrong
+    step or stands, and stands at every later boundary (decisions -2)."""
+    kmax = tp.steps.shape[0]
+    kn = robot.k + 1
+    at = (kn < tp.n_steps) & (b == loop.bounds[jnp.minimum(kn, kmax)])
+    moving = robot.step >= 0
+    end = jnp.where(moving, compose(robot.pose, step_pose(jnp.maximum(robot.step, 0), 1.0)), robot.pose)
+    d = online.core_decide(core, robot.stream, robot.belief, loop.subject).astype(jnp.int32)
+    if recover:
+        measured = compose(qpos, jnp.asarray(_HOLD_INV, qpos.dtype))
+        start = jnp.where(robot.step == _YIELD, measured, end)
+        lp = _candidate_scores(core, robot.stream, robot.belief, loop.subject)
+        order = jnp.argsort(-lp)
+        cand = jnp.asarray(candidate_table()[1])[robot.belief]
+        top1, top2 = cand[order[0]], cand[order[1]]
+        dec = d
+        new_step = jnp.where(d >= 0, d, _YIELD)
+        belief = jnp.where(d >= 0, d, top1)
+        alt = jnp.where(d >= 0, top2, top1)
+        halted = robot.halted
+    else:
+        start = end
+        live = ~robot.halted
+        dec = jnp.where(live, d, _NOT_REACHED)
+        new_step = jnp.where(live & (d >= 0), d, _STAND)
+        belief = alt = new_step
+        halted = robot.halted | (live & (d != tp.steps[jnp.minimum(kn, kmax - 1)]))
+    i_dec = jnp.clip(kn - 1, 0, kmax - 2)
+    i_exe = jnp.minimum(kn, kmax - 1)
+    sel = lambda new, old: jnp.where(at, new, old)  # noqa: E731
+    return _Robot(
+        k=sel(kn, robot.k), step=sel(new_step, robot.step), pose=sel(start, robot.pose), belief=sel(belief, robot.belief),
+        alt=sel(alt, robot.alt), halted=sel(halted, robot.halted), next_step=jnp.where(new_step >= 0, new_step, _STAND),
+        next_pose=start, stream=robot.stream,
+        decisions=robot.decisions.at[i_dec].set(sel(dec, robot.decisions[i_dec])),
+        executed=robot.executed.at[i_exe].set(sel(jnp.maximum(new_step, -1), robot.executed[i_exe])),
+        detected=robot.detected,
+    )
+
+
+def _detect(tp, robot: _Robot, sample, b, t_end) -> _Robot:
+    """Recover mode, after sample ``b``: while executing a decided step of the dance, an
+    interaction force above :data:`DETECT_FORCE_N` means the step is wrong: the robot stops it
+    and yields (reference = its measured pose), and believes its second guess."""
+    armed = (t_end >= tp.start_times[robot.k] + DETECT_ARM_S) & (t_end < tp.start_times[tp.n_steps])
+    fire = ((robot.step >= 0) & (robot.k >= 1) & armed
+            & (jnp.hypot(sample[0], sample[1]) > DETECT_FORCE_N))
+    i = jnp.clip(robot.k - 1, 0, robot.detected.shape[0] - 1)
+    return robot._replace(
+        step=jnp.where(fire, _YIELD, robot.step), belief=jnp.where(fire, robot.alt, robot.belief),
+        detected=robot.detected.at[i].set(jnp.where(fire, b, robot.detected[i])),
+    )
+
+
+def _rollout_one_closed(
+    m, tp: human.TrialParams, noise_key: PRNGKeyArray, core: online.OnlineCore, loop: ClosedLoop, *, n_blocks: int,
+    decimate: int, geom: Geometry, on_error: str,
+) -> ClosedOut:
+    """One world in closed loop, in MJX: the robot's reference follows its own decisions.
+
+    The same physics step as :func:`_rollout_one` (the leader's hands from his true plan, the
+    coupling, the Motion Generator, ``_mjx_step``), with the reference from the robot's plan
+    (:func:`_robot_reference`) instead of the leader's. Each recorded sample (the block's mean
+    plus its sensor noise, the same draw as open loop's, made up front) is pushed into the
+    estimator's stream; boundaries and decisions happen between samples
+    (:func:`_at_boundary`), recover mode's detection after each (:func:`_detect`).
+    """
+    from mujoco import mjx
+
+    recover = on_error == "recover"
+    upper = ids()["upper"]
+    dt = m.opt.timestep
+    kmax = tp.steps.shape[0]
+    d = _mjx_init(m, follower_pose(tp.start_poses[0]))
+    with jax.numpy_rank_promotion("allow"):
+        blank = mjx.make_data(m)
+    noise = jax.random.normal(noise_key, (n_blocks, 6), jnp.float32) * tp.sensor_noise / jnp.sqrt(float(decimate))
+    first = tp.steps[0]
+    robot = _Robot(
+        k=jnp.zeros((), jnp.int32), step=first, pose=tp.start_poses[0], belief=first, alt=first,
+        halted=jnp.zeros((), bool), next_step=first, next_pose=tp.start_poses[0], stream=core.init_stream(6),
+        decisions=jnp.full((kmax - 1,), _NOT_REACHED, jnp.int32),
+        executed=jnp.full((kmax,), -1, jnp.int32).at[0].set(first),
+        detected=jnp.full((kmax - 1,), -1, jnp.int32),
+    )
+
+    def phys(robot, carry, i):
+        s, filt = carry
+        t = i.astype(jnp.float32) * dt
+        with jax.named_scope("leader"):
+            hp, hv = human.hand_target(geom, tp, t)
+        with jax.named_scope("robot_plan"):
+            rp, rv = jax.jvp(lambda tt: _robot_reference(tp, robot, tt), (t,), (jnp.ones_like(t),))
+            yielding = robot.step == _YIELD
+            rp = jnp.where(yielding, s.qpos[:3], rp)
+            rv = jnp.where(yielding, jnp.zeros_like(rv), rv)
+        with jax.named_scope("controller"):
+            filt = controller.filter_sensor(filt, s.sensordata[:6], dt)
+            wrench, ctrl = _control(jnp, geom, hp, hv, rp, rv, s.qpos, s.qvel, filt, tp.stiffness, tp.damping)
+        d = _mjx_step(m, blank.replace(qpos=s.qpos, qvel=s.qvel, act=s.act, ctrl=ctrl,
+                                       xfrc_applied=blank.xfrc_applied.at[upper].set(wrench)))
+        return (_PhysState(d.qpos, d.qvel, d.act, d.sensordata), filt), (d.sensordata[:6], jnp.hypot(wrench[0], wrench[1]))
+
+    def block(carry, xs):
+        b, noise_b = xs
+        s, filt, robot = carry
+        with jax.named_scope("estimator"):
+            # Only at a boundary's sample or the one before (the provisional decision): a
+            # while loop of 0 or 1 iterations, so that under vmap the decision runs only in
+            # blocks where some world of the batch needs it (a batched cond would run it every
+            # block for all; measured 0.71x open loop's steps/s that way, 64 worlds).
+            kn = jnp.minimum(robot.k + 1, kmax)
+            need = (robot.k + 1 < tp.n_steps) & ((b == loop.bounds[kn]) | (b + 1 == loop.bounds[kn]))
+            robot, _ = lax.while_loop(
+                lambda c: c[1],
+                lambda c: (_at_boundary(core, tp, loop, c[0], b, s.qpos[:3], recover), jnp.zeros((), bool)),
+                (robot, need))
+        (s, filt), (sens, fxy) = lax.scan(partial(phys, robot), (s, filt), b * decimate + jnp.arange(decimate))
+        sample = jnp.mean(sens, axis=0) + noise_b
+        robot = robot._replace(stream=online.push(core.spec, robot.stream, sample))
+        if recover:
+            robot = _detect(tp, robot, sample, b, (b + 1).astype(jnp.float32) * (decimate * dt))
+        return (s, filt, robot), (sample, jnp.max(fxy))
+
+    state = _PhysState(d.qpos, d.qvel, d.act, d.sensordata)
+    (_, _, robot), (out, fxy) = lax.scan(block, (state, d.sensordata[:6], robot), (jnp.arange(n_blocks), noise))
+    return ClosedOut(out, fxy, robot.decisions, robot.executed, robot.detected)
+
+
 # XLA:CPU compile options for the rollout, measured on this model (jax.profiler, 2-core host):
 # * YNNPACK fusions off: on by default in this jaxlib, they ran the step's tiny per-world
 #   reductions (e.g. ``[W, 3, 6] -> [W, 6]``) at ~0.3 ms a call, a third of the whole step;
@@ -235,23 +482,31 @@ def _sharded_runner(n_blocks: int, decimate: int, geom: Geometry, local_batch: i
     """``shard_map`` over every device (``jax.devices()``): the host's devices
     (``--xla_force_host_platform_device_count``) and, after ``jax.distributed.initialize``, the
     other processes' too (:mod:`sim.distributed`)."""
+    one = partial(_rollout_one, n_blocks=n_blocks, decimate=decimate, geom=geom)
+    run = _shard_worlds(lambda m, world: one(m, *world), local_batch)
+    return lambda m, tps, keys: run(m, (tps, keys))
+
+
+def _shard_worlds(one, local_batch: int):
+    """``run(rep, world)``: ``one(rep, world_i)`` for every world, ``shard_map`` over every
+    device, :data:`LOCAL_BATCH` worlds vmapped at a time inside each (``lax.map``); ``rep``
+    is replicated (the model, an estimator), ``world`` a pytree with ``W`` leading."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
     mesh = Mesh(np.array(jax.devices()), ("w",))
-    one = partial(_rollout_one, n_blocks=n_blocks, decimate=decimate, geom=geom)
 
-    def local(m, tps, keys):
-        return lax.map(lambda a: one(m, a[0], a[1]), (tps, keys), batch_size=local_batch)
+    def local(rep, world):
+        return lax.map(lambda a: one(rep, a), world, batch_size=local_batch)
 
-    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P("w"), P("w")), out_specs=P("w"), check_vma=False),
+    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P("w")), out_specs=P("w"), check_vma=False),
                  compiler_options=_compiler_options())
-    rep, part = NamedSharding(mesh, P()), NamedSharding(mesh, P("w"))
+    rep_s, part = NamedSharding(mesh, P()), NamedSharding(mesh, P("w"))
     if jax.process_count() == 1:
-        return lambda m, tps, keys: fn(jax.device_put(m, rep), jax.device_put(tps, part), jax.device_put(keys, part))
+        return lambda rep, world: fn(jax.device_put(rep, rep_s), jax.device_put(world, part))
     from jax.experimental import multihost_utils
 
-    def run(m, tps, keys):  # every process holds all inputs: each puts its own devices' slices, then all gather
-        out = fn(_global(m, rep), _global(tps, part), _global(keys, part))
+    def run(rep, world):  # every process holds all inputs: each puts its own devices' slices, then all gather
+        out = fn(_global(rep, rep_s), _global(world, part))
         return multihost_utils.process_allgather(out, tiled=True)
 
     return run
@@ -309,6 +564,86 @@ def run_worlds(tps: human.TrialParams, keys: WorldKeys, n_blocks: int, decimate:
             _RUNNERS[key] = _sharded_runner(n_blocks, decimate, geom, LOCAL_BATCH)
         return _RUNNERS[key](m, tps, keys)
     return _rollout_batch(m, tps, keys, n_blocks, decimate, geom)
+
+
+def _closed_batch_impl(m, core, tps, keys, loop, n_blocks, decimate, geom, on_error):
+    one = partial(_rollout_one_closed, n_blocks=n_blocks, decimate=decimate, geom=geom, on_error=on_error)
+    return jax.vmap(one, in_axes=(None, 0, 0, None, 0))(m, tps, keys, core, loop)
+
+
+@functools.lru_cache(maxsize=None)
+def _closed_batch_runner():
+    return jax.jit(_closed_batch_impl, static_argnames=("n_blocks", "decimate", "geom", "on_error"),
+                   compiler_options=_compiler_options())
+
+
+def run_closed_worlds(tps: human.TrialParams, keys: WorldKeys, n_blocks: int, decimate: int,
+                      core: online.OnlineCore, loop: ClosedLoop, on_error: str = "halt") -> ClosedOut:
+    """A batch of worlds in closed loop: the robot dances on its own online estimates.
+
+    Args:
+        tps, keys, n_blocks, decimate: as for :func:`run_worlds`.
+        core: the estimator's online core (``est.online_core(rate_hz)`` at the recording
+            rate), carried into the scan (one copy for all worlds; kappa and L are data).
+        loop: per world, its boundaries in recorded samples and its subject.
+        on_error: ``"halt"`` or ``"recover"`` (see :func:`simulate`).
+
+    Devices as for :func:`run_worlds` (``shard_map`` over all of them, or one ``jit(vmap)``).
+
+    What the robot does, per world (the carry holds its plan: the step it executes, that
+    step's start pose, the leader's step period it is in, and the online stream):
+
+    * every recorded sample (the mean of ``decimate`` physics steps plus its sensor noise,
+      exactly the Dataset's sample) is pushed into the stream;
+    * at boundary ``k`` (``0 < k < n``; the sample ``bounds[k]`` is about to start, so the
+      stream holds samples ``0 .. bounds[k] - 1``, the offline window of that transition) it
+      decides with ``prev`` = the step it believes it just danced, and executes the decided
+      step from the end pose of its own previous step: its reference is
+      ``follower_pose(compose(start_pose, step_pose(step, phase)))``, phase over the
+      leader's nominal period ``start_times[k] .. start_times[k + 1]``. Between
+      ``start_times[k]`` and the decision (at most half a sample when the rounded boundary
+      falls after it) the reference stays at the previous step's end pose;
+    * STOP: it stands, the reference frozen at its previous step's end pose (min-jerk steps end
+      at rest, so it decelerates smoothly); a mistake: it executes the wrong step while the
+      leader leads his own, so the coupling force rises.
+
+    Halt (the paper's protocol): the first STOP or mistake ends the dance; the robot stands at
+    every later boundary and those transitions are recorded as never reached (-2).
+
+    Recover (beyond the paper): a wrong step is detected from the interaction force the robot
+    measures, ``|F_xy|`` of its recorded F/T sample above :data:`DETECT_FORCE_N` while it
+    executes a decided step, from :data:`DETECT_ARM_S` after the boundary (the lead itself is
+    released by then). Measured (key 0, subjects A, B, C, 5 trials each of both paper
+    sequences, open loop, i.e. always the correct step): the largest ``|F_xy|`` sample of a
+    dance is 20-40 N (median 25 N; the lead near the boundaries plus the upper body's
+    inertia), 72 N at most (one novice C dance); after a wrong step (an estimator with its
+    models permuted among each step's candidates, subjects A and C) it passes 60 N about
+    0.6 s into the step and peaks at 125-145 N. 80 N leaves margin above every correct step
+    seen and fires ~0.7 s (a third of a step) into a wrong one. (The running likelihood of its own step's
+    model was the other candidate; the HMMs only model the last ``t_effective`` before a
+    boundary, not a whole step, so they say nothing mid-step.) On detection it stops the
+    step and yields: its reference becomes its measured pose (pure admittance, the leader's
+    hands drag it along) and it believes the leader is dancing its second guess (the
+    runner-up candidate at that boundary). At a boundary where it stands or yields (after a
+    STOP, its best candidate is its belief) it *rejoins*: its start pose is resynchronised to
+    its measured pose (as a leader pose, through the inverse hold), it decides the next step
+    with ``prev`` = its belief, and executes it. The robot never reads the leader's plan:
+    only its F/T stream, its measured pose, the Knowledge and the music's timing.
+    """
+    if on_error not in ON_ERROR:
+        raise ValueError(f"on_error must be 'halt' or 'recover', got {on_error!r}")
+    m, geom = (mjx_model() if jax.process_count() == 1 else _process_mjx_model()), geometry()
+    n_dev = jax.device_count()
+    w = jax.tree.leaves(tps)[0].shape[0]
+    if n_dev > 1 and w % n_dev == 0:
+        key = ("closed", n_blocks, decimate, n_dev, geom, LOCAL_BATCH, on_error)
+        if key not in _RUNNERS:
+            one = partial(_rollout_one_closed, n_blocks=n_blocks, decimate=decimate, geom=geom, on_error=on_error)
+            _RUNNERS[key] = _shard_worlds(lambda rep, world: one(rep[0], world[0], world[1], rep[1], world[2]),
+                                          LOCAL_BATCH)
+        return _RUNNERS[key]((m, core), (tps, keys, loop))
+    return _closed_batch_runner()(m, core, tps, keys, loop, n_blocks=n_blocks, decimate=decimate, geom=geom,
+                                  on_error=on_error)
 
 
 def _rollout_native(
@@ -446,7 +781,8 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
 
 
 def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray, backend: str = "mjx",
-             decimate: int = 10, chunk_size: int = 256, progress: bool | None = None) -> Dataset:
+             decimate: int = 10, chunk_size: int = 256, progress: bool | None = None, estimator=None,
+             on_error: str = "halt") -> Dataset:
     """Simulate dances of ``subjects`` x ``sequences`` x ``n_trials`` and record the F/T sensor.
 
     Args:
@@ -458,16 +794,69 @@ def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PR
         decimate: physics steps per recorded sample (10 -> 100 Hz; 1 -> raw 1 kHz).
         chunk_size: worlds per compiled MJX call.
         progress: show a progress bar (default: when more than one chunk).
+        estimator: None (open loop: the robot always executes the leader's next step; the
+            recorder as it always was, bit for bit), or a fitted method with
+            ``.online_core(rate_hz)`` (``StepEstimator``, ``NeuralNetwork``) or an
+            ``online.OnlineCore`` at the recording rate: closed loop, the robot executes its
+            own online decisions (:func:`run_closed_worlds`; MJX only). A per-subject
+            estimator's subject ids must be this simulation's subject indices.
+        on_error: closed loop: ``"halt"`` (the paper's protocol: the dance ends at the first
+            STOP or mistake) or ``"recover"`` (the robot detects a wrong step from the
+            interaction force, stops it and rejoins at the next boundary).
 
     Returns:
         A :class:`danceestim.data.Dataset`, one rollout per world in :func:`plan_worlds`' order.
+        Closed loop adds ``decisions``, ``executed``, ``peak_force`` and ``detected``.
+
+    Counting closed-loop outcomes: in halt mode transitions after the first error are never
+    reached (-2). Method 1 (per-transition success rate) should count only reached
+    transitions in its denominator and report the never-reached ones separately; method 2
+    (whole dances) counts a dance with any STOP or mistake as failed.
+    :func:`closed_loop_summary` counts both, and recover mode's detections.
     """
     decimate, chunk_size = _check_options(backend, decimate, chunk_size)
+    if estimator is not None and backend != "mjx":
+        raise ValueError("the closed loop (estimator=) runs in MJX only: use backend='mjx'")
+    if on_error not in ON_ERROR:
+        raise ValueError(f"on_error must be 'halt' or 'recover', got {on_error!r}")
     plan = plan_worlds(subjects, sequences, n_trials, key=key)
     rate = 1.0 / (float(mj_model().opt.timestep) * decimate)
     n_blocks = _recorded_length(plan, rate)
-    forces = _run_chunks(plan, n_blocks, decimate, backend=backend, chunk_size=chunk_size, progress=progress)
-    return _dataset(plan, forces, rate, key=key, backend=backend, decimate=decimate)
+    if estimator is None:
+        forces = _run_chunks(plan, n_blocks, decimate, backend=backend, chunk_size=chunk_size, progress=progress)
+        return _dataset(plan, forces, rate, key=key, backend=backend, decimate=decimate)
+    core = _online_core(estimator, rate, plan)
+    out = _run_chunks(plan, n_blocks, decimate, backend=backend, chunk_size=chunk_size, progress=progress,
+                      closed=(core, on_error, _boundary_samples(plan, rate)))
+    return _dataset(plan, out.forces, rate, key=key, backend=backend, decimate=decimate,
+                    closed=(out, core.kind, on_error))
+
+
+def _online_core(estimator, rate: float, plan: WorldPlan) -> online.OnlineCore:
+    """The estimator's online core at the recording rate, checked against the plan."""
+    if isinstance(estimator, online.OnlineCore):
+        core = estimator
+    elif hasattr(estimator, "online_core"):
+        core = estimator.online_core(rate)
+    else:
+        raise TypeError(f"estimator must have an online_core(rate_hz) method (StepEstimator, NeuralNetwork) or be "
+                        f"an online.OnlineCore, got {type(estimator).__name__}")
+    if not isinstance(core, online.OnlineCore):
+        raise TypeError(f"estimator.online_core() must return an online.OnlineCore, got {type(core).__name__}")
+    if abs(core.spec.rate_hz - rate) > 1e-9 * rate:
+        raise ValueError(f"the estimator's stream runs at {core.spec.rate_hz:g} Hz, the recording at {rate:g} Hz")
+    if core.subjects is not None:
+        fitted = set(np.asarray(core.subjects).tolist())
+        missing = sorted(set(plan.subject.tolist()) - fitted)
+        if missing:
+            raise ValueError(f"the per-subject estimator has no models for subject(s) {missing} of this simulation "
+                             f"(fitted: {sorted(fitted)})")
+    return core
+
+
+def _boundary_samples(plan: WorldPlan, rate: float) -> np.ndarray:
+    """Every world's boundaries in recorded samples, as the Dataset has them."""
+    return np.round(np.asarray(plan.trials.start_times) * rate).astype(np.int32)  # float32 * rate, as _dataset
 
 
 def _check_options(backend: str, decimate: int, chunk_size: int) -> tuple[int, int]:
@@ -485,13 +874,15 @@ def _recorded_length(plan: WorldPlan, rate: float) -> int:
 
 
 def _run_chunks(plan: WorldPlan, n_blocks: int, decimate: int, *, backend: str, chunk_size: int,
-                progress: bool | None) -> Float[np.ndarray, "W F D"]:
+                progress: bool | None, closed=None):
     """Every world's F/T: ``chunk_size`` worlds per compiled MJX call (padded to one width, so
-    one compile), or one native rollout at a time; a progress bar over the chunks."""
+    one compile), or one native rollout at a time; a progress bar over the chunks. With
+    ``closed = (core, on_error, bounds)``: every world's :class:`ClosedOut` (host arrays)."""
     from tqdm.auto import tqdm
 
     r = plan.subject.shape[0]
     forces = np.zeros((r, n_blocks, 6), np.float32)
+    outs = []
     size = chunk_size if backend == "mjx" else 1
     chunks = [list(range(a, min(a + size, r))) for a in range(0, r, size)]
     width = min(chunk_size, r)
@@ -502,12 +893,20 @@ def _run_chunks(plan: WorldPlan, n_blocks: int, decimate: int, *, backend: str, 
             if backend == "mjx":
                 pad = np.array(idx + [idx[-1]] * (width - len(idx)))
                 batch = jax.tree.map(lambda x: x[pad], plan.trials)
-                forces[idx] = np.asarray(run_worlds(batch, plan.noise_keys[pad], n_blocks, decimate))[: len(idx)]
+                if closed is None:
+                    forces[idx] = np.asarray(run_worlds(batch, plan.noise_keys[pad], n_blocks, decimate))[: len(idx)]
+                else:
+                    core, on_error, bounds = closed
+                    loop = ClosedLoop(jnp.asarray(bounds[pad]), jnp.asarray(plan.subject[pad].astype(np.int32)))
+                    got = run_closed_worlds(batch, plan.noise_keys[pad], n_blocks, decimate, core, loop, on_error)
+                    outs.append(jax.tree.map(lambda x: np.asarray(x)[: len(idx)], got))
             else:
                 w = idx[0]
                 tp = jax.tree.map(lambda x: x[w], plan.trials)
                 forces[w] = _rollout_native(tp, plan.noise_keys[w], n_blocks=n_blocks, decimate=decimate)
             bar.update(len(idx))
+    if closed is not None:
+        return ClosedOut(*(np.concatenate(x) for x in zip(*outs)))
     return forces
 
 
@@ -518,8 +917,9 @@ def _key_words(key: PRNGKeyArray) -> list[int]:
 
 
 def _dataset(plan: WorldPlan, forces: Float[np.ndarray, "W F D"], rate: float, *, key: PRNGKeyArray, backend: str,
-             decimate: int) -> Dataset:
-    """The recorded dances with their labels: steps, boundaries (in samples) and lengths."""
+             decimate: int, closed=None) -> Dataset:
+    """The recorded dances with their labels: steps, boundaries (in samples) and lengths; with
+    ``closed = (ClosedOut, method kind, on_error)`` the closed loop's fields too."""
     n_blocks = forces.shape[1]
     seqs = plan.sequences
     n = np.asarray(plan.trials.n_steps).astype(np.int64)[:, None]
@@ -529,11 +929,66 @@ def _dataset(plan: WorldPlan, forces: Float[np.ndarray, "W F D"], rate: float, *
     bounds = np.where(np.arange(on_time.shape[1]) <= n, on_time, -1).astype(np.int32)
     n_samples = np.minimum(n_blocks, np.take_along_axis(bounds, n, 1)[:, 0] + round(TAIL_S * rate)).astype(np.int32)
     key_data = _key_words(key)
+    meta = {"backend": backend, "decimate": decimate, "sequence": plan.sequence.tolist(),
+            "sequences": [list(s) for s in seqs], "key": key_data,
+            "subjects": {s.name: {f: getattr(s, f) for f in human._FIELDS} for s in plan.subjects}}
+    extra = {}
+    if closed is not None:
+        out, kind, on_error = closed
+        meta["closed_loop"] = {"method": kind, "on_error": on_error, "detect_force_n": DETECT_FORCE_N}
+        extra = dict(decisions=out.decisions.astype(np.int32), executed=out.executed.astype(np.int32),
+                     peak_force=_peak_force(out.force_xy, bounds, n[:, 0], out.decisions),
+                     detected=out.detected.astype(np.int32))
     return Dataset(
         forces=forces, n_samples=n_samples, steps=steps, boundaries=bounds,
         subject=plan.subject.astype(np.int32), trial=plan.trial.astype(np.int32),
         rate_hz=rate, subject_names=tuple(s.name for s in plan.subjects), seed=int(key_data[-1]),
-        meta={"backend": backend, "decimate": decimate, "sequence": plan.sequence.tolist(),
-              "sequences": [list(s) for s in seqs], "key": key_data,
-              "subjects": {s.name: {f: getattr(s, f) for f in human._FIELDS} for s in plan.subjects}},
+        meta=meta, **extra,
     )
+
+
+def _peak_force(force_xy, bounds, n, decisions) -> np.ndarray:
+    """Per transition ``k`` (into step ``k + 1``): the peak coupling ``|F_xy|`` over that step's
+    samples ``bounds[k + 1] .. bounds[k + 2]``; NaN where never reached or padding."""
+    r, k1 = decisions.shape
+    peak = np.full((r, k1), np.nan, np.float32)
+    for w in range(r):
+        for k in range(int(n[w]) - 1):
+            if decisions[w, k] != _NOT_REACHED:
+                peak[w, k] = force_xy[w, bounds[w, k + 1]: bounds[w, k + 2]].max()
+    return peak
+
+
+def closed_loop_summary(ds: Dataset) -> dict:
+    """Counts of a closed-loop dataset (what ``experiments`` tables report).
+
+    Returns a dict: ``reached`` / ``never_reached`` transitions; ``success``, ``stop``,
+    ``mistake`` counts among the reached ones (method 1's denominator is ``reached``);
+    ``dances``, ``completed`` (halt: every transition a success, i.e. method 2's successes;
+    recover: the robot dances the leader's last step, undetected); ``detected`` (recover:
+    steps found wrong), ``false_alarms`` (of those, steps that were right), ``detect_delay_s`` (per detection: seconds after the boundary),
+    ``peak_force_correct`` / ``peak_force_error`` (N: medians of the per-step peak after
+    correct and after wrong decisions, STOP included).
+    """
+    if ds.decisions is None:
+        raise ValueError("not a closed-loop dataset (simulate(..., estimator=...) makes one)")
+    truth = ds.steps[:, 1:]
+    valid = truth >= 0
+    reached = valid & (ds.decisions != _NOT_REACHED)
+    ok = reached & (ds.decisions == truth)
+    stop = reached & (ds.decisions == int(STOP))
+    mistake = reached & ~ok & ~stop
+    n = (ds.steps >= 0).sum(1)
+    last = ds.executed[np.arange(ds.n_rollouts), n - 1] == ds.steps[np.arange(ds.n_rollouts), n - 1]
+    if ds.meta.get("closed_loop", {}).get("on_error") == "recover":
+        completed = last & (ds.detected[np.arange(ds.n_rollouts), n - 2] < 0)
+    else:
+        completed = (ok | ~valid).all(1)
+    det = ds.detected >= 0
+    delay = (ds.detected - ds.boundaries[:, 1:-1])[det] / ds.rate_hz
+    false_alarms = det & (ds.executed[:, 1:] == truth)
+    med = lambda x: float(np.median(x)) if x.size else float("nan")  # noqa: E731
+    return dict(reached=int(reached.sum()), never_reached=int((valid & ~reached).sum()), success=int(ok.sum()),
+                stop=int(stop.sum()), mistake=int(mistake.sum()), dances=ds.n_rollouts, completed=int(completed.sum()),
+                detected=int(det.sum()), false_alarms=int(false_alarms.sum()), detect_delay_s=delay.tolist(),
+                peak_force_correct=med(ds.peak_force[ok]), peak_force_error=med(ds.peak_force[reached & ~ok]))
