@@ -150,6 +150,42 @@ def bench_batch(batch, steps, repeats, decimate=10, nthread=2):
                 mjx_run_s=med["mjx"], rollout2_run_s=med["rollout"], ratio_mjx_vs_rollout2=ratio)
 
 
+def bench_closed_loop(batch, steps, repeats, decimate=10, train_trials=3):
+    """The closed loop against open loop on the same worlds (one device): physics steps/s
+    with the online estimator inside the scan (halt mode, a StepEstimator fitted on a small
+    simulated set of subjects A and C) and without; the ratio is the median of the per-round
+    ratios (interleaved rounds). Steps should span boundaries (a paper step is ~2 s)."""
+    from danceestim.estimator import StepEstimator
+
+    train = sim.simulate(["A", "C"], list(PAPER_SEQUENCES.values()), train_trials, key=jax.random.key(9))
+    est = StepEstimator().fit(train)
+    plan = sim.plan_worlds(["A", "C"], list(PAPER_SEQUENCES.values()), max(1, batch // 4), key=jax.random.key(4))
+    idx = np.resize(np.arange(plan.subject.shape[0]), batch)
+    tp = jax.tree.map(lambda x: x[idx], plan.trials)
+    ks = plan.noise_keys[idx]
+    rate = 1.0 / (float(mj_model().opt.timestep) * decimate)
+    core = est.online_core(rate)
+    loop = ro.ClosedLoop(jnp.asarray(ro._boundary_samples(plan, rate)[idx]), jnp.asarray(plan.subject[idx]))
+    m, n_blocks = mjx_model(), steps // decimate
+    t0 = time.perf_counter()
+    closed = ro._closed_batch_runner().lower(m, core, tp, ks, loop, n_blocks=n_blocks, decimate=decimate,
+                                             geom=geometry(), on_error="halt").compile()
+    compile_closed = time.perf_counter() - t0
+    opened = ro._batch_runner().lower(m, tp, ks, n_blocks=n_blocks, decimate=decimate, geom=geometry()).compile()
+    fns = {"open": lambda: opened(m, tp, ks), "closed": lambda: closed(m, core, tp, ks, loop)}
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            times[k].append(_common.median_seconds(fn, 1))
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    ratio = float(np.median(np.array(times["open"]) / np.array(times["closed"])))
+    sps = lambda sec: batch * steps / sec  # noqa: E731
+    return dict(batch=batch, steps=steps, closed_compile_s=compile_closed, open_steps_per_s=sps(med["open"]),
+                closed_steps_per_s=sps(med["closed"]), ratio_closed_vs_open=ratio)
+
+
 def bench_native(steps, repeats):
     tp, key = _one_world()
     return _common.median_seconds(lambda: ro._rollout_native(tp, key, n_blocks=steps // 10, decimate=10), repeats)
@@ -176,8 +212,16 @@ def main(argv=None):
     ap.add_argument("--plan-worlds", type=int, nargs="*", default=[1000, 10000])
     ap.add_argument("--profile", action="store_true", help="trace the closed loop: time share per MJX stage")
     ap.add_argument("--profile-batch", type=int, default=256)
+    ap.add_argument("--closed-batch", type=int, default=256, help="closed loop vs open loop: worlds (0: skip)")
+    ap.add_argument("--closed-steps", type=int, default=6000, help="closed loop vs open loop: physics steps")
     ap.add_argument("--out", default="results/bench_sim.json")
     args = ap.parse_args(argv)
+    closed_row = None
+    if args.closed_batch:
+        closed_row = bench_closed_loop(args.closed_batch, args.closed_steps, args.repeats)
+        print(f"closed loop (estimator in the scan, {closed_row['batch']} worlds, {closed_row['steps']} steps, one device): "
+              f"{closed_row['closed_steps_per_s']:.3g} steps/s vs open loop {closed_row['open_steps_per_s']:.3g}: "
+              f"ratio {closed_row['ratio_closed_vs_open']:.2f}x (goal >= 0.75x)", flush=True)
     plan_rows = []
     for n in args.plan_worlds:
         cold, compiled, warm = bench_plan(n, args.repeats)
@@ -207,7 +251,8 @@ def main(argv=None):
     for r in rows:
         print(f"{r['batch']:6d} {r['mjx_compile_s']:13.2f} {r['mjx_steps_per_s']:12.3g} {r['mjx_1dev_steps_per_s']:17.3g} "
               f"{r['rollout2_steps_per_s']:18.3g} {r['native_steps_per_s']:14.3g} {r['native_physics_steps_per_s']:12.3g} {r['ratio_mjx_vs_rollout2']:11.2f}")
-    _common.write_json(args.out, dict(steps=args.steps, rows=rows, plan=plan_rows, profile=profile, cpu_count=os.cpu_count(), jax=jax.__version__,
+    _common.write_json(args.out, dict(steps=args.steps, rows=rows, plan=plan_rows, profile=profile, closed_loop=closed_row,
+                                      cpu_count=os.cpu_count(), jax=jax.__version__,
                                       mujoco=mujoco.__version__))
 
 
