@@ -209,6 +209,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--show-config", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--fresh", action="store_true", help="delete the outputs of an earlier paper run in --out first")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="also dance the test closed loop: the robot executes each method's online decisions "
+                        "(halt and recover modes; the same as --set closed_loop=true)")
     s = sub.add_parser("sweep", help="grid over kappa, L, M, N, T_effective (and a population)")
     s.add_argument("--out", default=None,
                    help=f"output folder (default {SWEEP_OUT}; with --shard I/N: {SWEEP_OUT}/shard-I-of-N)")
@@ -311,6 +314,8 @@ def _main(args, resume: str) -> int:
         return _merge(args)
     base = configs.default_config() if args.command == "paper" else configs.default_sweep_config()
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    if getattr(args, "closed_loop", False):
+        overrides.append("closed_loop=true")
     try:
         cfg = configs.apply_overrides(base, overrides)  # validated: types, ranges, combinations
     except ValueError as exc:

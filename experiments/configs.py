@@ -181,6 +181,10 @@ class PaperConfig:
     discriminatively for this many steps (``hmm.discriminative_lr`` and
     ``hmm.discriminative_gen_weight`` apply); 0 leaves the method out. ``hmm`` itself is the
     paper's Baum-Welch estimator, so ``hmm.discriminative_steps`` stays 0."""
+    closed_loop: bool = False
+    """Also dance the test closed loop (``danceestim paper --closed-loop``): the simulated robot
+    executes each method's online decisions (``hmm``, ``hmm_mmi``, ``nn``), in the paper's
+    ``halt`` protocol and in ``recover`` mode, on the same test dances (the same key)."""
 
     @property
     def mmi(self) -> EstimatorConfig | None:
@@ -195,6 +199,8 @@ class PaperConfig:
         _checked("nn", self.nn)
         self.rules.validate()
         _int("hmm_mmi_steps", self.hmm_mmi_steps, lo=0)
+        if not isinstance(self.closed_loop, bool):
+            raise TypeError(f"closed_loop must be true or false, got {self.closed_loop!r}")
         if self.hmm.discriminative_steps != 0:
             raise ValueError(f"hmm.discriminative_steps = {self.hmm.discriminative_steps}: the paper's method \"hmm\" "
                              f"is Baum-Welch only; the fine-tuned variant \"hmm_mmi\" takes hmm_mmi_steps")

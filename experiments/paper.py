@@ -22,7 +22,12 @@ anything runs (``--fresh`` starts over); ``run.lock`` keeps a second run out whi
      "nn_selected": {subject: {"width", "learning_rate", "val_loss"}},
      "timings_s": {stage: seconds}, "figures": [file names],
      "compiles": {"compiled", "loaded_from_cache", "compile_s"}: XLA programs of this run,
-     "fingerprint": of the config that made it (also in run.json)}
+     "fingerprint": of the config that made it (also in run.json),
+     "closed_loop" (with --closed-loop): {"halt" | "recover": {subject: {method: {"success",
+         "stop", "mistake", "not_reached", "transitions", "sequences", "completed_sequences",
+         "rate_method1" (reached transitions), "rate_method1_all" (never-reached ones failed),
+         "rate_method2", "peak_force_{success,mistake,stop}_n", "sim_*" (the simulator's
+         closed_loop_summary: completion, detections, peak forces)}}}}}
 
 Methods: ``hmm`` (the paper's estimator), ``hmm_mmi`` (the same models fine-tuned
 discriminatively, ``hmm_mmi_steps``; 0 leaves it out), ``nn`` and ``rules`` (the baselines).
@@ -56,7 +61,8 @@ TABLE1 = ("success", "stop", "mistake", "transitions")
 TABLE2 = ("rate_method1", "rate_method2", "sequences", "successful_sequences")
 TABLE1_TITLE = "Table I: estimates per subject and method"
 TABLE2_TITLE = "Table II: success rates [%] (method 1: transitions, method 2: sequences)"
-RESULT_FILES = ("table1.csv", "table1.md", "table2.csv", "table2.md", "results.json", "fig11_*.png", "fig12_13_fy.png")
+RESULT_FILES = ("table1.csv", "table1.md", "table2.csv", "table2.md", "results.json", "fig11_*.png", "fig12_13_fy.png",
+                "closed_loop_*.csv", "closed_loop_*.md")
 OUTPUTS = ("train.npz", "test.npz", "config.json") + RESULT_FILES
 """Every file a paper run writes (``--fresh`` deletes these and nothing else)."""
 
@@ -124,11 +130,12 @@ def run_paper(cfg: PaperConfig, out, *, progress: bool = True, fresh: bool = Fal
 
 
 class _Stages:
-    """The four stages of a paper run: a progress bar and each stage's wall time."""
+    """The stages of a paper run (four, five with the closed loop): a progress bar and each
+    stage's wall time."""
 
-    def __init__(self, progress: bool):
+    def __init__(self, progress: bool, total: int = 4):
         self.timings: dict[str, float] = {}
-        self.bar = tqdm(total=4, desc="paper experiment", unit="stage", disable=not progress)
+        self.bar = tqdm(total=total, desc="paper experiment", unit="stage", disable=not progress)
 
     @contextlib.contextmanager
     def stage(self, name: str):
@@ -144,7 +151,7 @@ class _Stages:
 
 def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dict:
     compiles = runs.CompileCount()
-    stages = _Stages(progress)
+    stages = _Stages(progress, total=5 if cfg.closed_loop else 4)
     with stages.stage("simulate"):
         train, test, seeds = simulate_split(cfg, out, arts, progress=progress)
     with stages.stage("train"):
@@ -154,15 +161,23 @@ def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dic
         results = {name: {m: summarize(d, table) for m, d in dec.items()} for name, (table, dec) in decisions.items()}
         conf = {name: {m: confusion(d, table.next).tolist() for m, d in dec.items()}
                 for name, (table, dec) in decisions.items()}
+    closed = None
+    if cfg.closed_loop:
+        with stages.stage("closed loop"):
+            closed = closed_loop(cfg, methods, test, progress=progress)
     with stages.stage("write"):
         write_tables(out, results)
         figs = write_figures(out, test, decisions)
+        if closed is not None:
+            write_closed_loop_tables(out, closed, results)
     stages.close()
     nn_selected = {name: {"width": nn.width, "learning_rate": nn.learning_rate, "val_loss": nn.val_loss}
                    for name, nn in zip(train.subject_names, methods.nn)}
     res = {"version": RESULTS_VERSION, "config": to_dict(cfg), "seeds": seeds, "results": results,
            "confusion": conf, "nn_selected": nn_selected, "timings_s": stages.timings, "figures": figs,
            "compiles": compiles.so_far(), "fingerprint": arts["results"].fingerprint}
+    if closed is not None:
+        res["closed_loop"] = closed
     files.write_json(out / "results.json", res)
     return res
 
@@ -204,6 +219,74 @@ def estimate_all(methods: Methods, test: Dataset) -> dict[str, tuple[Transitions
         dec["rules"] = methods.rules[s].predict(test, sub_table)
         out[name] = (sub_table, {m: dec[m] for m in METHOD_ORDER if m in dec})
     return out
+
+
+CLOSED_LOOP_METHODS = ("hmm", "hmm_mmi", "nn")
+CLOSED_LOOP_MODES = ("halt", "recover")
+
+
+def closed_loop(cfg: PaperConfig, methods: Methods, test: Dataset, *, progress: bool) -> dict:
+    """The test dances again, closed loop: the robot executes each method's online decisions.
+
+    The same subjects, sequences, trials and key as the open-loop test (:func:`simulate_split`),
+    so a closed-loop dance equals its open-loop twin until its first STOP or mistake. The HMMs
+    (one model set per subject) run all subjects in one simulation; each subject's NN runs the
+    whole test with its own network and keeps its own subject's dances. Returns
+    ``{mode: {subject: {method: Tables I/II counts (metrics.summarize_closed_loop) plus the
+    simulator's closed-loop summary (completion, detections, peak forces)}}}``.
+    """
+    import sim
+    from danceestim.knowledge import PAPER_SEQUENCES
+    from danceestim.metrics import summarize_closed_loop
+    from sim.rollout import closed_loop_summary
+
+    _, key = jax.random.split(jax.random.key(cfg.seed))  # the test dances' key (simulate_split)
+    subjects = list(cfg.sim.subjects)
+    out: dict = {mode: {name: {} for name in test.subject_names} for mode in CLOSED_LOOP_MODES}
+    runs_ = [(m, getattr(methods, m)) for m in ("hmm", "hmm_mmi") if getattr(methods, m) is not None]
+    runs_ += [("nn", (s, nn)) for s, nn in enumerate(methods.nn)]
+    bar = tqdm(total=len(runs_) * len(CLOSED_LOOP_MODES), desc="closed loop", unit="run", disable=not progress, leave=False)
+    for mode in CLOSED_LOOP_MODES:
+        for name, method in runs_:
+            only = None
+            if name == "nn":
+                only, method = method
+            ds = sim.simulate(subjects, PAPER_SEQUENCES, cfg.sim.test_trials, key=key, decimate=cfg.sim.decimate,
+                              chunk_size=cfg.sim.chunk_size, progress=False, estimator=method, on_error=mode)
+            table = ds.transitions()
+            for s, subj in enumerate(ds.subject_names):
+                if only is not None and s != only:
+                    continue
+                sel = ds.subject == s
+                row = summarize_closed_loop(ds.decisions, table.select(table.subject == s), ds.peak_force)
+                extra = closed_loop_summary(ds.select(sel))
+                row.update({f"sim_{k}": v for k, v in extra.items() if np.isscalar(v)})
+                out[mode][subj][name] = {k: None if isinstance(v, float) and not np.isfinite(v) else v
+                                         for k, v in row.items()}  # strict JSON: no NaN
+            bar.update()
+    bar.close()
+    return out
+
+
+CLOSED_LOOP_COLUMNS = ("success", "stop", "mistake", "not_reached", "transitions", "rate_method1", "rate_method1_all",
+                       "rate_method2", "completed_sequences", "peak_force_success_n", "peak_force_mistake_n")
+
+
+def write_closed_loop_tables(out: pathlib.Path, closed: dict, offline: dict) -> None:
+    """``closed_loop_{mode}.{csv,md}``: Tables I/II of the closed loop per subject and method,
+    beside the offline rates of the same method (same test dances, decisions without
+    consequences)."""
+    for mode, by_subject in closed.items():
+        rows = []
+        for subj, by_m in by_subject.items():
+            for m, r in by_m.items():
+                off = offline.get(subj, {}).get(m, {})
+                rows.append({"subject": subj, "method": m, **{k: r.get(k) for k in CLOSED_LOOP_COLUMNS},
+                             "offline_rate_method1": off.get("rate_method1"), "offline_rate_method2": off.get("rate_method2")})
+        files.write_csv(out / f"closed_loop_{mode}.csv", rows)
+        title = ("Closed loop, halt (the paper's protocol: a dance ends at its first STOP or mistake)" if mode == "halt"
+                 else "Closed loop, recover (the robot detects a wrong step, stops and rejoins at the next boundary)")
+        files.write_text(out / f"closed_loop_{mode}.md", f"# {title}\n\n" + format_table(rows, list(rows[0])) + "\n")
 
 
 def write_tables(out: pathlib.Path, results: dict) -> None:

@@ -27,7 +27,7 @@ TINY = ["--set", "sim.subjects=A,C", "--set", "sim.train_trials=3", "--set", "hm
 @pytest.mark.slow
 def test_paper_cli_end_to_end(tmp_path, capsys):
     out = tmp_path / "paper"
-    assert cli.main(["paper", "--out", str(out), "--seed", "4"] + TINY) == 0
+    assert cli.main(["paper", "--out", str(out), "--seed", "4", "--closed-loop"] + TINY) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["version"] == 1 and set(res["results"]) == {"A", "C"}
     for subj, by_method in res["results"].items():
@@ -46,6 +46,20 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
     config = json.loads((out / "config.json").read_text())  # one value of the fine-tuning's steps
     assert config["hmm_mmi_steps"] == 3 and config["hmm"]["discriminative_steps"] == 0
     assert res["compiles"]["compiled"] + res["compiles"]["loaded_from_cache"] > 0  # counted, not estimated
+    # --closed-loop: the same test dances with consequences, both modes, every online method
+    for mode in ("halt", "recover"):
+        by_subject = res["closed_loop"][mode]
+        assert set(by_subject) == {"A", "C"}
+        for subj, by_m in by_subject.items():
+            assert set(by_m) == {"hmm", "hmm_mmi", "nn"}
+            for r in by_m.values():
+                assert r["success"] + r["stop"] + r["mistake"] + r["not_reached"] == 180
+                assert r["not_reached"] == 0 or mode == "halt"
+                assert 0 <= r["rate_method2"] <= 100
+        assert len(_rows(out / f"closed_loop_{mode}.csv")) == 6
+    a_halt = res["closed_loop"]["halt"]["A"]["hmm"]
+    # until its first error a closed-loop dance is its open-loop twin: the same completed dances
+    assert a_halt["completed_sequences"] == res["results"]["A"]["hmm"]["successful_sequences"]
 
 
 def test_bad_arguments(tmp_path, capsys):
