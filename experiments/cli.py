@@ -220,6 +220,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--show-config", action="store_true")
     s.add_argument("--no-progress", action="store_true")
     s.add_argument("--fresh", action="store_true", help="delete the outputs of an earlier sweep in --out first")
+    s.add_argument("--closed-loop", action="store_true",
+                   help="also kappa x L in closed loop: the simulated robot executes the estimator's decisions "
+                        "(the paper's halt protocol; closed_loop.csv, closed_loop.png; same as --set closed_loop=true)")
     s.add_argument("--shard", default=None, metavar="I/N",
                    help="run only shard I of N (1 <= I <= N) of the sweep, for a cluster job array: the work units "
                         "(the groups (T, N) sorted, then each subject's NN trade-off, then the population) are dealt "

@@ -230,6 +230,7 @@ class SweepConfig:
     t_effective: tuple[float, ...] = (0.3, 0.6)
     population: int = 0  # > 0: also a population from sim.sample_subjects, success vs skill
     population_trials: int = 10
+    closed_loop: bool = False  # also kappa x L in closed loop (the robot acts on its decisions)
 
     def groups(self) -> list[tuple[int, int]]:
         """The trained groups as ``(T, N)`` pairs."""
@@ -251,6 +252,8 @@ class SweepConfig:
         _values("t_effective", self.t_effective, lambda n, x: _real(n, x, lo=0.0, lo_open=True), key=lambda x: round(x, 6))
         _int("population", self.population, lo=0)
         _int("population_trials", self.population_trials, lo=1)
+        if not isinstance(self.closed_loop, bool):
+            raise TypeError(f"closed_loop must be true or false, got {self.closed_loop!r}")
         groups = self.groups()
         n_max = max(n for _, n in groups)
         too_big = [l_ for l_ in self.n_last if l_ > n_max]

@@ -122,3 +122,23 @@ def skill_curve(path, skill, rates: dict[str, np.ndarray]):
     ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)
+
+
+def closed_loop_curves(path, curves: dict[str, dict[str, np.ndarray]], n_last: int):
+    """STOP, mistakes and completed dances against kappa per subject: closed loop (solid)
+    against offline decisions on the same dances (dashed)."""
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    panels = [("stop", "STOP decisions"), ("mistake", "mistakes"), ("completed", "completed dances")]
+    for ax, (what, title) in zip(axes, panels):
+        for i, (subj, c) in enumerate(curves.items()):
+            color = f"C{i}"
+            off_key = "offline_successful_sequences" if what == "completed" else f"offline_{what}"
+            ax.plot(c["kappa"], c[f"closed_{what}"], "o-", color=color, label=f"{subj} closed loop")
+            ax.plot(c["kappa"], c[off_key], "s--", color=color, alpha=0.7, label=f"{subj} offline")
+        ax.set_xscale("log")
+        ax.set_xlabel("kappa")
+        ax.set_ylabel("count")
+        ax.set_title(title)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"Closed loop (halt) vs offline, L = {n_last}: a closed-loop dance ends at its first error")
+    _save(fig, path)

@@ -79,7 +79,8 @@ FIELDS = ["subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_ef
 KEY_FIELDS = ("subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective")
 CELL_FIELDS = FIELDS + ["fingerprint"]  # the row's fingerprint: its run's results + its coordinates
 FIGURES = ("heat_kappa_L_*.png", "heat_M_N_*.png", "tradeoff_stop_mistake.png")
-OUTPUTS = ("train.npz", "test.npz", "cells.csv", "nn_tradeoff.csv", "population.csv", "skill.png", "summary.json",
+OUTPUTS = ("train.npz", "test.npz", "cells.csv", "nn_tradeoff.csv", "population.csv", "skill.png", "closed_loop.csv",
+           "closed_loop.png", "summary.json",
            "config.json") + FIGURES
 """Every file a sweep writes (``--fresh`` deletes these and nothing else)."""
 
@@ -175,6 +176,9 @@ def share_of(cfg: SweepConfig, shard: Shard | None) -> Share:
     """The work of ``shard`` (None: everything): unit k of :func:`work_units` goes to shard
     ``k mod n + 1`` (a ValueError if there are fewer units than shards)."""
     units = work_units(cfg)
+    if shard is not None and cfg.closed_loop:
+        raise ValueError("closed_loop=true runs in one process (its kappa x L closed-loop dances are one unit "
+                         "that no shard merge joins yet): drop --shard, or run the closed loop separately")
     if shard is not None:
         if shard.count > len(units):
             what = f"{len(cfg.groups())} groups (T, N), {len(cfg.sim.subjects)} NN trade-offs" + (
@@ -212,6 +216,8 @@ def artefacts(cfg: SweepConfig, shard: Shard | None = None) -> dict[str, runs.Ar
         runs.Artefact("population.csv", ("population.csv", "skill.png"),
                       pick("seed", "sim.decimate", "sim.chunk_size", "population", "population_trials", *hmm_keys),
                       produced=share.population),
+        runs.Artefact("closed_loop.csv", ("closed_loop.csv", "closed_loop.png"), pick(*sim_keys, *hmm_keys),
+                      produced=bool(cfg.closed_loop and shard is None)),
     ]
     for a in arts:
         a.kind = KIND
@@ -250,6 +256,8 @@ def _verifiers(cfg: SweepConfig):
         "nn_tradeoff.csv": lambda paths, a: _rows_verify(paths[0], NN_FIELDS, a.fingerprint, _nn_key),
         "population.csv": lambda paths, a: all(p.name != "population.csv" or _rows_verify(
             p, POPULATION_FIELDS, a.fingerprint, _pop_key) for p in paths),
+        "closed_loop.csv": lambda paths, a: all(p.name != "closed_loop.csv" or _rows_verify(
+            p, CLOSED_FIELDS, a.fingerprint, _closed_key) for p in paths),
     }
 
 
@@ -427,6 +435,9 @@ def _run(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: bool, *, sha
         summary["population"] = run_population(cfg, out, key=k_pop, progress=progress, art=arts["population.csv"])
     if share.nn_subjects:
         nn_tradeoff(cfg, train, test, out, art=arts["nn_tradeoff.csv"], subjects=share.nn_subjects)
+    if cfg.closed_loop and shard is None:
+        summary["closed_loop"] = run_closed_loop(cfg, train, test, out, key=k_test, art=arts["closed_loop.csv"],
+                                                 progress=progress)
     if shard is None:  # a shard's figures would show its part only: the merge draws them
         make_sweep_figures(cfg, out)
     summary["compiles"] = compiles.so_far()
@@ -526,6 +537,79 @@ def _skill_figure(out: pathlib.Path, rows: list[dict]) -> dict:
     rates = np.array([float(r["rate_method1"]) for r in rows])
     figures.skill_curve(out / "skill.png", skills, {"hmm": rates})
     return {"subjects": len(rows), "mean_rate_method1": float(np.mean(rates))}
+
+
+CLOSED_FIELDS = ["subject", "kappa", "n_last", "mode", "closed_success", "closed_stop", "closed_mistake",
+                 "closed_not_reached", "closed_completed", "closed_rate_method1", "closed_rate_method2",
+                 "offline_success", "offline_stop", "offline_mistake", "offline_successful_sequences",
+                 "offline_rate_method1", "offline_rate_method2", "transitions", "sequences", "fingerprint"]
+
+
+def _closed_key(row) -> tuple:
+    return (row["subject"], float(row["kappa"]), int(row["n_last"]), row["mode"])
+
+
+def run_closed_loop(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Path, *, key,
+                    art: runs.Artefact, progress: bool) -> dict:
+    """kappa x L in closed loop (``closed_loop.csv``, ``closed_loop.png``): the HMM estimator
+    at ``cfg.hmm`` (per subject) drives the simulated robot through the test dances (the same
+    key as the open-loop test, the paper's halt protocol) once per (kappa, L); kappa and L are
+    data of the online core, so every cell runs the one compiled closed-loop program. Each row
+    sits beside the offline decisions of the same cell on the open-loop test dances. Rows are
+    written after every cell (resumable, fingerprinted)."""
+    from danceestim.metrics import summarize_closed_loop
+
+    path = out / "closed_loop.csv"
+    rows = {}
+    if path.exists() and _rows_verify(path, CLOSED_FIELDS, art.fingerprint, _closed_key):
+        rows = {_closed_key(r): r for r in read_rows(path)[1]}
+    est = StepEstimator(cfg.hmm).fit(train, by_subject=True)
+    table = test.transitions()
+    ls = [int(l_) for l_ in cfg.n_last if l_ <= cfg.hmm.states]
+    offline = est.estimate(table.prev, est.windows(test, table), kappa=np.asarray(cfg.kappa, np.float64),
+                           n_last=np.asarray(ls), subject=table.subject)  # [nL, nk, B]
+    cells = [(k, l_) for l_ in ls for k in cfg.kappa]
+    todo = [(k, l_) for k, l_ in cells if any((s, float(k), l_, "halt") not in rows for s in cfg.sim.subjects)]
+    t0 = time.perf_counter()
+    for kappa, l_ in tqdm(todo, desc="closed loop (kappa x L)", disable=not progress, leave=False):
+        core = est.online_core(test.rate_hz, kappa=float(kappa), n_last=l_)
+        ds = sim.simulate(list(cfg.sim.subjects), PAPER_SEQUENCES, cfg.sim.test_trials, key=key,
+                          decimate=cfg.sim.decimate, chunk_size=cfg.sim.chunk_size, progress=False,
+                          estimator=core, on_error="halt")
+        dtab = ds.transitions()
+        off = offline[ls.index(l_), list(cfg.kappa).index(kappa)]
+        for s, name in enumerate(test.subject_names):
+            c = summarize_closed_loop(ds.decisions, dtab.select(dtab.subject == s))
+            o = summarize(off[table.subject == s], table.select(table.subject == s))
+            r = {"subject": name, "kappa": float(kappa), "n_last": l_, "mode": "halt",
+                 **{f"closed_{k}": c[k] for k in ("success", "stop", "mistake", "not_reached")},
+                 "closed_completed": c["completed_sequences"], "closed_rate_method1": c["rate_method1"],
+                 "closed_rate_method2": c["rate_method2"],
+                 **{f"offline_{k}": o[k] for k in ("success", "stop", "mistake", "successful_sequences", "rate_method1",
+                                                   "rate_method2")},
+                 "transitions": c["transitions"], "sequences": c["sequences"]}
+            r["fingerprint"] = runs.row_fingerprint(art.fingerprint, _closed_key(r))
+            rows[_closed_key(r)] = r
+        order = {(s, float(k), l2, "halt"): i for i, (s, (k, l2)) in enumerate(itertools.product(cfg.sim.subjects, cells))}
+        files.write_csv(path, sorted((r for k_, r in rows.items() if k_ in order), key=lambda r: order[_closed_key(r)]),
+                        CLOSED_FIELDS)
+    kept = [r for r in read_rows(path)[1]] if path.exists() else []
+    _closed_figure(cfg, out, kept)
+    return {"cells": len(cells), "computed": len(todo), "seconds": time.perf_counter() - t0}
+
+
+def _closed_figure(cfg: SweepConfig, out: pathlib.Path, rows: list[dict]) -> None:
+    """``closed_loop.png``: per subject, STOP, mistakes and completed dances against kappa at
+    the estimator's L, closed loop (solid) against offline (dashed)."""
+    l_ref = cfg.hmm.n_last if cfg.hmm.n_last in cfg.n_last else int(cfg.n_last[0])
+    curves = {}
+    for subj in cfg.sim.subjects:
+        sr = sorted((r for r in rows if r["subject"] == subj and int(r["n_last"]) == l_ref), key=lambda r: float(r["kappa"]))
+        if sr:
+            curves[subj] = {k: np.array([float(r[k]) for r in sr]) for k in CLOSED_FIELDS[4:17]} | {
+                "kappa": np.array([float(r["kappa"]) for r in sr])}
+    if curves:
+        figures.closed_loop_curves(out / "closed_loop.png", curves, l_ref)
 
 
 NN_FIELDS = ["subject", "method", "kappa", "success", "stop", "mistake", "transitions", "sequences",

@@ -138,3 +138,26 @@ def test_sweep_fixed_t_general_init(tmp_path):
     assert {r["n_segments"] for r in rows} == {"6"} and {r["n_states"] for r in rows} == {"3", "4"}
     for r in rows:
         assert int(r["success"]) + int(r["stop"]) + int(r["mistake"]) == int(r["transitions"]) == 24
+
+
+@pytest.mark.slow
+def test_sweep_closed_loop_kappa_l(tmp_path):
+    """``sweep --closed-loop``: one row per subject x kappa x L beside the offline decisions on
+    the same dances; a rerun reuses every row; sharding it is refused."""
+    out = tmp_path / "sweep"
+    args = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=1", "--set", "hmm.n_iter=3",
+            "--set", "kappa=1,1000", "--set", "n_last=1,2", "--set", "n_mix=1", "--set", "n_segments=4",
+            "--set", "t_effective=0.3", "--no-progress", "--closed-loop"]
+    assert cli.main(["sweep", "--out", str(out)] + args) == 0
+    rows = _rows(out / "closed_loop.csv")
+    assert [(r["kappa"], r["n_last"]) for r in rows] == [("1.0", "1"), ("1000.0", "1"), ("1.0", "2"), ("1000.0", "2")]
+    for r in rows:
+        closed = sum(int(r[f"closed_{k}"]) for k in ("success", "stop", "mistake", "not_reached"))
+        assert closed == int(r["transitions"]) == 12  # sequence 1 (8) + sequence 2 (4)
+        # the closed loop halts at the first error: it completes exactly the dances offline gets right
+        assert int(r["closed_completed"]) == int(r["offline_successful_sequences"])
+    assert (out / "closed_loop.png").stat().st_size > 0
+    assert json.loads((out / "summary.json").read_text())["closed_loop"]["computed"] == 4
+    assert cli.main(["sweep", "--out", str(out)] + args) == 0
+    assert json.loads((out / "summary.json").read_text())["closed_loop"]["computed"] == 0
+    assert cli.main(["sweep", "--out", str(tmp_path / "s"), "--shard", "1/2"] + args) == 2
