@@ -57,6 +57,7 @@ __all__ = [
     "OnlineCore",
     "hmm_core",
     "nn_core",
+    "core_scores",
     "core_decide",
     "prepare_models",
     "OnlineEstimator",
@@ -150,16 +151,15 @@ def stream_window(spec: OnlineSpec, stream: Stream):
     return jnp.asarray(_segment_weights(spec), chrono.dtype) @ chrono
 
 
-def _decide_window(prep, prev, window, log_kappa, n_last):
-    """As :func:`decide`, from a window ``[T, D]`` and the 12 models' precomputed scoring
-    quantities ``prep`` (``hmm`` ``Prepared``, batch ``[12]``): the host wrapper and the
-    export, where the per-model work (inverse Cholesky factors) is done once, not per call."""
+def _candidate_tails(prep, prev, window, n_last):
+    """``log P_k`` (eq. 13, L = ``n_last``) of ``prev``'s candidates under the 12 models'
+    precomputed scoring quantities ``prep`` (batch ``[12]``): ``[K_max]``, ``-inf`` padding.
+    Only the ``K <= 3`` candidates are scored; the per-model work (inverse Cholesky factors)
+    was done once by :func:`prepare_models`."""
     model_idx, _, valid = candidate_table()
     cand = jax.tree.map(lambda x: x[jnp.asarray(model_idx)[prev]], prep)
-
     lp = jax.vmap(lambda p: _tail_at(p, window, n_last))(cand)  # [K]
-    lp = jnp.where(jnp.asarray(valid)[prev], lp, -jnp.inf)
-    return evaluator_decide(lp, prev, log_kappa)
+    return jnp.where(jnp.asarray(valid)[prev], lp, -jnp.inf)
 
 
 def _tail_at(prep, window, n_last):
@@ -232,20 +232,27 @@ def nn_core(state, rate_hz: float, t_instant: float) -> OnlineCore:
     return OnlineCore(state, None, jnp.log(jnp.asarray(state.kappa, jnp.float32)), jnp.asarray(1, jnp.int32), spec, "nn")
 
 
-def core_decide(core: OnlineCore, stream: Stream, prev, subject=None, *, log_kappa=None, n_last=None):
-    """The method's decision from the stream: a Step value or -1 (STOP). Pure, traceable;
-    ``log_kappa`` / ``n_last`` override the core's (data)."""
-    lk = core.log_kappa if log_kappa is None else log_kappa
+def core_scores(core: OnlineCore, stream: Stream, prev, subject=None, *, n_last=None):
+    """Per candidate of ``prev`` (``[K_max]``, ``-inf`` on padding columns) the score the
+    Evaluator thresholds: eq. 13 (``log P_k``) for the HMM, the log-probability for the NN.
+    Pure, traceable; what :func:`core_decide` decides on (and a closed loop's second guess)."""
     window = stream_window(core.spec, stream)
     if core.kind == "nn":
         from danceestim.baselines import nn_log_probs
 
-        return evaluator_decide(nn_log_probs(core.models, window[0], prev), prev, lk)
+        return nn_log_probs(core.models, window[0], prev)
     prep = core.models
     if core.subjects is not None:
         pos = jnp.searchsorted(core.subjects, jnp.asarray(subject))
         prep = jax.tree.map(lambda x: x[pos], prep)
-    return _decide_window(prep, prev, window, lk, core.n_last if n_last is None else n_last)
+    return _candidate_tails(prep, prev, window, core.n_last if n_last is None else n_last)
+
+
+def core_decide(core: OnlineCore, stream: Stream, prev, subject=None, *, log_kappa=None, n_last=None):
+    """The method's decision from the stream: a Step value or -1 (STOP). Pure, traceable;
+    ``log_kappa`` / ``n_last`` override the core's (data)."""
+    lk = core.log_kappa if log_kappa is None else log_kappa
+    return evaluator_decide(core_scores(core, stream, prev, subject, n_last=n_last), prev, lk)
 
 
 class OnlineEstimator:

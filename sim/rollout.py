@@ -274,25 +274,6 @@ def _robot_reference(tp: human.TrialParams, robot: _Robot, t):
     return follower_pose(compose(pose, local))
 
 
-def _candidate_scores(core: online.OnlineCore, stream: online.Stream, prev, subject):
-    """Per candidate of ``prev`` (``[K_max]``, ``-inf`` padding) the method's score that
-    ``online.core_decide`` thresholds: eq. 13 for the HMM, the log-probability for the NN.
-    Recover mode ranks them to know its second guess."""
-    window = online.stream_window(core.spec, stream)
-    if core.kind == "nn":
-        from danceestim.baselines import nn_log_probs
-
-        return nn_log_probs(core.models, window[0], prev)
-    prep = core.models
-    if core.subjects is not None:
-        pos = jnp.searchsorted(core.subjects, jnp.asarray(subject))
-        prep = jax.tree.map(lambda x: x[pos], prep)
-    model_idx, _, valid = candidate_table()
-    cand = jax.tree.map(lambda x: x[jnp.asarray(model_idx)[prev]], prep)
-    lp = jax.vmap(lambda p: online._tail_at(p, window, core.n_last))(cand)
-    return jnp.where(jnp.asarray(valid)[prev], lp, -jnp.inf)
-
-
 def _at_boundary(core, tp, loop: ClosedLoop, robot: _Robot, b, qpos, recover: bool) -> _Robot:
     """At the start of recorded sample ``b``: if it is the next boundary ``k`` of the dance
     (``0 < k < n``), the robot ends its segment and starts the next one.
@@ -311,7 +292,7 @@ def _at_boundary(core, tp, loop: ClosedLoop, robot: _Robot, b, qpos, recover: bo
     if recover:
         measured = compose(qpos, jnp.asarray(_HOLD_INV, qpos.dtype))
         start = jnp.where(robot.step == _YIELD, measured, end)
-        lp = _candidate_scores(core, robot.stream, robot.belief, loop.subject)
+        lp = online.core_scores(core, robot.stream, robot.belief, loop.subject)  # the second guess
         order = jnp.argsort(-lp)
         cand = jnp.asarray(candidate_table()[1])[robot.belief]
         top1, top2 = cand[order[0]], cand[order[1]]

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from danceestim import Step, successors
 from danceestim.baselines import NeuralNetwork, NNConfig, ThresholdRules
-from danceestim.data import Dataset, FormatError, MissingFileError, Transitions, load_npz, save_npz
+from danceestim.data import FORMAT_VERSION, Dataset, FormatError, MissingFileError, Transitions, load_npz, save_npz
 from danceestim.estimator import StepEstimator
 from danceestim.features import extract_instant, extract_windows, segment_edges, windows_for
 from danceestim.metrics import confusion, outcomes, summarize
@@ -441,7 +441,7 @@ def test_dataset_file_with_invalid_arrays(files, how):
 
 def test_load_npz_returns_dicts_that_name_missing_keys(files):
     folder, raw = files
-    header, arrays = load_npz(_write(folder, raw["dataset"]), 1, "dataset")
+    header, arrays = load_npz(_write(folder, raw["dataset"]), FORMAT_VERSION, "dataset")
     _raises_naming(lambda: header["nonexistent"], "nonexistent", FormatError)
     _raises_naming(lambda: arrays["nonexistent"], "nonexistent", FormatError)
 
