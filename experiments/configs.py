@@ -83,6 +83,12 @@ def _real(name: str, v, *, lo: float | None = None, lo_open: bool = False, hi: f
     return float(v)
 
 
+def _closed_loop_mode(name: str, v) -> str:
+    if v not in ("halt", "recover"):
+        raise ValueError(f"{name} entries must be 'halt' or 'recover', got {v!r}")
+    return v
+
+
 def _values(name: str, v, check: Callable[[str, Any], Any], *, allow_empty: bool = False, key=lambda x: x) -> tuple:
     """A tuple of distinct values, each checked (``key`` normalises before the duplicate check)."""
     if isinstance(v, (str, bytes)) or not isinstance(v, (tuple, list)):
@@ -183,8 +189,11 @@ class PaperConfig:
     paper's Baum-Welch estimator, so ``hmm.discriminative_steps`` stays 0."""
     closed_loop: bool = False
     """Also dance the test closed loop (``danceestim paper --closed-loop``): the simulated robot
-    executes each method's online decisions (``hmm``, ``hmm_mmi``, ``nn``), in the paper's
-    ``halt`` protocol and in ``recover`` mode, on the same test dances (the same key)."""
+    executes each method's online decisions (``hmm``, ``hmm_mmi``, ``nn``) on the same test
+    dances (the same key), in each of ``closed_loop_modes``."""
+    closed_loop_modes: tuple[str, ...] = ("halt", "recover")
+    """``halt`` (the paper's protocol: a dance ends at its first STOP or mistake) and/or
+    ``recover`` (the robot detects a wrong step, stops and rejoins at the next boundary)."""
 
     @property
     def mmi(self) -> EstimatorConfig | None:
@@ -201,6 +210,7 @@ class PaperConfig:
         _int("hmm_mmi_steps", self.hmm_mmi_steps, lo=0)
         if not isinstance(self.closed_loop, bool):
             raise TypeError(f"closed_loop must be true or false, got {self.closed_loop!r}")
+        _values("closed_loop_modes", self.closed_loop_modes, _closed_loop_mode)
         if self.hmm.discriminative_steps != 0:
             raise ValueError(f"hmm.discriminative_steps = {self.hmm.discriminative_steps}: the paper's method \"hmm\" "
                              f"is Baum-Welch only; the fine-tuned variant \"hmm_mmi\" takes hmm_mmi_steps")

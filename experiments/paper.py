@@ -222,7 +222,6 @@ def estimate_all(methods: Methods, test: Dataset) -> dict[str, tuple[Transitions
 
 
 CLOSED_LOOP_METHODS = ("hmm", "hmm_mmi", "nn")
-CLOSED_LOOP_MODES = ("halt", "recover")
 
 
 def closed_loop(cfg: PaperConfig, methods: Methods, test: Dataset, *, progress: bool) -> dict:
@@ -242,11 +241,12 @@ def closed_loop(cfg: PaperConfig, methods: Methods, test: Dataset, *, progress: 
 
     _, key = jax.random.split(jax.random.key(cfg.seed))  # the test dances' key (simulate_split)
     subjects = list(cfg.sim.subjects)
-    out: dict = {mode: {name: {} for name in test.subject_names} for mode in CLOSED_LOOP_MODES}
+    modes = tuple(cfg.closed_loop_modes)
+    out: dict = {mode: {name: {} for name in test.subject_names} for mode in modes}
     runs_ = [(m, getattr(methods, m)) for m in ("hmm", "hmm_mmi") if getattr(methods, m) is not None]
     runs_ += [("nn", (s, nn)) for s, nn in enumerate(methods.nn)]
-    bar = tqdm(total=len(runs_) * len(CLOSED_LOOP_MODES), desc="closed loop", unit="run", disable=not progress, leave=False)
-    for mode in CLOSED_LOOP_MODES:
+    bar = tqdm(total=len(runs_) * len(modes), desc="closed loop", unit="run", disable=not progress, leave=False)
+    for mode in modes:
         for name, method in runs_:
             only = None
             if name == "nn":

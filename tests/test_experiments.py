@@ -27,7 +27,10 @@ TINY = ["--set", "sim.subjects=A,C", "--set", "sim.train_trials=3", "--set", "hm
 @pytest.mark.slow
 def test_paper_cli_end_to_end(tmp_path, capsys):
     out = tmp_path / "paper"
-    assert cli.main(["paper", "--out", str(out), "--seed", "4", "--closed-loop"] + TINY) == 0
+    # --closed-loop in halt mode only here (recover: tests/test_sim_closed_loop.py; each mode
+    # is one more compiled closed-loop program per method kind, ~20 s)
+    assert cli.main(["paper", "--out", str(out), "--seed", "4", "--closed-loop", "--set", "closed_loop_modes=halt"]
+                    + TINY) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["version"] == 1 and set(res["results"]) == {"A", "C"}
     for subj, by_method in res["results"].items():
@@ -47,7 +50,8 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
     assert config["hmm_mmi_steps"] == 3 and config["hmm"]["discriminative_steps"] == 0
     assert res["compiles"]["compiled"] + res["compiles"]["loaded_from_cache"] > 0  # counted, not estimated
     # --closed-loop: the same test dances with consequences, both modes, every online method
-    for mode in ("halt", "recover"):
+    assert set(res["closed_loop"]) == {"halt"}
+    for mode in ("halt",):
         by_subject = res["closed_loop"][mode]
         assert set(by_subject) == {"A", "C"}
         for subj, by_m in by_subject.items():
