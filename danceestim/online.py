@@ -33,16 +33,15 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from danceestim import files
 from jax.scipy.special import logsumexp
 
-from danceestim.hmm import _kernels
-from danceestim.hmm._stats import lse_leading
-from danceestim.hmm.emissions import component_log_probs, prepare
+from danceestim import files
 from danceestim.errors import FormatError, MissingFileError
 from danceestim.evaluator import check_kappa, check_l, decide as evaluator_decide
 from danceestim.features import segment_edges
+from danceestim.hmm import _kernels
+from danceestim.hmm._stats import lse_leading
+from danceestim.hmm.emissions import component_log_probs, prepare
 from danceestim.knowledge import STOP, Step, candidate_table
 from danceestim.validation import check_real
 
@@ -208,10 +207,23 @@ class OnlineCore:
     spec: OnlineSpec = dataclasses.field(metadata=dict(static=True))
     kind: str = dataclasses.field(metadata=dict(static=True))
 
+    @property
+    def dtype(self):
+        """The working float type of the stream and the scores."""
+        return self.models.center.dtype if self.kind == "hmm" else jnp.dtype(jnp.float32)
+
+    @property
+    def n_states(self) -> int:
+        """N of the HMMs (the range of L); 1 for the NN."""
+        return self.models.log_init.shape[-1] if self.kind == "hmm" else 1
+
+    @property
+    def kappa(self) -> float:
+        return float(np.exp(np.asarray(self.log_kappa, np.float64)))
+
     def init_stream(self, n_features: int = 6) -> Stream:
         """An empty stream of this core's geometry."""
-        dtype = self.models.center.dtype if self.kind == "hmm" else jnp.float32
-        return init_stream(self.spec, n_features, dtype)
+        return init_stream(self.spec, n_features, self.dtype)
 
 
 def hmm_core(params, subjects, spec: OnlineSpec, *, kappa: float, n_last: int) -> OnlineCore:
@@ -255,6 +267,20 @@ def core_decide(core: OnlineCore, stream: Stream, prev, subject=None, *, log_kap
     return evaluator_decide(core_scores(core, stream, prev, subject, n_last=n_last), prev, lk)
 
 
+def _buffer_decider(core: OnlineCore, subject, n_features: int):
+    """``(decide(prev, buffer [W + lag, D] oldest first, log_kappa, n_last), argument specs)``:
+    the one decision program the host wrapper compiles and :func:`export_decider` exports."""
+    spec = core.spec
+
+    def fn(prev, chrono, log_kappa, n_last):
+        stream = Stream(chrono, jnp.zeros((), jnp.int32), jnp.asarray(spec.length, jnp.int32))
+        return core_decide(core, stream, prev, subject, log_kappa=log_kappa, n_last=n_last)
+
+    args = (jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((spec.length, n_features), core.dtype),
+            jax.ShapeDtypeStruct((), core.dtype), jax.ShapeDtypeStruct((), jnp.int32))
+    return jax.jit(fn), args
+
+
 class OnlineEstimator:
     """A fitted method as a streaming component: ``push`` samples, ``decide`` at a boundary.
 
@@ -270,20 +296,12 @@ class OnlineEstimator:
         self.spec = core.spec
         self.name = core.kind
         self.subject = subject
-        self.kappa = float(np.exp(np.asarray(core.log_kappa, np.float64)))
+        self.kappa = core.kappa
         self.n_last = int(core.n_last)
         self._d = n_features
-        self._dtype = np.dtype(core.init_stream(n_features).buf.dtype)
-        spec = self.spec
-
-        def fn(prev, chrono, log_kappa, n_last):  # chrono [W + lag, D]: the buffer, oldest first
-            stream = Stream(chrono, jnp.zeros((), jnp.int32), jnp.asarray(spec.length, jnp.int32))
-            return core_decide(core, stream, prev, subject, log_kappa=log_kappa, n_last=n_last)
-
-        self._decide = jax.jit(fn).lower(
-            jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((spec.length, n_features), self._dtype),
-            jax.ShapeDtypeStruct((), self._dtype), jax.ShapeDtypeStruct((), jnp.int32),
-        ).compile()
+        self._dtype = np.dtype(core.dtype)
+        fn, args = _buffer_decider(core, subject, n_features)
+        self._decide = fn.lower(*args).compile()
         self.reset()
 
     def reset(self) -> None:
@@ -317,16 +335,16 @@ class OnlineEstimator:
 
     def window(self) -> np.ndarray:
         """The current window's samples ``[W, D]``, oldest first (without the lag)."""
+        return self._chrono()[: self.spec.window]
+
+    def _chrono(self) -> np.ndarray:
+        """The whole buffer ``[W + lag, D]``, oldest first; an error before it is full."""
         if self.count < self.spec.length:
             raise ValueError(
                 f"too short a stream: {self.count} samples pushed, a decision needs {self.spec.length} "
                 f"({self.spec.window} for t_effective at {self.spec.rate_hz:g} Hz"
                 + (f" plus a lag of {self.spec.lag})" if self.spec.lag else ")")
             )
-        return np.concatenate([self._buf[self._head:], self._buf[: self._head]])[: self.spec.window]
-
-    def _chrono(self) -> np.ndarray:
-        self.window()  # the length check
         return np.concatenate([self._buf[self._head:], self._buf[: self._head]])
 
     def decide(self, prev, *, kappa: float | None = None, n_last: int | None = None) -> int:
@@ -336,11 +354,8 @@ class OnlineEstimator:
             raise ValueError(f"unknown previous step {prev!r} (Step values are 0..{len(Step) - 1}: "
                              f"{', '.join(s.name for s in Step)})")
         kap = self.kappa if kappa is None else float(check_kappa(kappa))
-        nl = self.n_last if n_last is None else int(check_l(n_last, self._n_states()))
+        nl = self.n_last if n_last is None else int(check_l(n_last, self.core.n_states))
         return int(self._decide(np.int32(prev), self._chrono(), self._dtype.type(np.log(kap)), np.int32(nl)))
-
-    def _n_states(self) -> int:
-        return self.core.models.log_init.shape[-1] if self.name == "hmm" else 1
 
     def export(self, path) -> None:
         """Write the fitted decision function to ``path`` (see :func:`export_decider`)."""
@@ -360,21 +375,12 @@ def export_decider(core: OnlineCore, path, *, subject: int | None = None, n_feat
     fitted models baked in (``jax.export``), plus a JSON header, into one ``.npz`` file that
     :func:`load_decider` reads with ``jax`` and ``numpy`` only."""
     spec = core.spec
-    dtype = np.dtype(core.init_stream(n_features).buf.dtype)
-
-    def fn(prev, chrono, log_kappa, n_last):
-        stream = Stream(chrono, jnp.zeros((), jnp.int32), jnp.asarray(spec.length, jnp.int32))
-        return core_decide(core, stream, prev, subject, log_kappa=log_kappa, n_last=n_last)
-
-    exp = jax.export.export(jax.jit(fn))(
-        jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((spec.length, n_features), dtype),
-        jax.ShapeDtypeStruct((), dtype), jax.ShapeDtypeStruct((), jnp.int32),
-    )
-    n_states = core.models.log_init.shape[-1] if core.kind == "hmm" else 1
+    fn, args = _buffer_decider(core, subject, n_features)
+    exp = jax.export.export(fn)(*args)
     header = dict(format=EXPORT_FORMAT, kind="danceestim-online-decider", method=core.kind, rate_hz=spec.rate_hz,
-                  edges=list(spec.edges), lag=spec.lag, length=spec.length, n_features=n_features, dtype=dtype.name,
-                  kappa=float(np.exp(np.asarray(core.log_kappa, np.float64))), n_last=int(core.n_last),
-                  n_states=n_states, subject=subject, steps=[s_.name for s_ in Step], stop=int(STOP))
+                  edges=list(spec.edges), lag=spec.lag, length=spec.length, n_features=n_features,
+                  dtype=np.dtype(core.dtype).name, kappa=core.kappa, n_last=int(core.n_last),
+                  n_states=core.n_states, subject=subject, steps=[s_.name for s_ in Step], stop=int(STOP))
     blob = np.frombuffer(bytes(exp.serialize()), np.uint8)
     with files.atomic_open(path, "wb") as f:
         np.savez(f, header=np.asarray(json.dumps(header)), exported=blob)
