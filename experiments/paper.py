@@ -26,8 +26,9 @@ anything runs (``--fresh`` starts over); ``run.lock`` keeps a second run out whi
      "closed_loop" (with --closed-loop): {"halt" | "recover": {subject: {method: {"success",
          "stop", "mistake", "not_reached", "transitions", "sequences", "completed_sequences",
          "rate_method1" (reached transitions), "rate_method1_all" (never-reached ones failed),
-         "rate_method2", "peak_force_{success,mistake,stop}_n", "sim_*" (the simulator's
-         closed_loop_summary: completion, detections, peak forces)}}}}}
+         "rate_method2", "peak_force_{success,mistake,stop}_n", "sim_completed", "sim_detected",
+         "sim_false_alarms", "sim_peak_force_{correct,error}" (the simulator's closed_loop_summary:
+         completion as the robot sees it, detections, median peak forces)}}}}}
 
 Methods: ``hmm`` (the paper's estimator), ``hmm_mmi`` (the same models fine-tuned
 discriminatively, ``hmm_mmi_steps``; 0 leaves it out), ``nn`` and ``rules`` (the baselines).
@@ -221,7 +222,10 @@ def estimate_all(methods: Methods, test: Dataset) -> dict[str, tuple[Transitions
     return out
 
 
-CLOSED_LOOP_METHODS = ("hmm", "hmm_mmi", "nn")
+SIM_ONLY = ("completed", "detected", "false_alarms", "peak_force_correct", "peak_force_error")
+"""Of ``sim.rollout.closed_loop_summary``, what the Tables I/II counts do not already hold:
+completion as the robot sees it (recover: it dances the leader's last step), detections and
+the median peak forces (the counts themselves come from ``metrics.summarize_closed_loop``)."""
 
 
 def closed_loop(cfg: PaperConfig, methods: Methods, test: Dataset, *, progress: bool) -> dict:
@@ -259,8 +263,8 @@ def closed_loop(cfg: PaperConfig, methods: Methods, test: Dataset, *, progress: 
                     continue
                 sel = ds.subject == s
                 row = summarize_closed_loop(ds.decisions, table.select(table.subject == s), ds.peak_force)
-                extra = closed_loop_summary(ds.select(sel))
-                row.update({f"sim_{k}": v for k, v in extra.items() if np.isscalar(v)})
+                extra = closed_loop_summary(ds.select(sel))  # what only the simulator knows
+                row.update({f"sim_{k}": extra[k] for k in SIM_ONLY})
                 out[mode][subj][name] = {k: None if isinstance(v, float) and not np.isfinite(v) else v
                                          for k, v in row.items()}  # strict JSON: no NaN
             bar.update()

@@ -36,7 +36,8 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from danceestim import online
 from danceestim.data import Dataset
-from danceestim.knowledge import HOLD_DISTANCE, STOP, Decision, Step, candidate_table, check_sequence, compose, \
+from danceestim.metrics import summarize_closed_loop
+from danceestim.knowledge import HOLD_DISTANCE, Decision, Step, candidate_table, check_sequence, compose, \
     follower_pose, step_pose
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int
@@ -953,23 +954,22 @@ def closed_loop_summary(ds: Dataset) -> dict:
     """
     if ds.decisions is None:
         raise ValueError("not a closed-loop dataset (simulate(..., estimator=...) makes one)")
+    counts = summarize_closed_loop(ds.decisions, ds.transitions())  # Tables I/II's counting, one place
     truth = ds.steps[:, 1:]
-    valid = truth >= 0
-    reached = valid & (ds.decisions != _NOT_REACHED)
+    reached = (truth >= 0) & (ds.decisions != _NOT_REACHED)
     ok = reached & (ds.decisions == truth)
-    stop = reached & (ds.decisions == int(STOP))
-    mistake = reached & ~ok & ~stop
     n = (ds.steps >= 0).sum(1)
-    last = ds.executed[np.arange(ds.n_rollouts), n - 1] == ds.steps[np.arange(ds.n_rollouts), n - 1]
     if ds.meta.get("closed_loop", {}).get("on_error") == "recover":
-        completed = last & (ds.detected[np.arange(ds.n_rollouts), n - 2] < 0)
+        last = ds.executed[np.arange(ds.n_rollouts), n - 1] == ds.steps[np.arange(ds.n_rollouts), n - 1]
+        completed = int((last & (ds.detected[np.arange(ds.n_rollouts), n - 2] < 0)).sum())
     else:
-        completed = (ok | ~valid).all(1)
+        completed = counts["completed_sequences"]
     det = ds.detected >= 0
     delay = (ds.detected - ds.boundaries[:, 1:-1])[det] / ds.rate_hz
     false_alarms = det & (ds.executed[:, 1:] == truth)
     med = lambda x: float(np.median(x)) if x.size else float("nan")  # noqa: E731
-    return dict(reached=int(reached.sum()), never_reached=int((valid & ~reached).sum()), success=int(ok.sum()),
-                stop=int(stop.sum()), mistake=int(mistake.sum()), dances=ds.n_rollouts, completed=int(completed.sum()),
-                detected=int(det.sum()), false_alarms=int(false_alarms.sum()), detect_delay_s=delay.tolist(),
-                peak_force_correct=med(ds.peak_force[ok]), peak_force_error=med(ds.peak_force[reached & ~ok]))
+    return dict(reached=counts["transitions"] - counts["not_reached"], never_reached=counts["not_reached"],
+                success=counts["success"], stop=counts["stop"], mistake=counts["mistake"], dances=ds.n_rollouts,
+                completed=completed, detected=int(det.sum()), false_alarms=int(false_alarms.sum()),
+                detect_delay_s=delay.tolist(), peak_force_correct=med(ds.peak_force[ok]),
+                peak_force_error=med(ds.peak_force[reached & ~ok]))
