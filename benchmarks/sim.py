@@ -113,6 +113,16 @@ def profile_stages(batch, steps, decimate=10):
     return {k: v / total for k, v in ns.most_common()}
 
 
+def _interleaved(fns: dict, repeats: int) -> tuple[dict, dict]:
+    """Time every function once per round, ``repeats`` rounds (load from other work hits them
+    alike): ``(times per round, medians)`` by name."""
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            times[k].append(_common.median_seconds(fn, 1))
+    return times, {k: float(np.median(v)) for k, v in times.items()}
+
+
 def bench_batch(batch, steps, repeats, decimate=10, nthread=2):
     """MJX (one device; all host devices as ``sim.simulate`` runs it) and ``mujoco.rollout``
     (``nthread`` threads) at one batch size: compiled and warmed first, then timed in
@@ -140,11 +150,7 @@ def bench_batch(batch, steps, repeats, decimate=10, nthread=2):
         fns = {"mjx_1dev": lambda: compiled(m, tp, ks), "mjx": lambda: ro.run_worlds(tp, ks, n_blocks, decimate),
                "rollout": lambda: r.rollout(mm, datas, state0, control, control_spec=spec)}
         fns["rollout"]()  # warm-up
-        times = {k: [] for k in fns}
-        for _ in range(repeats):
-            for k, fn in fns.items():
-                times[k].append(_common.median_seconds(fn, 1))
-    med = {k: float(np.median(v)) for k, v in times.items()}
+        times, med = _interleaved(fns, repeats)
     ratio = float(np.median(np.array(times["rollout"]) / np.array(times["mjx"])))
     return dict(mjx_1dev_compile_s=compile_1, mjx_1dev_run_s=med["mjx_1dev"], mjx_compile_s=max(first - med["mjx"], 0.0),
                 mjx_run_s=med["mjx"], rollout2_run_s=med["rollout"], ratio_mjx_vs_rollout2=ratio)
@@ -175,11 +181,7 @@ def bench_closed_loop(batch, steps, repeats, decimate=10, train_trials=3):
     fns = {"open": lambda: opened(m, tp, ks), "closed": lambda: closed(m, core, tp, ks, loop)}
     for fn in fns.values():
         jax.block_until_ready(fn())
-    times = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            times[k].append(_common.median_seconds(fn, 1))
-    med = {k: float(np.median(v)) for k, v in times.items()}
+    times, med = _interleaved(fns, repeats)
     ratio = float(np.median(np.array(times["open"]) / np.array(times["closed"])))
     sps = lambda sec: batch * steps / sec  # noqa: E731
     return dict(batch=batch, steps=steps, closed_compile_s=compile_closed, open_steps_per_s=sps(med["open"]),
