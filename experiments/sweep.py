@@ -563,14 +563,16 @@ def run_closed_loop(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathli
     rows = {}
     if path.exists() and _rows_verify(path, CLOSED_FIELDS, art.fingerprint, _closed_key):
         rows = {_closed_key(r): r for r in read_rows(path)[1]}
-    est = StepEstimator(cfg.hmm).fit(train, by_subject=True)
-    table = test.transitions()
     ls = [int(l_) for l_ in cfg.n_last if l_ <= cfg.hmm.states]
-    offline = est.estimate(table.prev, est.windows(test, table), kappa=np.asarray(cfg.kappa, np.float64),
-                           n_last=np.asarray(ls), subject=table.subject)  # [nL, nk, B]
     cells = [(k, l_) for l_ in ls for k in cfg.kappa]
+    order = {(s, float(k), l_, "halt"): i for i, (s, (k, l_)) in enumerate(itertools.product(cfg.sim.subjects, cells))}
     todo = [(k, l_) for k, l_ in cells if any((s, float(k), l_, "halt") not in rows for s in cfg.sim.subjects)]
     t0 = time.perf_counter()
+    if todo:  # a rerun with every row done trains nothing
+        est = StepEstimator(cfg.hmm).fit(train, by_subject=True)
+        table = test.transitions()
+        offline = est.estimate(table.prev, est.windows(test, table), kappa=np.asarray(cfg.kappa, np.float64),
+                               n_last=np.asarray(ls), subject=table.subject)  # [nL, nk, B]
     for kappa, l_ in tqdm(todo, desc="closed loop (kappa x L)", disable=not progress, leave=False):
         core = est.online_core(test.rate_hz, kappa=float(kappa), n_last=l_)
         ds = sim.simulate(list(cfg.sim.subjects), PAPER_SEQUENCES, cfg.sim.test_trials, key=key,
@@ -590,12 +592,14 @@ def run_closed_loop(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathli
                  "transitions": c["transitions"], "sequences": c["sequences"]}
             r["fingerprint"] = runs.row_fingerprint(art.fingerprint, _closed_key(r))
             rows[_closed_key(r)] = r
-        order = {(s, float(k), l2, "halt"): i for i, (s, (k, l2)) in enumerate(itertools.product(cfg.sim.subjects, cells))}
-        files.write_csv(path, sorted((r for k_, r in rows.items() if k_ in order), key=lambda r: order[_closed_key(r)]),
-                        CLOSED_FIELDS)
-    kept = [r for r in read_rows(path)[1]] if path.exists() else []
-    _closed_figure(cfg, out, kept)
+        files.write_csv(path, _in_order(rows, order), CLOSED_FIELDS)
+    _closed_figure(cfg, out, _in_order(rows, order))
     return {"cells": len(cells), "computed": len(todo), "seconds": time.perf_counter() - t0}
+
+
+def _in_order(rows: dict, order: dict) -> list[dict]:
+    """The rows of the current grid (keys in ``order``), in grid order."""
+    return sorted((r for k, r in rows.items() if k in order), key=lambda r: order[_closed_key(r)])
 
 
 def _closed_figure(cfg: SweepConfig, out: pathlib.Path, rows: list[dict]) -> None:
