@@ -13,11 +13,6 @@ import numpy as np
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def drop_own_folder_from_path() -> None:
-    """``benchmarks/sim.py`` would shadow the ``sim`` package: keep this folder off the path."""
-    sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
-
-
 def median_seconds(fn, repeats: int) -> float:
     """Median wall time of ``fn()`` over ``repeats`` calls, waiting for JAX results."""
     import jax

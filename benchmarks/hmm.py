@@ -32,9 +32,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import _common  # noqa: E402  (from this folder, before it leaves the path)
+import _common  # noqa: E402  (from this folder)
 
-_common.drop_own_folder_from_path()  # this file is benchmarks/hmm.py; benchmarks/sim.py would shadow sim
 
 from _common import median_seconds, write_json  # noqa: E402
 from danceestim import hmm  # noqa: E402

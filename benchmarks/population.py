@@ -30,16 +30,14 @@ from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes
 
 configure_xla(host_devices=os.cpu_count())
 
-import _common  # noqa: E402  (from this folder, before it leaves the path)
-
-_common.drop_own_folder_from_path()  # "import sim" must be the package, not benchmarks/sim.py
+import _common  # noqa: E402  (from this folder)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import sim  # noqa: E402
-from sim import rollout  # noqa: E402
+from danceestim import sim  # noqa: E402
+from danceestim.sim import rollout  # noqa: E402
 from danceestim import PAPER_SEQUENCES, hmm  # noqa: E402
 from danceestim.calculator import tails_for_windows  # noqa: E402
 

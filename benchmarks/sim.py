@@ -35,9 +35,7 @@ from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes
 
 configure_xla(host_devices=os.cpu_count())
 
-import _common  # noqa: E402  (from this folder, before it leaves the path)
-
-_common.drop_own_folder_from_path()  # this file is benchmarks/sim.py: "import sim" is the package
+import _common  # noqa: E402  (from this folder)
 
 import jax
 import jax.numpy as jnp
@@ -45,10 +43,10 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-import sim
+from danceestim import sim
 from danceestim import PAPER_SEQUENCES
-from sim import rollout as ro
-from sim.model import geometry, mj_model, mjx_model
+from danceestim.sim import rollout as ro
+from danceestim.sim.model import geometry, mj_model, mjx_model
 
 
 def _one_world():

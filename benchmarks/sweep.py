@@ -27,10 +27,9 @@ configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # as the CLI
 
 import _common  # noqa: E402  (from this folder, before it leaves the path)
 
-_common.drop_own_folder_from_path()  # benchmarks/sim.py would shadow the sim package
 
-from experiments import sweep  # noqa: E402
-from experiments.configs import apply_overrides, default_sweep_config  # noqa: E402
+from danceestim.experiments import sweep  # noqa: E402
+from danceestim.experiments.configs import apply_overrides, default_sweep_config  # noqa: E402
 
 
 GRIDS = {

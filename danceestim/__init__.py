@@ -4,7 +4,9 @@ Implements Takeda, Hirata and Kosuge (IEEE Trans. Ind. Electron., 2007): the Kno
 waltz steps and transition rules, the Feature Extractor, the Calculator (continuous
 left-to-right GMM-HMMs, :mod:`danceestim.hmm`) and the Evaluator (kappa / STOP).
 
-This package never imports mujoco; the simulator lives in the separate ``sim`` package.
+The library never imports mujoco: the simulator, ``danceestim.sim`` (the ``sim/`` folder), and
+the experiments, ``danceestim.experiments`` (``experiments/``), are subpackages that
+``import danceestim`` does not load.
 
 Importing it changes no global state (no environment variables, no JAX flags). Applications
 set XLA flags before JAX starts; the CLI, the benchmarks and the tests set two:

@@ -111,7 +111,7 @@ class _Interrupts:
 
 _INTERRUPTS = _Interrupts()
 
-# Run as a program (``python -m experiments.cli`` or the ``danceestim`` script): the handlers are
+# Run as a program (``python -m danceestim.experiments.cli`` or the ``danceestim`` script): the handlers are
 # in place before the heavy modules below import (a Ctrl-C then is one line too), and JAX gets
 # one host device per core before it starts. Imported by other code (the tests), the process's
 # own JAX set-up is left alone (it may have started already).
@@ -260,10 +260,10 @@ def _error(command: str, msg) -> None:
 def _saved_note(command: str, cfg, out, shard=None) -> str:
     try:
         if command == "paper":
-            from experiments import paper
+            from danceestim.experiments import paper
 
             return paper.saved_note(cfg, out)
-        from experiments import sweep
+        from danceestim.experiments import sweep
 
         return sweep.saved_note(cfg, out, shard)
     except Exception:  # never let the report of an interrupt fail
@@ -278,7 +278,7 @@ def main(argv=None) -> int:
         args.out = SWEEP_OUT if args.out is None else args.out  # with --shard: see _main
     if args.command == "demo":
         _compile_cache(args)
-        from experiments import demo
+        from danceestim.experiments import demo
 
         demo.main(["--out", args.out])
         return 0
@@ -311,7 +311,7 @@ def _compile_cache(args) -> None:
 def _main(args, resume: str) -> int:
     with _INTERRUPTS.deferred():
         _compile_cache(args)
-        from experiments import configs
+        from danceestim.experiments import configs
 
     if args.command == "sweep" and args.merge is not None:
         return _merge(args)
@@ -326,7 +326,7 @@ def _main(args, resume: str) -> int:
         return 2
     if args.command == "sweep" and args.shard is not None:
         with _INTERRUPTS.deferred():
-            from experiments import sweep
+            from danceestim.experiments import sweep
         try:
             args.shard_spec = sweep.Shard.parse(args.shard)
             sweep.share_of(cfg, args.shard_spec)  # no more shards than units of work
@@ -342,12 +342,12 @@ def _main(args, resume: str) -> int:
     try:
         if args.command == "paper":
             with _INTERRUPTS.deferred():
-                from experiments import paper
+                from danceestim.experiments import paper
             res = paper.run_paper(cfg, args.out, progress=progress, fresh=args.fresh)
             paper.print_summary(res)
         else:
             with _INTERRUPTS.deferred():
-                from experiments import sweep
+                from danceestim.experiments import sweep
             summary = sweep.run_sweep(cfg, args.out, progress=progress, fresh=args.fresh, shard=args.shard_spec)
             print(json.dumps(summary, indent=2))
     except (KeyboardInterrupt, _Terminated) as exc:
@@ -372,7 +372,7 @@ def _merge(args) -> int:
         _error("sweep", "--merge takes the config from the shards' config.json: drop --set and --seed")
         return 2
     with _INTERRUPTS.deferred():
-        from experiments import configs, sweep
+        from danceestim.experiments import configs, sweep
     folders = args.merge or sweep.find_shards(args.out)
     if not folders:
         _error("sweep", f"--merge: no shard folders given and none ({sweep.SHARD_FOLDERS}) in {args.out}")

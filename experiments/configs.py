@@ -15,7 +15,8 @@ import math
 import re
 import types
 import typing
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from danceestim.baselines import NNConfig
 from danceestim.estimator import EstimatorConfig
@@ -33,7 +34,7 @@ transition can be in both splits. The HMMs need V >= M on top (one window per co
 
 def sample_rate_hz(decimate: int) -> float:
     """Recording rate of the simulated F/T data: the physics rate over ``decimate``."""
-    from sim.model import mj_model
+    from danceestim.sim.model import mj_model
 
     return 1.0 / (float(mj_model().opt.timestep) * decimate)
 
@@ -44,7 +45,7 @@ def max_window_s() -> float:
     trial's tempo varies around the nominal one by a few bpm (``tempo_std`` <= 4), so half a
     measure leaves ample room; the first window of a dance must end after the dance starts,
     and a window never reaches more than half a step into the step before."""
-    import sim
+    from danceestim import sim
 
     return 0.5 * measure_duration(max(s.tempo_bpm for s in sim.SUBJECTS.values()))
 
@@ -132,7 +133,7 @@ class SimConfig:
     chunk_size: int = 256  # worlds per compiled MJX call (memory; batching changes float32 rounding)
 
     def validate(self) -> "SimConfig":
-        import sim
+        from danceestim import sim
 
         subs = _values("sim.subjects", self.subjects, lambda n, x: x if isinstance(x, str) else
                        _raise(f"{n} must be subject names, got {type(x).__name__} {x!r}"))

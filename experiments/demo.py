@@ -1,6 +1,6 @@
 """A small demo of the HMM engine on generated data: train 12 models at once, score windows.
 
-Run: ``python -m experiments.demo [--out results/demo]``. Writes ``demo.json``.
+Run: ``python -m danceestim.experiments.demo [--out results/demo]``. Writes ``demo.json``.
 """
 
 from __future__ import annotations

@@ -52,8 +52,8 @@ from danceestim.baselines import NeuralNetwork, NNConfig, ThresholdRules
 from danceestim.data import Dataset, Transitions
 from danceestim.estimator import StepEstimator
 from danceestim.metrics import confusion, format_table, summarize
-from experiments import figures, runs
-from experiments.configs import PaperConfig, to_dict
+from danceestim.experiments import figures, runs
+from danceestim.experiments.configs import PaperConfig, to_dict
 
 RESULTS_VERSION = 1
 METHOD_ORDER = ("hmm", "hmm_mmi", "nn", "rules")
@@ -238,10 +238,10 @@ def closed_loop(cfg: PaperConfig, methods: Methods, test: Dataset, *, progress: 
     ``{mode: {subject: {method: Tables I/II counts (metrics.summarize_closed_loop) plus the
     simulator's closed-loop summary (completion, detections, peak forces)}}}``.
     """
-    import sim
+    from danceestim import sim
     from danceestim.knowledge import PAPER_SEQUENCES
     from danceestim.metrics import summarize_closed_loop
-    from sim.rollout import closed_loop_summary
+    from danceestim.sim.rollout import closed_loop_summary
 
     _, key = jax.random.split(jax.random.key(cfg.seed))  # the test dances' key (simulate_split)
     subjects = list(cfg.sim.subjects)

@@ -29,7 +29,8 @@ import re
 import secrets
 import socket
 import time
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 from danceestim import files
 
@@ -482,7 +483,7 @@ def cached_dataset(out: pathlib.Path, art: Artefact, make):
 def cached_dances(out: pathlib.Path, art: Artefact, sim_cfg, n_trials: int, *, key, progress: bool):
     """Dances of ``sim_cfg``'s subjects, each paper sequence ``n_trials`` times, simulated with
     ``key`` (the one way both commands simulate), cached as ``out/<art.name>``."""
-    import sim
+    from danceestim import sim
     from danceestim.knowledge import PAPER_SEQUENCES
 
     return cached_dataset(out, art, lambda: sim.simulate(

@@ -61,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-import sim
+from danceestim import sim
 from danceestim import files, hmm
 from danceestim.calculator import tails_for_windows
 from danceestim.data import Dataset
@@ -69,9 +69,9 @@ from danceestim.estimator import StepEstimator, decide_grid, subject_positions, 
 from danceestim.features import windows_for
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import summarize
-from experiments import figures, runs
-from experiments.configs import GRID_KEYS, SweepConfig, default_sweep_config, to_dict
-from experiments.paper import fit_subject_nn
+from danceestim.experiments import figures, runs
+from danceestim.experiments.configs import GRID_KEYS, SweepConfig, default_sweep_config, to_dict
+from danceestim.experiments.paper import fit_subject_nn
 
 KIND = "sweep"
 FIELDS = ["subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective", "success", "stop",

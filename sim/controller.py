@@ -23,8 +23,8 @@ from types import ModuleType
 from jaxtyping import Float
 
 from danceestim.shapes import ArrayLike
-from sim._shapes import Scalar
-from sim.model import Geometry
+from danceestim.sim._shapes import Scalar
+from danceestim.sim.model import Geometry
 
 __all__ = [
     "ADMITTANCE_LIN", "ADMITTANCE_ROT", "TRACK_GAIN", "SENSOR_FILTER_TAU",

@@ -12,12 +12,12 @@ round-off (~1e-5 N) of one process on one device (a different compiled program).
 On CPU the processes' collectives go over TCP with gloo (``jax_cpu_collectives_implementation``,
 set here). Run it as (one line per process; here 2 processes on one machine)::
 
-    python -m sim.distributed --coordinator localhost:12345 --num-processes 2 --process-id 0 --out d.npz &
-    python -m sim.distributed --coordinator localhost:12345 --num-processes 2 --process-id 1
+    python -m danceestim.sim.distributed --coordinator localhost:12345 --num-processes 2 --process-id 0 --out d.npz &
+    python -m danceestim.sim.distributed --coordinator localhost:12345 --num-processes 2 --process-id 1
 
 or, in a script of your own::
 
-    import sim.distributed, sim
+    from danceestim import sim
     sim.distributed.initialize("host0:12345", num_processes=2, process_id=i)
     ds = sim.simulate(["A", "C"], PAPER_SEQUENCES, 15, key=jax.random.key(0))  # every process: all worlds
 
@@ -68,10 +68,10 @@ def shutdown() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m sim.distributed``: one process of a distributed simulation (without
+    """``python -m danceestim.sim.distributed``: one process of a distributed simulation (without
     ``--coordinator``, ``--num-processes`` and ``--process-id``: a plain single process); process
     0 (``--all-write``: every process, its index before the suffix) saves the Dataset."""
-    p = argparse.ArgumentParser(prog="python -m sim.distributed", description=main.__doc__)
+    p = argparse.ArgumentParser(prog="python -m danceestim.sim.distributed", description=main.__doc__)
     p.add_argument("--coordinator", default=None, help="host:port of process 0 (default: JAX_COORDINATOR_ADDRESS)")
     p.add_argument("--num-processes", type=int, default=None)
     p.add_argument("--process-id", type=int, default=None)
@@ -90,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if (a.coordinator, a.num_processes, a.process_id) != (None, None, None):
         initialize(a.coordinator, a.num_processes, a.process_id)
 
-    import sim
+    from danceestim import sim
     from danceestim import PAPER_SEQUENCES
 
     seqs = PAPER_SEQUENCES if a.sequences == "paper" else [s.split(",") for s in a.sequences.split(";")]

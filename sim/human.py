@@ -45,8 +45,8 @@ from danceestim.knowledge import (
 )
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int
-from sim._shapes import Scalar
-from sim.model import Geometry
+from danceestim.sim._shapes import Scalar
+from danceestim.sim.model import Geometry
 
 __all__ = [
     "Subject", "SUBJECTS", "sample_subjects", "TrialParams", "TrialNormals", "trial_normals",

@@ -8,15 +8,18 @@ upper body's centre of mass is) is read from the *compiled* model, as MJX's own 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import functools
 import importlib.resources
+import io
+import sys
 
 import mujoco
 import numpy as np
 
-__all__ = ["ASSET", "Geometry", "geometry", "ids", "mj_model", "for_mjx", "mjx_model"]
+__all__ = ["ASSET", "Geometry", "geometry", "ids", "mj_model", "for_mjx", "mjx_model", "mjx"]
 
 ASSET = "ms_dancer.xml"
 
@@ -24,9 +27,28 @@ _ON_AXIS_TOL = 1e-9  # m: "on the base's x axis" / "on the yaw axis", up to floa
 
 
 @functools.lru_cache(maxsize=None)
+def mjx():
+    """``mujoco.mjx``, imported once with its optional-backend probe kept out of the user's output.
+
+    Importing MJX probes for NVIDIA Warp (an optional GPU backend this simulator does not use)
+    and, where it is absent, *prints* ``Failed to import warp: No module named 'warp'`` to
+    stdout. That line is dropped; anything else the import prints still reaches stdout.
+    """
+    if "mujoco.mjx" in sys.modules:
+        return sys.modules["mujoco.mjx"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx as module
+    rest = [line for line in buf.getvalue().splitlines(keepends=True)
+            if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp"))]
+    sys.stdout.write("".join(rest))
+    return module
+
+
+@functools.lru_cache(maxsize=None)
 def mj_model() -> mujoco.MjModel:
     """The native model (cached; treat as read-only)."""
-    xml = importlib.resources.files("sim").joinpath("assets", ASSET).read_text()
+    xml = importlib.resources.files("danceestim.sim").joinpath("assets", ASSET).read_text()
     return mujoco.MjModel.from_xml_string(xml)
 
 
@@ -122,6 +144,4 @@ def for_mjx(model: mujoco.MjModel) -> mujoco.MjModel:
 @functools.lru_cache(maxsize=None)
 def mjx_model():
     """The packaged model on MJX (:func:`for_mjx` of :func:`mj_model`; cached)."""
-    from mujoco import mjx
-
-    return mjx.put_model(for_mjx(mj_model()))
+    return mjx().put_model(for_mjx(mj_model()))

@@ -41,9 +41,10 @@ from danceestim.knowledge import HOLD_DISTANCE, Decision, Step, candidate_table,
     follower_pose, step_pose
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int
-from sim import controller, human
-from sim._shapes import Scalar, WorldKeys
-from sim.model import Geometry, for_mjx, geometry, ids, mj_model, mjx_model
+from danceestim.sim import controller, human
+from danceestim.sim._shapes import Scalar, WorldKeys
+from danceestim.sim.model import Geometry, for_mjx, geometry, ids, mj_model, mjx_model
+from danceestim.sim.model import mjx as load_mjx
 
 __all__ = ["simulate", "WorldPlan", "plan_worlds", "run_worlds", "ClosedLoop", "ClosedOut", "run_closed_worlds",
            "closed_loop_summary", "ON_ERROR", "DETECT_FORCE_N", "DETECT_ARM_S"]
@@ -108,7 +109,7 @@ def _mjx_step(m, d):
     0). MJX's own code relies on implicit rank promotion, so it is traced with it allowed (our
     code around it is checked with it raised).
     """
-    from mujoco import mjx
+    mjx = load_mjx()
 
     if d._impl.efc_J.shape[0] or m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
         raise ValueError("the MJX step is built for models without constraint rows, integrated with Euler")
@@ -132,7 +133,7 @@ def _qacc_smooth(m, d):
 
 
 def _mjx_init(m, qpos3):
-    from mujoco import mjx
+    mjx = load_mjx()
 
     with jax.numpy_rank_promotion("allow"):
         d = mjx.make_data(m)
@@ -156,7 +157,7 @@ def _rollout_one(
     m, tp: human.TrialParams, noise_key: PRNGKeyArray, *, n_blocks: int, decimate: int, geom: Geometry
 ) -> Float[Array, "F D"]:
     """One world's recorded F/T (``F = n_blocks`` samples, noise added), in MJX."""
-    from mujoco import mjx
+    mjx = load_mjx()
 
     upper = ids()["upper"]
     dt = m.opt.timestep
@@ -349,7 +350,7 @@ def _rollout_one_closed(
     estimator's stream; boundaries and decisions happen between samples
     (:func:`_at_boundary`), recover mode's detection after each (:func:`_detect`).
     """
-    from mujoco import mjx
+    mjx = load_mjx()
 
     recover = on_error == "recover"
     upper = ids()["upper"]
@@ -512,7 +513,7 @@ def _process_mjx_model():
     """:func:`sim.model.mjx_model` on this process's first device (``mjx.put_model`` puts it on
     ``jax.devices()[0]``: under ``jax.distributed``, process 0's device, which the others cannot
     read)."""
-    from mujoco import mjx
+    mjx = load_mjx()
 
     return mjx.put_model(for_mjx(mj_model()), device=jax.local_devices()[0])
 

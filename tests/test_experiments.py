@@ -11,7 +11,7 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-from experiments import cli
+from danceestim.experiments import cli
 
 
 def _rows(path):

@@ -1,6 +1,6 @@
 """Runs that never mix old and new work, reject bad input before working, survive faults.
 
-The end-to-end tests run the CLI in subprocesses (``python -m experiments.cli``) on a minimal
+The end-to-end tests run the CLI in subprocesses (``python -m danceestim.experiments.cli``) on a minimal
 sweep, with a persistent JAX compilation cache (in pytest's cache folder) so that only the
 first process of a session pays the compiles. Every result is compared with one
 uninterrupted reference run (module fixture).
@@ -22,7 +22,7 @@ import time
 import numpy as np
 import pytest
 
-from experiments import cli, configs, paper, runs, sweep
+from danceestim.experiments import cli, configs, paper, runs, sweep
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
@@ -48,7 +48,7 @@ def env(request, tmp_path_factory):
 
 
 def _cmd(args):
-    return [sys.executable, "-m", "experiments.cli", *map(str, args)]
+    return [sys.executable, "-m", "danceestim.experiments.cli", *map(str, args)]
 
 
 def _run(env, args) -> subprocess.CompletedProcess:

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-import sim
+from danceestim import sim
 from danceestim import Step
 from danceestim.data import Dataset
 from danceestim.features import extract_windows
 from danceestim.knowledge import measure_duration, sequence_start_poses
-from sim import controller, human, rollout
-from sim.model import ASSET, Geometry, for_mjx, geometry, ids, mj_model, mjx_model
+from danceestim.sim import controller, human, rollout
+from danceestim.sim.model import ASSET, Geometry, for_mjx, geometry, ids, mj_model, mjx_model
 
 # MJX runs in float32, native MuJoCo in float64: on a ~300 N signal (the upper body's weight
 # in Fz) float32 round-off accumulated over thousands of steps gave ~1e-3 N here; 2e-2 leaves
@@ -181,7 +181,7 @@ def test_dataset_save_load_round_trip(tmp_path):
 
 
 def _edited_mjcf(**edits: tuple[str, str]) -> str:
-    xml = importlib.resources.files("sim").joinpath("assets", ASSET).read_text()
+    xml = importlib.resources.files("danceestim.sim").joinpath("assets", ASSET).read_text()
     for old, new in edits.values():
         assert xml.count(old) == 1, old
         xml = xml.replace(old, new)
@@ -302,3 +302,15 @@ def test_plan_is_the_per_world_draw(subjects, sequences, n_trials, key):
     one = human.draw_trial(k_trial, s, seq, k_max)  # the single-world entry point draws the same
     for f in human.TrialParams._fields:
         np.testing.assert_array_equal(np.asarray(getattr(one, f)), getattr(want, f), err_msg=f)
+
+
+def test_importing_mjx_prints_nothing():
+    """MJX's probe for the optional Warp backend prints a line to stdout when Warp is absent;
+    the simulator keeps it out of the user's output (an MJX simulation prints nothing)."""
+    import subprocess
+    import sys
+
+    code = "from danceestim.sim.model import mjx, mjx_model\nmjx(); mjx_model()\n"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == "", out.stdout

@@ -7,14 +7,14 @@ import jax
 import numpy as np
 import pytest
 
-import sim
+from danceestim import sim
 from danceestim import PAPER_SEQUENCES, Step
 from danceestim.baselines import NeuralNetwork
 from danceestim.data import Dataset
 from danceestim.errors import FormatError
 from danceestim.estimator import StepEstimator
 from danceestim.knowledge import candidate_table, transition_index
-from sim import rollout
+from danceestim.sim import rollout
 
 SEQS = list(PAPER_SEQUENCES.values())  # all 12 transitions: what the estimators train on
 SUBJECTS = ["A", "C"]

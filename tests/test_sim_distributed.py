@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-import sim
+from danceestim import sim
 from danceestim.data import Dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -41,7 +41,7 @@ def _env(devices: int) -> dict:
 
 
 def _cli(out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "sim.distributed", "--subjects", ",".join(SUBJECTS),
+    return [sys.executable, "-m", "danceestim.sim.distributed", "--subjects", ",".join(SUBJECTS),
             "--sequences", ";".join(",".join(s) for s in SEQUENCES), "--trials", str(TRIALS), "--seed", str(SEED),
             "--chunk-size", str(CHUNK), "--out", str(out), *extra]
 

@@ -14,7 +14,7 @@ import shutil
 import pytest
 
 from danceestim import files
-from experiments import cli, configs, runs, sweep
+from danceestim.experiments import cli, configs, runs, sweep
 
 TINY = ["--set", "sim.subjects=A,C", "--set", "sim.train_trials=2", "--set", "sim.test_trials=1", "--set", "sim.chunk_size=2",
         "--set", "hmm.n_iter=2", "--set", "kappa=1,2", "--set", "n_last=1,2", "--set", "n_mix=1,2",
