@@ -38,7 +38,7 @@ from jax.scipy.special import logsumexp
 from danceestim import files
 from danceestim.errors import FormatError, MissingFileError
 from danceestim.evaluator import check_kappa, check_l, decide as evaluator_decide
-from danceestim.features import segment_edges
+from danceestim.features import segment_edges, segment_weights
 from danceestim.hmm import _kernels
 from danceestim.hmm._stats import lse_leading
 from danceestim.hmm.emissions import component_log_probs, prepare
@@ -75,22 +75,25 @@ class OnlineSpec:
 
     Attributes:
         rate_hz: the stream's sample rate.
-        edges: ``T + 1`` segment edges in samples from the window start (as ``features``).
+        edges: ``T + 1`` segment edges in samples from the window start, floats (as
+            ``features.segment_edges``: fractional where ``t_effective * rate`` is not a
+            multiple of T, the last one the window length ``L``, possibly fractional too).
         lag: samples between the window's end and the newest sample (``-offset * rate``).
     """
 
     rate_hz: float
-    edges: tuple[int, ...]
+    edges: tuple[float, ...]
     lag: int = 0
 
     @property
     def window(self) -> int:
-        return self.edges[-1]
+        """``W = ceil(L)``: the samples the window's segment weights touch."""
+        return int(np.ceil(self.edges[-1]))
 
     @property
     def length(self) -> int:
         """Ring buffer length: the window plus the lag."""
-        return self.edges[-1] + self.lag
+        return self.window + self.lag
 
     @property
     def n_segments(self) -> int:
@@ -111,7 +114,7 @@ def online_spec(config, rate_hz: float) -> OnlineSpec:
             f"offset={config.offset} s puts the window's end {shift} samples after the boundary: "
             "an online estimator cannot look ahead (use offset <= 0)"
         )
-    return OnlineSpec(float(rate_hz), tuple(int(e) for e in edges), -shift)
+    return OnlineSpec(float(rate_hz), tuple(float(e) for e in edges), -shift)
 
 
 @jax.tree_util.register_dataclass
@@ -240,7 +243,7 @@ def hmm_core(params, subjects, spec: OnlineSpec, *, kappa: float, n_last: int) -
 def nn_core(state, rate_hz: float, t_instant: float) -> OnlineCore:
     """The :class:`OnlineCore` of a fitted NN baseline (``NNState``): its input is the mean of
     the last ``t_instant`` seconds, the same as ``features.extract_instant``."""
-    spec = OnlineSpec(float(rate_hz), tuple(int(e) for e in segment_edges(t_instant, 1, rate_hz)), 0)
+    spec = OnlineSpec(float(rate_hz), tuple(float(e) for e in segment_edges(t_instant, 1, rate_hz)), 0)
     return OnlineCore(state, None, jnp.log(jnp.asarray(state.kappa, jnp.float32)), jnp.asarray(1, jnp.int32), spec, "nn")
 
 
@@ -363,11 +366,10 @@ class OnlineEstimator:
 
 
 def _segment_weights(spec: OnlineSpec) -> np.ndarray:
-    """``[T, W]``: ``1 / n_k`` on the samples of segment ``k`` (segment means as one matmul)."""
-    edges = np.asarray(spec.edges)
-    w = np.arange(spec.window)[None, :]
-    member = (w >= edges[:-1, None]) & (w < edges[1:, None])
-    return member / np.diff(edges)[:, None]
+    """``[T, W]``: the Feature Extractor's equal-time segment means as one matmul on the
+    window's samples (``features.segment_weights``: a sample cut by a segment edge counts with
+    the part of its period in each segment; ``1 / n_k`` where the edges are whole samples)."""
+    return segment_weights(np.asarray(spec.edges, np.float64))
 
 
 def export_decider(core: OnlineCore, path, *, subject: int | None = None, n_features: int = 6) -> None:

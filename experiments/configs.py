@@ -20,6 +20,7 @@ from typing import Any
 
 from danceestim.baselines import NNConfig
 from danceestim.estimator import EstimatorConfig
+from danceestim.features import window_samples
 from danceestim.knowledge import measure_duration
 
 __all__ = ["SimConfig", "RulesConfig", "PaperConfig", "SweepConfig", "default_config", "default_sweep_config",
@@ -107,20 +108,22 @@ def _values(name: str, v, check: Callable[[str, Any], Any], *, allow_empty: bool
 
 def _check_window(te_key: str, t_effective: float, offset: float, t_key: str, n_segments: int, rate: float) -> None:
     """A window of ``t_effective`` s ending ``offset`` s after a boundary fits every step and
-    holds at least one sample per segment (the Feature Extractor's requirement)."""
+    spans at least one sample period per segment (the Feature Extractor's requirement,
+    ``features.segment_edges``: ``t_effective * rate >= n_segments``, fractional samples allowed)."""
     limit = max_window_s()
     if t_effective + abs(offset) > limit + 1e-9:
         with_offset = f" + |hmm.offset| = {t_effective + abs(offset):g} s" if offset else ""
         raise ValueError(f"{te_key} = {t_effective:g} s{with_offset} is longer than {limit:g} s, half a waltz measure "
                          f"at the subjects' tempo: the windows would not fit the steps")
-    samples = int(round(t_effective * rate))
+    samples = window_samples(t_effective, rate)
     if samples < n_segments:
-        raise ValueError(f"{te_key} = {t_effective:g} s is {samples} samples at {rate:g} Hz, fewer than "
-                         f"{t_key} = {n_segments}: every segment needs a sample (longer windows or a lower sim.decimate)")
+        raise ValueError(f"{te_key} = {t_effective:g} s is {samples:.15g} samples at {rate:g} Hz, fewer than "
+                         f"{t_key} = {n_segments}: every segment needs a sample period (longer windows or a lower "
+                         f"sim.decimate)")
 
 
 def _check_instant(name: str, t_instant: float, rate: float) -> None:
-    if int(round(t_instant * rate)) < 1:
+    if window_samples(t_instant, rate) < 1:
         raise ValueError(f"{name} = {t_instant:g} s is shorter than one sample at {rate:g} Hz")
 
 

@@ -69,10 +69,12 @@ def test_feature_extractor_against_loop(rng):
     for b, (r, e) in enumerate(zip(rollout, boundary)):
         end = e + 2
         start = end - 37
-        edges = np.round(np.linspace(0, 37, 8)).astype(int)
-        for t in range(7):
-            seg = forces[r, start + edges[t]: start + edges[t + 1]]
-            np.testing.assert_allclose(got[b, t], seg.mean(0), rtol=1e-5, atol=1e-5)
+        for t in range(7):  # equal time segments of 37/7 samples; sample i covers [i, i + 1)
+            lo, hi = start + 37 * t / 7, start + 37 * (t + 1) / 7
+            i = np.arange(int(np.floor(lo)), int(np.ceil(hi)))
+            part = np.minimum(i + 1, hi) - np.maximum(i, lo)  # the part of each sample in the segment
+            want = (part[:, None] * forces[r, i]).sum(0) / (hi - lo)
+            np.testing.assert_allclose(got[b, t], want, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="does not fit"):
         extract_windows(forces, np.array([500] * 3), np.array([0]), np.array([10]), t_effective=0.37, n_segments=7, rate_hz=RATE)
     with pytest.raises(ValueError, match="window too short"):
