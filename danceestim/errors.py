@@ -25,3 +25,6 @@ class MissingFileError(FormatError, FileNotFoundError):
     def __init__(self, message: str, path=None):
         super().__init__(message)
         self.filename = None if path is None else str(path)
+
+    def __str__(self) -> str:  # the message (OSError's "[Errno None] None: 'path'" would hide it)
+        return str(self.args[0]) if self.args else ""
