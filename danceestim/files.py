@@ -19,7 +19,8 @@ import secrets
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import IO, Any
 
-__all__ = ["atomic_open", "write_text", "write_bytes", "write_json", "write_csv", "fsync_dir"]
+__all__ = ["atomic_open", "write_text", "write_bytes", "write_json", "write_csv", "write_parquet", "typed_columns",
+           "fsync_dir"]
 
 
 def fsync_dir(folder: os.PathLike | str) -> None:
@@ -94,3 +95,56 @@ def write_csv(path, rows: Iterable[Mapping[str, Any]], fieldnames: Sequence[str]
     w.writeheader()
     w.writerows(rows)
     write_text(path, buf.getvalue())
+
+
+def _typed(name: str, values: list) -> list:
+    """One column's values as one Python type: bool, int, float (None where empty) or str.
+
+    Values may be native (the rows of a computation) or strings (rows read back from a CSV):
+    ``"True"/"False"`` is bool, integer text is int, other number text (``nan`` and ``inf``
+    too) is float, and a column with any other text stays str. Empty or None entries are
+    missing (None) in bool, int and float columns."""
+    present = [v for v in values if v is not None and v != ""]
+
+    def parse(kind, v):
+        if isinstance(v, str):
+            if kind is bool:
+                return {"True": True, "False": False}[v]
+            return kind(v)
+        if kind is bool and not isinstance(v, (bool,)):
+            raise TypeError(v)
+        if kind is int and (isinstance(v, bool) or not float(v).is_integer() or isinstance(v, float)):
+            raise TypeError(v)
+        return kind(v)
+
+    for kind in (bool, int, float):
+        try:
+            return [None if v is None or v == "" else parse(kind, v) for v in values] if present else [None] * len(values)
+        except (KeyError, ValueError, TypeError, OverflowError):
+            continue
+    return [None if v is None else str(v) for v in values]
+
+
+def typed_columns(rows: Iterable[Mapping[str, Any]], fieldnames: Sequence[str] | None = None) -> dict[str, list]:
+    """Rows (dicts) as columns, each of one type (:func:`write_parquet`'s input); ``fieldnames``
+    default to the first row's keys."""
+    rows = list(rows)
+    if fieldnames is None:
+        if not rows:
+            raise ValueError("no rows and no fieldnames")
+        fieldnames = list(rows[0])
+    return {f: _typed(f, [r.get(f) for r in rows]) for f in fieldnames}
+
+
+def write_parquet(path, rows: Iterable[Mapping[str, Any]], fieldnames: Sequence[str] | None = None) -> None:
+    """A whole Parquet file (one row a record, typed columns: :func:`typed_columns`), written
+    crash-safe like every other file. Needs pyarrow (``pip install "danceestim[parquet]"``)."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError as exc:
+        raise ImportError('writing Parquet needs pyarrow: pip install "danceestim[parquet]"') from exc
+    table = pa.table(typed_columns(rows, fieldnames))
+    buf = pa.BufferOutputStream()
+    pq.write_table(table, buf)
+    write_bytes(path, buf.getvalue().to_pybytes())

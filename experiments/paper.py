@@ -62,8 +62,9 @@ TABLE1 = ("success", "stop", "mistake", "transitions")
 TABLE2 = ("rate_method1", "rate_method2", "sequences", "successful_sequences")
 TABLE1_TITLE = "Table I: estimates per subject and method"
 TABLE2_TITLE = "Table II: success rates [%] (method 1: transitions, method 2: sequences)"
+RESULT_CSVS = ("table1.csv", "table2.csv", "closed_loop_*.csv")  # each with a Parquet copy (runs.write_parquet_copies)
 RESULT_FILES = ("table1.csv", "table1.md", "table2.csv", "table2.md", "results.json", "fig11_*.png", "fig12_13_fy.png",
-                "closed_loop_*.csv", "closed_loop_*.md")
+                "closed_loop_*.csv", "closed_loop_*.md") + runs.parquet_names(RESULT_CSVS)
 OUTPUTS = ("train.npz", "test.npz", "config.json") + RESULT_FILES
 """Every file a paper run writes (``--fresh`` deletes these and nothing else)."""
 
@@ -111,6 +112,7 @@ def fit_subject_nn(config: NNConfig, train: Dataset, subject: int) -> NeuralNetw
 def _prepare(cfg: PaperConfig, folder: pathlib.Path, display: str, fresh: bool) -> dict:
     arts = artefacts(cfg)
     runs.claim_folder(folder, KIND, OUTPUTS, arts.values(), display=display, fresh=fresh, verify=_verifiers())
+    runs.drop_parquet_copies(folder, RESULT_CSVS)
     runs.record_run(folder, KIND, arts.values(), to_dict(cfg))
     return arts
 
@@ -171,12 +173,13 @@ def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dic
         figs = write_figures(out, test, decisions)
         if closed is not None:
             write_closed_loop_tables(out, closed, results)
+        parquet = runs.write_parquet_copies(out, RESULT_CSVS)
     stages.close()
     nn_selected = {name: {"width": nn.width, "learning_rate": nn.learning_rate, "val_loss": nn.val_loss}
                    for name, nn in zip(train.subject_names, methods.nn)}
     res = {"version": RESULTS_VERSION, "config": to_dict(cfg), "seeds": seeds, "results": results,
            "confusion": conf, "nn_selected": nn_selected, "timings_s": stages.timings, "figures": figs,
-           "compiles": compiles.so_far(), "fingerprint": arts["results"].fingerprint}
+           "compiles": compiles.so_far(), "fingerprint": arts["results"].fingerprint, "parquet": parquet}
     if closed is not None:
         res["closed_loop"] = closed
     files.write_json(out / "results.json", res)

@@ -433,6 +433,49 @@ def run_in_folder(cfg, out, prepare, work, *, progress: bool, fresh: bool):
         return work(cfg, folder, arts, progress)
 
 
+# ---------------------------------------------------------------------------- Parquet copies
+PARQUET_NOTE = 'Parquet copies of the CSV results skipped (pyarrow not installed: pip install "danceestim[parquet]")'
+
+
+def parquet_names(csv_names: Iterable[str]) -> tuple[str, ...]:
+    """The Parquet copy of each result CSV (``cells.csv`` -> ``cells.parquet``; patterns too)."""
+    return tuple(n[: -len(".csv")] + ".parquet" for n in csv_names)
+
+
+def drop_parquet_copies(folder: pathlib.Path, csv_names: Iterable[str]) -> None:
+    """Before a run works in ``folder``: remove the Parquet copies a finished run left, so a
+    Parquet file only ever stands beside the finished CSV it copies (the run writes them
+    again when it completes: :func:`write_parquet_copies`)."""
+    for p in matching(folder, parquet_names(csv_names)):
+        p.unlink()
+
+
+def write_parquet_copies(folder: pathlib.Path, csv_names: Iterable[str]) -> list[str]:
+    """Beside every result CSV in ``folder`` matching ``csv_names``, the same table as Parquet
+    (tidy: one row a row of the CSV, typed columns -- ints, floats, bools, strings -- for
+    pandas, polars, DuckDB or Arrow). Returns the names written; prints :data:`PARQUET_NOTE`
+    and writes none without pyarrow (an optional dependency)."""
+    import csv
+    import importlib.util
+
+    paths = [p for p in matching(folder, csv_names) if p.suffix == ".csv"]
+    if not paths:
+        return []
+    if importlib.util.find_spec("pyarrow") is None:
+        print(PARQUET_NOTE)
+        return []
+    written = []
+    for p in paths:
+        with open(p, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            rows = list(reader)
+            fields = list(reader.fieldnames or [])
+        if fields:
+            files.write_parquet(p.with_suffix(".parquet"), rows, fields)
+            written.append(p.with_suffix(".parquet").name)
+    return written
+
+
 # ---------------------------------------------------------------------------- cached datasets
 DANCE_KEYS = ("seed", "sim.subjects", "sim.decimate", "sim.chunk_size")
 """What determines simulated dances besides their trial count (``chunk_size`` too: batching

@@ -14,7 +14,8 @@ How the grid is computed (few compiled programs, one scoring pass per trained gr
   programs and as many scoring and decision programs in all. With ``n_states`` given, T stays at
   ``hmm.n_segments`` and each N is a group, initialised by ``init_left_to_right``.
 
-Results are one tidy CSV (``cells.csv``), one row per (subject, kappa, L, M, N, T_effective),
+Results are one tidy CSV (``cells.csv``, and a typed Parquet copy ``cells.parquet`` beside it when
+a run completes, where pyarrow is installed), one row per (subject, kappa, L, M, N, T_effective),
 appended group by group with flush + fsync as groups finish. On restart the finished cells
 are read back and skipped; a group is only recomputed for its missing cells, which are then
 the only rows written: no cell is lost or written twice. Simulated data are cached in the
@@ -79,9 +80,10 @@ FIELDS = ["subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_ef
 KEY_FIELDS = ("subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective")
 CELL_FIELDS = FIELDS + ["fingerprint"]  # the row's fingerprint: its run's results + its coordinates
 FIGURES = ("heat_kappa_L_*.png", "heat_M_N_*.png", "tradeoff_stop_mistake.png")
+RESULT_CSVS = ("cells.csv", "nn_tradeoff.csv", "population.csv", "closed_loop.csv")  # each with a Parquet copy
 OUTPUTS = ("train.npz", "test.npz", "cells.csv", "nn_tradeoff.csv", "population.csv", "skill.png", "closed_loop.csv",
            "closed_loop.png", "summary.json",
-           "config.json") + FIGURES
+           "config.json") + FIGURES + runs.parquet_names(RESULT_CSVS)
 """Every file a sweep writes (``--fresh`` deletes these and nothing else)."""
 
 
@@ -386,6 +388,7 @@ def _prepare(cfg: SweepConfig, folder: pathlib.Path, display: str, fresh: bool, 
     run (``run.json`` with the shard, ``config.json``)."""
     arts = artefacts(cfg, shard)
     rec = runs.claim_folder(folder, KIND, OUTPUTS, arts.values(), display=display, fresh=fresh, verify=_verifiers(cfg))
+    runs.drop_parquet_copies(folder, RESULT_CSVS)
     keys = set(grid_keys(cfg, groups=share_of(cfg, shard).groups))
     cells_path = folder / "cells.csv"
     if cells_path.exists():
@@ -440,6 +443,7 @@ def _run(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: bool, *, sha
                                                  progress=progress)
     if shard is None:  # a shard's figures would show its part only: the merge draws them
         make_sweep_figures(cfg, out)
+    summary["parquet"] = runs.write_parquet_copies(out, RESULT_CSVS)
     summary["compiles"] = compiles.so_far()
     summary["total_s"] = time.perf_counter() - t_start
     files.write_json(out / "summary.json", summary)
@@ -982,6 +986,7 @@ def _write_merged(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: boo
         files.write_csv(out / "population.csv", pop, POPULATION_FIELDS)
         summary["population"] = _skill_figure(out, pop)
     make_sweep_figures(cfg, out)
+    summary["parquet"] = runs.write_parquet_copies(out, RESULT_CSVS)
     summary["total_s"] = time.perf_counter() - t_start
     files.write_json(out / "summary.json", summary)
     return summary

@@ -69,3 +69,31 @@ def brute_force_counts(pi, a, w, mu, cov, x):
         for t in range(len(x) - 1):
             counts[path[t], path[t + 1]] += p
     return counts / total
+
+
+def assert_parquet_copies(folder, names):
+    """Each ``<name>.csv`` in ``folder`` has a ``<name>.parquet`` beside it holding the same table:
+    the same columns in the same order, one row a CSV row, numbers typed (not text)."""
+    import csv
+    import pathlib
+
+    import pyarrow.parquet as pq
+
+    folder = pathlib.Path(folder)
+    for name in names:
+        with open(folder / f"{name}.csv", newline="") as fh:
+            reader = csv.DictReader(fh)
+            rows = list(reader)
+        table = pq.read_table(folder / f"{name}.parquet")
+        assert table.column_names == reader.fieldnames, name
+        assert table.num_rows == len(rows), name
+        cols = table.to_pydict()
+        for f in reader.fieldnames:
+            for got, text in zip(cols[f], (r[f] for r in rows)):
+                if text == "":
+                    assert got is None, (name, f)
+                elif isinstance(got, str):
+                    assert got == text, (name, f)
+                else:  # typed: the number (or bool) the CSV text spells
+                    assert not isinstance(got, str) and (str(got) == text or float(got) == float(text)), (name, f, got, text)
+        assert any(not isinstance(v, str) for f in cols for v in cols[f] if v is not None), f"{name}: no typed column"

@@ -12,6 +12,7 @@ import pytest
 from nbclient import NotebookClient
 
 from danceestim.experiments import cli
+from helpers import assert_parquet_copies
 
 
 def _rows(path):
@@ -44,6 +45,8 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
     for f in ["table1.csv", "table1.md", "table2.csv", "table2.md", "config.json", "fig11_A.png", "fig11_C.png", "fig12_13_fy.png"]:
         assert (out / f).stat().st_size > 0, f
     assert len(_rows(out / "table1.csv")) == 8
+    assert_parquet_copies(out, ["table1", "table2", "closed_loop_halt"])  # the CSV results, also as Parquet
+    assert sorted(res["parquet"]) == ["closed_loop_halt.parquet", "table1.parquet", "table2.parquet"]
     printed = capsys.readouterr().out
     assert "Table II" in printed
     config = json.loads((out / "config.json").read_text())  # one value of the fine-tuning's steps
@@ -108,6 +111,7 @@ def test_sweep_resumes_without_loss_or_duplicates(tmp_path):
     assert (summary["cells_reused"], summary["cells_computed"]) == (8, 8)
     for f in ["heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"]:
         assert (out / f).exists()
+    assert_parquet_copies(out, ["cells", "nn_tradeoff"])  # rewritten from the final CSVs
 
 
 @pytest.mark.slow

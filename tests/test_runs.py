@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from danceestim.experiments import cli, configs, paper, runs, sweep
+from helpers import assert_parquet_copies
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
@@ -101,6 +102,7 @@ def _assert_same_results(out: pathlib.Path, ref: pathlib.Path) -> None:
     assert json.loads((out / "config.json").read_text()) == json.loads((ref / "config.json").read_text())
     assert not (out / runs.LOCK_NAME).exists()
     assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+    assert_parquet_copies(out, ["cells", "nn_tradeoff"])  # written again from the resumed run's final CSVs
 
 
 # ---------------------------------------------------------------------------- faults

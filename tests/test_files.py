@@ -1,0 +1,70 @@
+"""danceestim.files: typed columns and the crash-safe Parquet writer; runs' Parquet copies."""
+
+import pathlib
+
+import pytest
+
+from danceestim import files
+from danceestim.experiments import runs
+
+pq = pytest.importorskip("pyarrow.parquet")
+
+
+def test_typed_columns_from_csv_text_and_native_values():
+    rows = [{"s": "A", "i": "1", "f": "0.5", "b": "True", "e": "", "mix": "1"},
+            {"s": "C", "i": "-2", "f": "nan", "b": "False", "e": "", "mix": "x"}]
+    cols = files.typed_columns(rows)
+    assert cols["s"] == ["A", "C"] and cols["i"] == [1, -2] and cols["b"] == [True, False]
+    assert cols["f"][0] == 0.5 and cols["f"][1] != cols["f"][1]  # nan stays a float
+    assert cols["e"] == [None, None] and cols["mix"] == ["1", "x"]  # any non-number text: a str column
+    native = files.typed_columns([{"n": 1, "x": 2.0, "m": None}, {"n": 3, "x": 1.5, "m": 4}])
+    assert native == {"n": [1, 3], "x": [2.0, 1.5], "m": [None, 4]}
+    assert files.typed_columns([{"x": 1.0}, {"x": 2}])["x"] == [1.0, 2.0]  # ints among floats: floats
+    with pytest.raises(ValueError, match="no rows and no fieldnames"):
+        files.typed_columns([])
+
+
+def test_write_parquet_round_trip_and_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "t.parquet"
+    files.write_parquet(path, [{"a": "1", "b": "x"}, {"a": "2", "b": "y"}])
+    t = pq.read_table(path)
+    assert t.to_pydict() == {"a": [1, 2], "b": ["x", "y"]} and str(t.schema.field("a").type) == "int64"
+    before = path.read_bytes()
+
+    def fail(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(pq, "write_table", fail)
+    with pytest.raises(OSError, match="disk full"):
+        files.write_parquet(path, [{"a": 3}])
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["t.parquet"]
+
+
+def test_parquet_copies_beside_each_csv(tmp_path):
+    files.write_csv(tmp_path / "cells.csv", [{"k": 1, "rate": 87.5}, {"k": 2, "rate": ""}])
+    files.write_csv(tmp_path / "other.csv", [{"z": 1}])
+    assert runs.write_parquet_copies(tmp_path, ("cells.csv", "closed_loop_*.csv")) == ["cells.parquet"]
+    assert pq.read_table(tmp_path / "cells.parquet").to_pydict() == {"k": [1, 2], "rate": [87.5, None]}
+    assert not (tmp_path / "other.parquet").exists()
+    runs.drop_parquet_copies(tmp_path, ("cells.csv",))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cells.csv", "other.csv"]
+    assert runs.parquet_names(("cells.csv", "closed_loop_*.csv")) == ("cells.parquet", "closed_loop_*.parquet")
+
+
+def test_parquet_copies_without_pyarrow_print_a_note(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    files.write_csv(tmp_path / "cells.csv", [{"k": 1}])
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "pyarrow" else real(name, *a))
+    assert runs.write_parquet_copies(tmp_path, ("cells.csv",)) == []
+    assert "pip install \"danceestim[parquet]\"" in capsys.readouterr().out
+    assert not list(pathlib.Path(tmp_path).glob("*.parquet"))
+
+
+def test_missing_file_error_prints_its_message():
+    from danceestim.errors import FormatError, MissingFileError
+
+    e = MissingFileError("no dataset file at x.npz", "x.npz")
+    assert str(e) == "no dataset file at x.npz" and e.filename == "x.npz"
+    assert isinstance(e, FormatError) and isinstance(e, FileNotFoundError)
