@@ -1,0 +1,683 @@
+"""The data commands: ``danceestim simulate``, ``danceestim fit`` and ``danceestim evaluate``.
+
+* :func:`simulate`: simulated dances for other tools, as ``danceestim paper`` simulates them
+  (the default subjects, each paper sequence ``sim.train_trials`` times with the training key,
+  or ``sim.test_trials`` times with the test key: ``split``), written in any format of
+  :mod:`danceestim.io` (npz, ROS bags, Parquet, CSV).
+* :func:`fit`: the HMM Step Estimator (:class:`danceestim.estimator.StepEstimator`) trained on
+  recordings in any format :func:`danceestim.io.read_dataset` reads, pooled over the subjects
+  or one model set per subject; saved with ``StepEstimator.save`` plus a small sidecar
+  ``<model>.json`` (:data:`SIDECAR_SUFFIX`: the subject names, the recording rate and the
+  model file's digest -- the estimator file stores subject ids only).
+* :func:`evaluate`: a saved model on recordings: Tables I and II per subject and per step
+  sequence (``danceestim.metrics.summarize``), the Fig. 11 outcome grid per subject, CSV +
+  Markdown tables and ``results.json``.
+
+Subjects of a per-subject model are matched by name (the sidecar's names); a subject of the
+data the model has no models for is an error, never a silent fallback: a per-subject model file
+holds no pooled models, and scoring one leader's dances against another's models would report
+another person's numbers. Fit a pooled model (no ``--by-subject``) for leaders it has not seen.
+Without the sidecar (a model saved by library code) a per-subject model's ids are taken as
+positions in the data's subject list, with a warning.
+
+Every error is a one-line ``ValueError`` (the CLI prints it and exits with status 2).
+"""
+
+from __future__ import annotations
+
+import ast
+import contextlib
+import dataclasses
+import hashlib
+import inspect
+import io as _stdio
+import json
+import pathlib
+import sys
+import textwrap
+import time
+import tokenize
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from danceestim.estimator import EstimatorConfig
+from danceestim.experiments import configs
+from danceestim.experiments.configs import SimConfig
+
+__all__ = ["FORMATS", "SPLITS", "SimulateConfig", "FitConfig", "default_simulate_config", "default_fit_config",
+           "config_keys", "format_keys", "simulate", "read_data", "fit", "fit_line", "evaluate", "sequence_names",
+           "sequence_grid_figure", "read_sidecar", "sidecar_path", "saved_note", "print_evaluation",
+           "EVALUATE_OUTPUTS", "SIDECAR_SUFFIX"]
+
+FORMATS = ("npz", "rosbag", "parquet", "csv")
+"""The formats of :func:`danceestim.io.write_dataset` (npz: one file; the others: a folder)."""
+SPLITS = ("train", "test")
+SIDECAR_SUFFIX = ".json"
+SIDECAR_VERSION = 1
+RESULTS_VERSION = 1
+EVALUATE_KIND = "evaluate"
+EVALUATE_RESULTS = ("table1.csv", "table1.md", "table2.csv", "table2.md", "results.json", "fig11_*.png")
+TABLE_CSVS = ("table1.csv", "table2.csv")
+EVALUATE_OUTPUTS = EVALUATE_RESULTS + tuple(n[: -len(".csv")] + ".parquet" for n in TABLE_CSVS)  # runs.parquet_names
+"""Every file ``danceestim evaluate`` writes in its folder (besides ``run.json``)."""
+TABLE1_COLUMNS = ("subject", "sequence", "success", "stop", "mistake", "transitions", "stop_rate", "mistake_rate")
+TABLE2_COLUMNS = ("subject", "sequence", "rate_method1", "rate_method2", "sequences", "successful_sequences")
+ALL = "all"  # the row over every sequence (of a subject) or every subject
+
+
+# ---------------------------------------------------------------------------- configs
+@dataclasses.dataclass(frozen=True)
+class SimulateConfig:
+    """What ``danceestim simulate`` simulates: ``danceestim paper``'s dances of one split."""
+
+    seed: int = configs.PaperConfig.seed
+    """The paper run's seed: its key splits into the training and the test dances' keys."""
+    split: str = "train"
+    """Which dances: "train" (each paper sequence sim.train_trials times, the training key) or "test"
+    (sim.test_trials times, the test key), bit for bit those of danceestim paper with this seed."""
+    sim: SimConfig = SimConfig()
+
+    def validate(self) -> "SimulateConfig":
+        configs._int("seed", self.seed, lo=0)
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be 'train' or 'test', got {self.split!r}")
+        self.sim.validate()
+        return self
+
+    @property
+    def n_trials(self) -> int:
+        return self.sim.train_trials if self.split == "train" else self.sim.test_trials
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """What ``danceestim fit`` trains: the paper's HMM estimator settings."""
+
+    hmm: EstimatorConfig = configs.PaperConfig().hmm
+    """The estimator's hyperparameters (the paper run's defaults)."""
+
+    def validate(self) -> "FitConfig":
+        configs._checked("hmm", self.hmm)
+        return self
+
+
+def default_simulate_config() -> SimulateConfig:
+    return SimulateConfig()
+
+
+def default_fit_config() -> FitConfig:
+    return FitConfig()
+
+
+# ---------------------------------------------------------------------------- config keys
+def _field_notes(cls) -> dict[str, str]:
+    """One-line meanings of a dataclass's fields from its source: the comment on the field's
+    line, else the first sentence of the docstring right after it (classes without source:
+    none)."""
+    notes: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            src = textwrap.dedent(inspect.getsource(klass))
+        except (OSError, TypeError):
+            continue
+        comments = {}
+        with contextlib.suppress(tokenize.TokenError, IndentationError):
+            for tok in tokenize.generate_tokens(_stdio.StringIO(src).readline):
+                if tok.type == tokenize.COMMENT:
+                    comments[tok.start[0]] = tok.string.lstrip("#").strip()
+        body = ast.parse(src).body[0].body
+        for i, node in enumerate(body):
+            if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+                continue
+            note = comments.get(node.lineno, "")
+            nxt = body[i + 1] if i + 1 < len(body) else None
+            if not note and isinstance(nxt, ast.Expr) and isinstance(getattr(nxt, "value", None), ast.Constant) \
+                    and isinstance(nxt.value.value, str):
+                note = nxt.value.value
+            note = note or _MEANINGS.get((klass.__name__, node.target.id), "")
+            if note:
+                notes[node.target.id] = _short(note)
+    return notes
+
+
+_MEANINGS = {
+    # fields the sources leave without a comment or docstring (the listing's fallback)
+    ("PaperConfig", "seed"): "the run's seed: the training and test dances' keys (and so every result) derive from it",
+    ("SimConfig", "subjects"): "the simulated leaders (A, B experienced, C novice; sim.SUBJECTS)",
+    ("EstimatorConfig", "kappa"): "the Evaluator's threshold: STOP unless the best step is kappa times as likely as "
+                                  "the second",
+    ("EstimatorConfig", "cov_floor"): "floor on the Gaussians' covariance eigenvalues (scaled units)",
+    ("EstimatorConfig", "n_iter"): "Baum-Welch iterations",
+    ("EstimatorConfig", "discriminative_lr"): "learning rate of the MMI fine-tuning",
+    ("EstimatorConfig", "discriminative_gen_weight"): "weight of the generative term in the MMI fine-tuning loss",
+    ("NNConfig", "widths"): "hidden-layer widths tried (the best on the validation split is kept)",
+    ("NNConfig", "learning_rates"): "learning rates tried (the best on the validation split is kept)",
+    ("NNConfig", "val_fraction"): "share of the training samples held out for validation",
+    ("NNConfig", "kappa_grid"): "the STOP thresholds tried when kappa is none",
+    ("NNConfig", "t_instant"): "seconds of F/T averaged at the boundary: the NN's input",
+    ("NNConfig", "seed"): "initialisation seed (plus the subject's index)",
+    ("RulesConfig", "t_instant"): "seconds of F/T averaged at the boundary: the rules' input",
+    ("RulesConfig", "coverage"): "central quantile range of a candidate's training values a rule's interval spans",
+    ("SweepConfig", "kappa"): "grid: the Evaluator's thresholds kappa",
+    ("SweepConfig", "n_last"): "grid: L, the last states counted",
+    ("SweepConfig", "n_mix"): "grid: M, mixture components",
+    ("SweepConfig", "t_effective"): "grid: window lengths T_effective (s)",
+    ("SweepConfig", "population_trials"): "training and test trials of each sequence per population subject",
+}
+_NOTE_CHARS = 110
+
+
+def _short(text: str) -> str:
+    """One line of at most :data:`_NOTE_CHARS`: the first sentence, cut at a word if longer."""
+    text = " ".join(text.replace("``", "").split())
+    text = text.split(". ")[0].rstrip(".")
+    if len(text) > _NOTE_CHARS:
+        text = text[: _NOTE_CHARS - 3].rsplit(" ", 1)[0].rstrip(",;:(") + "..."
+    return text
+
+
+def _text(value) -> str:
+    """A value as ``--set`` takes it."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "none"
+    if isinstance(value, (tuple, list)):
+        return ",".join(_text(v) for v in value) or "()"
+    return str(value)
+
+
+def config_keys(cfg, prefix: str = "") -> list[tuple[str, str, str]]:
+    """Every key ``--set`` takes for ``cfg``: ``(dotted key, current value as --set text,
+    one-line meaning or "")``, sections flattened in field order."""
+    notes = _field_notes(type(cfg))
+    out = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out += config_keys(value, f"{prefix}{f.name}.")
+        else:
+            out.append((f"{prefix}{f.name}", _text(value), notes.get(f.name, "")))
+    return out
+
+
+def format_keys(cfg) -> str:
+    """The ``--list-keys`` listing: ``key = default`` with its meaning, one key a line."""
+    rows = config_keys(cfg)
+    width = max(len(f"{k} = {v}") for k, v, _ in rows)
+    return "\n".join((f"{k} = {v}".ljust(width) + f"   # {n}") if n else f"{k} = {v}" for k, v, n in rows)
+
+
+# ---------------------------------------------------------------------------- progress
+class _Stages:
+    """A progress bar over a command's stages (off with ``progress=False``)."""
+
+    def __init__(self, desc: str, names: tuple[str, ...], progress: bool):
+        from tqdm.auto import tqdm
+
+        self.timings: dict[str, float] = {}
+        self.bar = tqdm(total=len(names), desc=desc, unit="stage", disable=not progress, leave=False)
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        self.bar.set_postfix_str(name)
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = round(time.perf_counter() - t0, 3)
+        self.bar.update()
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+# ---------------------------------------------------------------------------- paths
+def _check_file_target(out, what: str) -> pathlib.Path:
+    """``out`` will be written as one file: not a folder, and its folder takes a file (a
+    one-line error before any work)."""
+    from danceestim.experiments import runs
+
+    path = pathlib.Path(out)
+    if path.is_dir():
+        raise ValueError(f"{what} {out} is a folder; give a file name (e.g. {path / 'model.npz'})")
+    runs.check_writable(path.parent if str(path.parent) else ".")
+    return path
+
+
+def _check_export_folder(out, fmt: str) -> None:
+    """A folder ``danceestim.io`` can export into, checked before minutes of simulation: its
+    parent takes files (the export is built beside it and renamed into place) and it is new,
+    empty or an earlier export of this format (io refuses anything else, after the work)."""
+    from danceestim.experiments import runs
+
+    path = pathlib.Path(out)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"--out {out} is a file; the {fmt} format writes a folder")
+    runs.check_writable(path.absolute().parent)
+    if path.is_dir():
+        if fmt == "rosbag":
+            ours = lambda n: n.startswith("dance_")  # noqa: E731  (io.write_rosbag's names)
+        else:
+            ours = lambda n: n in {f"{a}.{e}" for a in ("samples", "steps") for e in ("csv", "parquet")}  # noqa: E731
+        foreign = sorted(c.name for c in path.iterdir() if not ours(c.name))
+        if foreign:
+            raise ValueError(f"--out {out} holds {', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}: "
+                             f"the export replaces the whole folder; choose a new or empty folder")
+
+
+def _check_folder_target(out) -> pathlib.Path:
+    from danceestim.experiments import runs
+
+    return runs.check_writable(out)  # created and probed: a one-line RunError if it cannot be written
+
+
+_FLAGS = {"wrench_topic": "--wrench-topic", "step_topic": "--step-topic", "rate_hz": "--rate", "subject": "--subject"}
+
+
+def read_data(path, **read_kw):
+    """The recordings at ``path`` (:func:`danceestim.io.read_dataset`: an npz file, ROS bag(s),
+    or a folder of samples/steps tables); a missing path, options that do not apply to this
+    kind of data, or data without dances is a one-line ``ValueError``. ``read_kw``: the ROS
+    options (None = the reader's default)."""
+    from danceestim import io
+
+    p = pathlib.Path(path)
+    if not p.exists():
+        raise ValueError(f"no such data file or folder: {path}")
+    kw = {k: v for k, v in read_kw.items() if v is not None}
+    try:
+        ds = io.read_dataset(p, **kw)
+    except TypeError as exc:  # an option the reader of this kind of data does not take
+        if not kw:
+            raise
+        flags = ", ".join(_FLAGS.get(k, k) for k in kw)
+        raise ValueError(f"{flags} do(es) not apply to {path} (the ROS options are for bags; tables take "
+                         f"only --rate): {exc}") from None
+    if ds.n_rollouts == 0:
+        raise ValueError(f"{path} holds no dances")
+    if len(ds.transitions()) == 0:
+        raise ValueError(f"{path} holds no step transitions")
+    return ds
+
+
+def _check_rate(ds, hmm_cfg, where: str) -> None:
+    """The data's rate gives every window segment a sample (else the Feature Extractor fails
+    on the first window with a less telling message)."""
+    samples = int(round(hmm_cfg.t_effective * ds.rate_hz))
+    if samples < hmm_cfg.n_segments:
+        need = hmm_cfg.n_segments / hmm_cfg.t_effective
+        raise ValueError(f"{where} is recorded at {ds.rate_hz:g} Hz: a window of hmm.t_effective = "
+                         f"{hmm_cfg.t_effective:g} s holds {samples} samples, fewer than hmm.n_segments = "
+                         f"{hmm_cfg.n_segments} (record at >= {need:g} Hz, or use longer windows or fewer segments)")
+
+
+# ---------------------------------------------------------------------------- simulate
+def simulate(cfg: SimulateConfig, out, fmt: str | None, *, progress: bool = True) -> dict:
+    """Simulate ``cfg``'s dances and write them to ``out`` in ``fmt``; returns a summary.
+
+    The dances are those of ``danceestim paper`` with ``cfg.seed`` (the same subjects, paper
+    sequences, trials, decimation, chunking and key), so ``--split train`` equals that run's
+    ``train.npz`` and ``--split test`` its ``test.npz`` (forces and labels bit for bit).
+    """
+    if fmt is None:
+        if not str(out).endswith(".npz"):
+            raise ValueError(f"give --format ({', '.join(FORMATS)}): only an --out ending in .npz implies one")
+        fmt = "npz"
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
+    cfg = cfg.validate()
+    if fmt == "npz":
+        _check_file_target(out, "--out")
+    else:
+        _check_export_folder(out, fmt)
+    import jax
+
+    from danceestim import io, sim
+    from danceestim.knowledge import PAPER_SEQUENCES
+
+    keys = dict(zip(SPLITS, jax.random.split(jax.random.key(cfg.seed))))  # as paper.simulate_split
+    ds = sim.simulate(list(cfg.sim.subjects), PAPER_SEQUENCES, cfg.n_trials, key=keys[cfg.split],
+                      decimate=cfg.sim.decimate, chunk_size=cfg.sim.chunk_size, progress=progress)
+    ds = dataclasses.replace(ds, meta={**ds.meta, "split": cfg.split, "config": configs.to_dict(cfg)})
+    try:
+        io.write_dataset(ds, out, fmt)
+    except FileExistsError as exc:  # the folder holds something else: a refusal, not a failure
+        raise ValueError(str(exc)) from None
+    return {"out": str(out), "format": fmt, "split": cfg.split, "subjects": list(ds.subject_names),
+            "dances": ds.n_rollouts, "transitions": len(ds.transitions()), "rate_hz": ds.rate_hz}
+
+
+# ---------------------------------------------------------------------------- fit
+def sidecar_path(model) -> pathlib.Path:
+    """The sidecar of a model file: ``model.npz`` -> ``model.npz.json``."""
+    p = pathlib.Path(model)
+    return p.with_name(p.name + SIDECAR_SUFFIX)
+
+
+def _digest(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def fit(cfg: FitConfig, data, out, *, by_subject: bool = False, progress: bool = True, **read_kw) -> dict:
+    """Train the Step Estimator on the recordings at ``data`` and save it to ``out``
+    (``StepEstimator.save``, atomic) with its sidecar; returns the one-line summary's numbers."""
+    from danceestim import files
+    from danceestim.estimator import StepEstimator, training_set
+
+    cfg = cfg.validate()
+    out = _check_file_target(out, "--out")
+    stages = _Stages("fit", ("read", "train", "save"), progress)
+    with stages.stage("read"):
+        ds = read_data(data, **read_kw)
+        _check_rate(ds, cfg.hmm, str(data))
+    with stages.stage("train"):  # what StepEstimator.fit(ds, by_subject=...) does, keeping V for the summary
+        train, subjects = training_set(cfg.hmm, ds, by_subject=by_subject)
+        est = StepEstimator(cfg.hmm).fit_windows(train, subjects=subjects)
+    with stages.stage("save"):
+        est.save(out)
+        ll = np.asarray(est.train_loglik)[..., -1]  # [(S,) 12]: each model's training set, last iteration
+        n_subjects = 1 if est.subjects is None else len(est.subjects)
+        windows = int(np.prod(train.shape[:-2]))  # (S x) 12 x V
+        summary = {
+            "model": str(out), "data": str(data), "by_subject": bool(by_subject),
+            "subjects": list(ds.subject_names), "models": int(n_subjects * 12),
+            "dances": ds.n_rollouts, "transitions": len(ds.transitions()), "rate_hz": float(ds.rate_hz),
+            "train_windows": windows, "train_loglik": float(ll.sum()),
+            "train_loglik_per_window": float(ll.sum()) / windows,
+        }
+        side = {"version": SIDECAR_VERSION, "kind": "danceestim fit", "model": out.name, "model_sha256": _digest(out),
+                "subject_names": list(ds.subject_names),  # the names of the data's subject ids (the model's ids)
+                "fitted_subjects": [ds.subject_names[s] for s in est.subjects] if est.subjects is not None else None,
+                **{k: summary[k] for k in ("data", "by_subject", "dances", "transitions", "rate_hz", "train_loglik")},
+                "config": configs.to_dict(cfg)}
+        files.write_json(sidecar_path(out), side)
+    stages.close()
+    return summary
+
+
+def fit_line(s: Mapping[str, Any]) -> str:
+    """The one-line summary ``danceestim fit`` prints."""
+    who = ", ".join(s["subjects"])
+    how = "one model set per subject" if s["by_subject"] else "pooled"
+    return (f"fitted {s['models']} HMMs ({how}) on {len(s['subjects'])} subject(s) ({who}): {s['dances']} dances, "
+            f"{s['transitions']} transitions at {s['rate_hz']:g} Hz; train log-likelihood {s['train_loglik']:.1f} "
+            f"({s['train_loglik_per_window']:.2f} per window, {s['train_windows']} windows) -> {s['model']}")
+
+
+# ---------------------------------------------------------------------------- evaluate
+def read_sidecar(model) -> dict | None:
+    """The sidecar of ``model`` if it belongs to this very file (its digest matches), else None."""
+    p = sidecar_path(model)
+    try:
+        side = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(side, dict) or side.get("version") != SIDECAR_VERSION:
+        return None
+    try:
+        same = side.get("model_sha256") == _digest(model)
+    except OSError:
+        return None
+    return side if same else None
+
+
+def _model_subjects(est, side: dict | None, ds, model) -> tuple[np.ndarray | None, str | None]:
+    """Per dance of ``ds`` the model's subject id to score it with (None: a pooled model), and a
+    warning (or None). A data subject the per-subject model lacks is a ValueError."""
+    if est.subjects is None:
+        return None, None
+    fitted = list(est.subjects)
+    names = side.get("subject_names") if side else None
+    if isinstance(names, list) and all(isinstance(n, str) for n in names) and len(names) > max(fitted):
+        by_name = {names[i]: i for i in fitted}
+        missing = [n for n in ds.subject_names if n not in by_name and np.any(ds.subject == ds.subject_names.index(n))]
+        if missing:
+            have = ", ".join(names[i] for i in fitted)
+            raise ValueError(f"the model {model} was fitted per subject ({have}) and has no models for subject(s) "
+                             f"{', '.join(missing)} of the data: fit a pooled model (danceestim fit without "
+                             f"--by-subject) to estimate leaders it has not seen")
+        ids = np.asarray([by_name.get(n, -1) for n in ds.subject_names], np.int64)
+        return ids[ds.subject], None
+    present = sorted(set(np.unique(ds.subject).tolist()))
+    missing = [ds.subject_names[i] for i in present if i not in fitted]
+    if missing:
+        raise ValueError(f"the model {model} was fitted per subject (ids {fitted}; no {pathlib.Path(model).name}"
+                         f"{SIDECAR_SUFFIX} names them) and has no models for subject(s) {', '.join(missing)} "
+                         f"(positions {[ds.subject_names.index(n) for n in missing]} in the data)")
+    warn = (f"{model} was fitted per subject but has no sidecar {sidecar_path(model).name} naming them: the data's "
+            f"subject i ({', '.join(ds.subject_names)}) is scored with the model's subject i")
+    return ds.subject.astype(np.int64), warn
+
+
+def sequence_names(ds) -> tuple[dict[str, tuple[int, ...]], np.ndarray]:
+    """The distinct step sequences of the dances, named readably (a paper sequence by its
+    name, ``sequence1``; any other by its steps, ``NT-ST-RT``), in order of first appearance,
+    and per dance its sequence's position in that order."""
+    from danceestim.knowledge import PAPER_SEQUENCES, Step
+
+    paper = {tuple(int(s) for s in seq): name for name, seq in PAPER_SEQUENCES.items()}
+    order: dict[tuple[int, ...], int] = {}
+    of = np.zeros(ds.n_rollouts, np.int64)
+    for r in range(ds.n_rollouts):
+        seq = tuple(int(s) for s in ds.steps[r] if s >= 0)
+        of[r] = order.setdefault(seq, len(order))
+    names = {paper.get(seq) or "-".join(Step(s).name for s in seq): seq for seq in order}
+    return names, of
+
+
+def _rates(row: dict) -> dict:
+    n = row["transitions"]
+    return {**row, "stop_rate": 100.0 * row["stop"] / n if n else float("nan"),
+            "mistake_rate": 100.0 * row["mistake"] / n if n else float("nan")}
+
+
+def saved_note(command: str, out) -> str:
+    """What an interrupted data command left (for the CLI's one-line interrupt message)."""
+    if command == "fit":
+        return f"no model written to {out} (the model and its sidecar are written whole at the end)"
+    if command == "evaluate":
+        return f"the results in {out} may be incomplete (results.json, written last, tells a finished evaluation)"
+    return f"nothing written to {out}"
+
+
+def evaluate(model, data, out, *, kappa: float | int | None = None, n_last: int | None = None, progress: bool = True,
+             **read_kw) -> dict:
+    """Evaluate the saved model ``model`` on the recordings at ``data`` into the folder ``out``
+    (``table1.{csv,md}``, ``table2.{csv,md}``, ``results.json``, ``fig11_<subject>.png``);
+    returns ``results.json``'s contents. ``kappa`` / ``n_last``: the model's when None."""
+    from danceestim.estimator import StepEstimator, check_kappa, check_l
+    from danceestim.experiments import runs
+
+    if not pathlib.Path(model).exists():
+        raise ValueError(f"no such model file: {model}")
+    est = StepEstimator.load(model)  # a FormatError (ValueError) names anything wrong with it
+    c = est.config
+    kap = float(check_kappa(c.kappa if kappa is None else kappa))
+    l_ = int(check_l(c.n_last if n_last is None else n_last, c.states))
+    side = read_sidecar(model)
+    folder = _check_folder_target(out)
+    stages = _Stages("evaluate", ("read", "estimate", "write"), progress)
+    with stages.stage("read"):
+        ds = read_data(data, **read_kw)
+        _check_rate(ds, c, str(data))
+        subject, warn = _model_subjects(est, side, ds, model)
+        warnings = [warn] if warn else []
+        fitted_rate = side.get("rate_hz") if side is not None else None
+        if isinstance(fitted_rate, (int, float)) and abs(fitted_rate - ds.rate_hz) > 1e-6 * ds.rate_hz:
+            warnings.append(f"the model was fitted on data at {fitted_rate:g} Hz, {data} is at {ds.rate_hz:g} Hz "
+                            f"(segment means are comparable across rates, their noise is not)")
+        for w in warnings:
+            print(f"danceestim evaluate: warning: {w}", file=sys.stderr, flush=True)
+    with stages.stage("estimate"):
+        table = ds.transitions()
+        sub = None if subject is None else subject[table.rollout]
+        dec = np.asarray(est.estimate(table.prev, est.windows(ds, table), kappa=kap, n_last=l_, subject=sub))
+    with stages.stage("write"), runs.RunLock(folder, display=str(out)):
+        res = _write_evaluation(folder, str(out), est, side, ds, table, dec, model=model, data=data, kappa=kap,
+                                n_last=l_, timings=stages.timings)
+    stages.close()
+    return res
+
+
+def _summaries(ds, table, dec, seq_names, seq_of) -> tuple[dict, dict]:
+    from danceestim.metrics import confusion, summarize
+
+    names = list(seq_names)
+    results, conf = {}, {}
+    subjects = [s for s in range(len(ds.subject_names)) if np.any(table.subject == s)]
+    for s in subjects:
+        by_s = table.subject == s
+        row = {}
+        for j, name in enumerate(names):
+            sel = by_s & (seq_of[table.rollout] == j)
+            if sel.any():
+                row[name] = _rates(summarize(dec[sel], table.select(sel)))
+        row[ALL] = _rates(summarize(dec[by_s], table.select(by_s)))
+        results[ds.subject_names[s]] = row
+        conf[ds.subject_names[s]] = confusion(dec[by_s], table.next[by_s]).tolist()
+    if len(subjects) > 1:
+        every = {}
+        for j, name in enumerate(names):
+            sel = seq_of[table.rollout] == j
+            every[name] = _rates(summarize(dec[sel], table.select(sel)))
+        every[ALL] = _rates(summarize(dec, table))
+        results[ALL] = every
+    return results, conf
+
+
+def _strict(obj):
+    """NaN -> None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_strict(v) for v in obj]
+    return None if isinstance(obj, float) and not np.isfinite(obj) else obj
+
+
+def _claim_evaluate_folder(folder: pathlib.Path, display: str) -> None:
+    """An evaluate folder holds one evaluation: a rerun replaces it. A folder of another command
+    (its ``run.json``) or holding files of these names that no evaluate wrote is refused."""
+    from danceestim.experiments import runs
+
+    runs.clean_temp_files(folder, EVALUATE_OUTPUTS + (runs.RECORD_NAME,))
+    rec = runs.check_kind(folder, EVALUATE_KIND, display=display)
+    if rec is None:
+        foreign = runs.matching(folder, EVALUATE_OUTPUTS)
+        if foreign:
+            raise runs.RunError(f"{display} holds {', '.join(p.name for p in foreign[:3])} not written by danceestim "
+                                f"evaluate: choose another --out")
+
+
+def _write_evaluation(folder, display, est, side, ds, table, dec, *, model, data, kappa, n_last, timings) -> dict:
+    from danceestim import files
+    from danceestim.experiments import figures, runs
+    from danceestim.experiments.paper import TABLE1_TITLE, TABLE2_TITLE
+    from danceestim.knowledge import PAPER_SEQUENCES, Step
+    from danceestim.metrics import format_table
+
+    _claim_evaluate_folder(folder, display)
+    parts = {"model": str(model), "model_sha256": _digest(model), "data": str(data), "kappa": kappa, "n_last": n_last}
+    art = runs.Artefact("results", EVALUATE_RESULTS, parts, kind=EVALUATE_KIND)
+    runs.write_record(folder, EVALUATE_KIND, [art])
+    seq_names, seq_of = sequence_names(ds)
+    results, conf = _summaries(ds, table, dec, seq_names, seq_of)
+    rows1 = [{"subject": s, "sequence": q, **{k: r[k] for k in TABLE1_COLUMNS[2:]}}
+             for s, by in results.items() for q, r in by.items()]
+    rows2 = [{"subject": s, "sequence": q, **{k: r[k] for k in TABLE2_COLUMNS[2:]}}
+             for s, by in results.items() for q, r in by.items()]
+    written = []
+    for fname, rows, title, cols in (("table1", rows1, TABLE1_TITLE.replace("method", "sequence"), TABLE1_COLUMNS),
+                                     ("table2", rows2, TABLE2_TITLE, TABLE2_COLUMNS)):
+        files.write_csv(folder / f"{fname}.csv", rows, cols)
+        files.write_text(folder / f"{fname}.md", f"# {title}\n\n" + format_table(rows, list(cols)) + "\n")
+        written += [f"{fname}.csv", f"{fname}.md"]
+    parquet = runs.write_parquet_copies(folder, TABLE_CSVS)  # as the paper run's tables (none without pyarrow)
+    figs = []
+    paper_order = {tuple(int(s) for s in seq): i for i, seq in enumerate(PAPER_SEQUENCES.values())}
+    paper_only = all(seq in paper_order for seq in seq_names.values())
+    for s, name in enumerate(ds.subject_names):
+        sel = table.subject == s
+        if not sel.any():
+            continue
+        fig = f"fig11_{name}.png"
+        if paper_only:  # the paper's Fig. 11 itself: rows sequence1, sequence2
+            of_paper = np.asarray([paper_order[seq] for seq in seq_names.values()])[seq_of]
+            figures.outcome_grid(folder / fig, name, table.select(sel), {"hmm": dec[sel]}, of_paper)
+        else:
+            figures.save(sequence_grid_figure(name, table.select(sel), dec[sel], seq_names, seq_of), folder / fig)
+        figs.append(fig)
+    res = {
+        "version": RESULTS_VERSION, "kind": EVALUATE_KIND, "model": str(model), "data": str(data),
+        "kappa": kappa, "n_last": n_last, "by_subject": est.subjects is not None,
+        "model_config": dataclasses.asdict(est.config), "model_sidecar": side is not None,
+        "rate_hz": float(ds.rate_hz), "subjects": list(ds.subject_names),
+        "sequences": {n: [Step(s).name for s in seq] for n, seq in seq_names.items()},
+        "results": _strict(results), "confusion": conf, "tables": written, "parquet": parquet, "figures": figs,
+        "timings_s": dict(timings), "fingerprint": art.fingerprint,
+    }
+    files.write_json(folder / "results.json", res)
+    keep = set(written) | set(parquet) | set(figs) | {"results.json"}
+    for p in runs.matching(folder, EVALUATE_OUTPUTS):  # an earlier evaluation's outputs this one did not make
+        if p.name not in keep:
+            p.unlink()
+    return res
+
+
+def sequence_grid_figure(subject: str, table, decisions, seq_names: Mapping[str, tuple[int, ...]],
+                         seq_of: np.ndarray):
+    """Fig. 11-like for any step sequences (``figures.outcome_grid`` draws the paper's two):
+    one panel per sequence the subject danced, rows = dances, columns = its transitions."""
+    from matplotlib import lines, ticker
+    from matplotlib.figure import Figure
+
+    from danceestim.experiments import figures
+    from danceestim.knowledge import Outcome, Step
+    from danceestim.metrics import outcomes
+
+    names = list(seq_names)
+    used = [j for j in range(len(names)) if np.any(seq_of[table.rollout] == j)]
+    longest = max(len(seq_names[names[j]]) for j in used)
+    fig = Figure(figsize=(max(4.5, 0.75 * longest), 0.8 + 2.4 * len(used)), layout="constrained", dpi=figures.DPI)
+    axes = fig.subplots(len(used), 1, squeeze=False)[:, 0]
+    o = outcomes(decisions, table.next)
+    for ax, j in zip(axes, used):
+        sel = seq_of[table.rollout] == j
+        dances = np.unique(table.rollout[sel])
+        row = np.searchsorted(dances, table.rollout[sel])
+        for kind in Outcome:
+            hit = o[sel] == kind
+            if hit.any():
+                ax.scatter(table.index[sel][hit], row[hit], c=figures._COLORS[kind], marker=figures._MARKS[kind], s=28)
+        seq = tuple(Step(x) for x in seq_names[names[j]])
+        ax.set_xticks(range(len(seq) - 1), figures._transition_labels(seq), fontsize=6.5)
+        ax.set_xlim(-0.6, len(seq) - 1.4)
+        ax.set_xlabel("step transition (current → next)", fontsize=8)
+        ax.set_ylabel("dance", fontsize=8)
+        ax.yaxis.set_major_locator(ticker.MaxNLocator(integer=True, min_n_ticks=1))  # whole dances, even just one
+        ax.tick_params(axis="y", labelsize=7)
+        ax.set_title(f"HMM: {figures.sequence_label(names[j])}", fontsize=9)
+        ax.set_ylim(max(len(dances), 1) - 0.5, -0.5)  # the first dance at the top
+    handles = [lines.Line2D([], [], color=figures._COLORS[k], marker=figures._MARKS[k], linestyle="", label=k.label)
+               for k in Outcome]
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8)
+    fig.suptitle(f"Subject {subject}: estimate per dance and transition", fontsize=10)
+    return fig
+
+
+def print_evaluation(res: dict) -> None:
+    """Tables I and II of an evaluation, printed."""
+    from danceestim.metrics import format_table
+
+    print(f"\nTable I (success / STOP / mistake; kappa {res['kappa']:g}, L {res['n_last']}):")
+    rows = [{"subject": s, "sequence": q, **r} for s, by in res["results"].items() for q, r in by.items()]
+    print(format_table(rows, ["subject", "sequence", "success", "stop", "mistake", "transitions"]))
+    print("\nTable II (success rate [%], method 1: transitions, method 2: sequences):")
+    print(format_table([{**r, "method 1": r["rate_method1"], "method 2": r["rate_method2"]} for r in rows],
+                       ["subject", "sequence", "method 1", "method 2", "sequences"]))

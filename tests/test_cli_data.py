@@ -1,0 +1,258 @@
+"""The data commands of the CLI: ``danceestim simulate``, ``fit`` and ``evaluate``, and the help text.
+
+One tiny simulation (subject C, one trial of each paper sequence) is exported in every format;
+``fit`` and ``evaluate`` run on each export in-process, and their numbers are checked against
+the in-memory path (``StepEstimator.fit`` on the same Dataset, ``predict``,
+``metrics.summarize``), exactly.
+"""
+
+import argparse
+import csv
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from danceestim import io
+from danceestim.data import Dataset
+from danceestim.estimator import EstimatorConfig, StepEstimator
+from danceestim.experiments import cli, configs, runs, userdata
+from danceestim.knowledge import PAPER_SEQUENCES
+from danceestim.metrics import summarize
+
+SIM = ["--set", "sim.subjects=C", "--set", "sim.train_trials=1", "--set", "sim.test_trials=1", "--no-progress"]
+HMM = {"n_mix": 1, "n_iter": 3}
+FIT = ["--set", "hmm.n_mix=1", "--set", "hmm.n_iter=3", "--no-progress"]
+BY_SUBJECT = {"npz": False, "csv": True, "parquet": False, "rosbag": True}  # both kinds of model, spread over formats
+
+
+def _one_error(capsys, command: str) -> str:
+    """The CLI's stderr: exactly one line, ``danceestim COMMAND: error: ...``; returns it."""
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"danceestim {command}: error: "), err
+    return err[0]
+
+
+@pytest.fixture(scope="module")
+def exports(tmp_path_factory):
+    """``danceestim simulate`` in every format (training split), plus the test split as npz."""
+    root = tmp_path_factory.mktemp("dances")
+    paths = {}
+    for fmt in io.FORMATS:
+        out = root / ("train.npz" if fmt == "npz" else f"train_{fmt}")
+        assert cli.main(["simulate", "--out", out, "--format", fmt] + SIM) == 0
+        paths[fmt] = out
+    paths["test"] = root / "test.npz"
+    assert cli.main(["simulate", "--out", paths["test"], "--split", "test"] + SIM) == 0  # npz from the suffix
+    return paths
+
+
+@pytest.mark.slow  # the module's one simulation compiles MJX: ~40 s on 2 busy cores
+def test_simulate_writes_the_paper_runs_dances(exports):
+    """Every export reads back as the paper run's training dances for the seed (same key,
+    subjects, sequences, trials), forces bit for bit; the test split uses the test key."""
+    from danceestim import sim
+
+    k_train, k_test = jax.random.split(jax.random.key(configs.PaperConfig().seed))
+    for split, key in (("train", k_train), ("test", k_test)):
+        want = sim.simulate(["C"], PAPER_SEQUENCES, 1, key=key, decimate=configs.SimConfig().decimate,
+                            chunk_size=configs.SimConfig().chunk_size, progress=False)
+        fmts = io.FORMATS if split == "train" else ("test",)
+        for fmt in fmts:
+            got = io.read_dataset(exports[fmt])
+            assert got.subject_names == ("C",)
+            np.testing.assert_array_equal(got.steps, want.steps)
+            np.testing.assert_array_equal(got.boundaries, want.boundaries)
+            np.testing.assert_array_equal(got.n_samples, want.n_samples)
+            for r, n in enumerate(want.n_samples):  # the samples of each dance (exports keep no padding)
+                np.testing.assert_array_equal(got.forces[r, :n], want.forces[r, :n], err_msg=f"{fmt} dance {r}")
+            assert got.rate_hz == want.rate_hz
+    assert io.read_dataset(exports["npz"]).meta["split"] == "train"
+    assert io.read_dataset(exports["test"]).meta["split"] == "test"
+
+
+def _in_memory(path, *, by_subject: bool, kappa=None, n_last=None):
+    ds = io.read_dataset(path)
+    est = StepEstimator(EstimatorConfig(**HMM)).fit(ds, by_subject=by_subject)
+    return ds, est
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fmt", io.FORMATS)
+def test_fit_and_evaluate_every_format_match_the_library(exports, tmp_path, capsys, fmt):
+    data = exports[fmt]
+    model = tmp_path / "model.npz"
+    by_subject = BY_SUBJECT[fmt]
+    assert cli.main(["fit", "--data", data, "--out", model] + FIT + (["--by-subject"] if by_subject else [])) == 0
+    line = capsys.readouterr().out.strip().splitlines()
+    assert len(line) == 1, line
+    ds, est = _in_memory(data, by_subject=by_subject)
+    ll = float(np.asarray(est.train_loglik)[..., -1].sum())
+    assert f"train log-likelihood {ll:.1f}" in line[0]
+    assert f"{ds.n_rollouts} dances, {len(ds.transitions())} transitions" in line[0]
+    assert "(C)" in line[0]
+    assert model.is_file() and userdata.sidecar_path(model).is_file()
+    assert StepEstimator.load(model).subjects == est.subjects
+
+    out = tmp_path / "eval"
+    kappa, n_last = (1000.0, 2) if fmt == "parquet" else (None, None)  # one case off the model's defaults
+    extra = ["--kappa", str(kappa), "--n-last", str(n_last)] if kappa else []
+    assert cli.main(["evaluate", "--model", model, "--data", exports["test"], "--out", out, "--no-progress"]
+                    + extra) == 0
+    printed = capsys.readouterr().out
+    assert "Table I" in printed and "Table II" in printed
+    for name in ("table1.csv", "table1.md", "table2.csv", "table2.md", "results.json", "fig11_C.png", "run.json"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["results"]) == {"C"}
+    assert set(res["results"]["C"]) == {"sequence1", "sequence2", "all"}
+    for row in res["results"]["C"].values():
+        for k in ("rate_method1", "rate_method2", "stop_rate", "mistake_rate"):
+            assert isinstance(row[k], float) and 0.0 <= row[k] <= 100.0, (k, row[k])
+        assert row["success"] + row["stop"] + row["mistake"] == row["transitions"] > 0
+
+    test = io.read_dataset(exports["test"])
+    table = test.transitions()
+    dec = est.predict(test, table, **({"kappa": kappa, "n_last": n_last} if kappa else {}))
+    seq_of = np.asarray(test.meta["sequence"])[table.rollout]
+    for j, name in enumerate(PAPER_SEQUENCES):
+        sel = seq_of == j
+        want = summarize(dec[sel], table.select(sel))
+        assert res["results"]["C"][name]["rate_method1"] == want["rate_method1"]
+        assert {k: res["results"]["C"][name][k] for k in want} == want
+    assert {k: res["results"]["C"]["all"][k] for k in summarize(dec, table)} == summarize(dec, table)
+    with open(out / "table2.csv", newline="") as fh:
+        rows = {(r["subject"], r["sequence"]): r for r in csv.DictReader(fh)}
+    assert float(rows[("C", "all")]["rate_method1"]) == res["results"]["C"]["all"]["rate_method1"]
+    assert res["kappa"] == (kappa or est.config.kappa) and res["n_last"] == (n_last or est.config.n_last)
+
+
+def _variant(ds: Dataset, **changes) -> Dataset:
+    return dataclasses.replace(ds, **changes)
+
+
+@pytest.mark.slow
+def test_evaluate_other_sequences_subjects_and_a_rerun(exports, tmp_path, capsys):
+    """Sequences that are not the paper's are grouped and named by their steps; a pooled model
+    takes any subject; a rerun in the same folder replaces the evaluation (no stale figure)."""
+    model = tmp_path / "pooled.npz"
+    assert cli.main(["fit", "--data", exports["npz"], "--out", model] + FIT) == 0
+    out = tmp_path / "eval"
+    assert cli.main(["evaluate", "--model", model, "--data", exports["test"], "--out", out, "--no-progress"]) == 0
+    assert (out / "fig11_C.png").is_file()
+
+    test = io.read_dataset(exports["test"])
+    first = [int(s) for s in test.steps[0] if s >= 0][:4]  # dance 0 cut to its first four steps
+    steps = test.steps.copy()
+    steps[0, 4:] = -1
+    bounds = test.boundaries.copy()
+    bounds[0, 5:] = -1
+    other = _variant(test, steps=steps, boundaries=bounds, subject_names=("Z",))
+    path = tmp_path / "other.npz"
+    other.save(path)
+    assert cli.main(["evaluate", "--model", model, "--data", path, "--out", out, "--no-progress"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    name = "-".join(PAPER_SEQUENCES["sequence1"][i].name for i in range(4))
+    assert res["sequences"] == {name: [PAPER_SEQUENCES["sequence1"][i].name for i in range(4)],
+                                "sequence2": [s.name for s in PAPER_SEQUENCES["sequence2"]]}
+    assert set(res["results"]["Z"]) == {name, "sequence2", "all"}
+    assert res["results"]["Z"][name]["transitions"] == len(first) - 1
+    assert (out / "fig11_Z.png").is_file() and not (out / "fig11_C.png").exists()
+
+    est = StepEstimator.load(model)
+    table = other.transitions()
+    dec = est.predict(other, table)
+    sel = table.rollout == 0
+    assert res["results"]["Z"][name]["rate_method1"] == summarize(dec[sel], table.select(sel))["rate_method1"]
+    capsys.readouterr()
+
+
+@pytest.mark.slow
+def test_errors_are_one_line_with_status_2(exports, tmp_path, capsys, user_errors):
+    missing = tmp_path / "nope.npz"
+    assert cli.main(["fit", "--data", missing, "--out", tmp_path / "m.npz"] + FIT) == 2
+    assert "no such data file or folder" in _one_error(capsys, "fit")
+    assert cli.main(["evaluate", "--model", missing, "--data", exports["npz"], "--out", tmp_path / "e"]) == 2
+    assert "no such model file" in _one_error(capsys, "evaluate")
+    assert cli.main(["simulate", "--out", tmp_path / "x", "--format", "xls"] + SIM) == 2
+    assert "unknown format 'xls'" in _one_error(capsys, "simulate")
+    assert cli.main(["simulate", "--out", tmp_path / "x"] + SIM) == 2
+    assert "give --format" in _one_error(capsys, "simulate")
+    assert cli.main(["fit", "--out", tmp_path / "m.npz"]) == 2
+    assert "required: --data" in _one_error(capsys, "fit")
+    assert cli.main(["fit", "--data", exports["npz"], "--out", tmp_path / "m.npz", "--set", "sim.subjects=A"]) == 2
+    assert "unknown config key 'sim.subjects'" in _one_error(capsys, "fit")
+    assert cli.main(["fit", "--data", exports["npz"], "--out", tmp_path / "m.npz", "--wrench-topic", "/w"] + FIT) == 2
+    assert "--wrench-topic do(es) not apply" in _one_error(capsys, "fit")
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    assert cli.main(["simulate", "--out", busy, "--format", "csv"] + SIM) == 2
+    assert "notes.txt" in _one_error(capsys, "simulate")
+    assert (busy / "notes.txt").read_text() == "mine"
+
+    model = tmp_path / "per_subject.npz"
+    assert cli.main(["fit", "--data", exports["npz"], "--out", model, "--by-subject"] + FIT) == 0
+    capsys.readouterr()
+    test = io.read_dataset(exports["test"])
+    cases = {
+        "stranger.npz": (_variant(test, subject_names=("Z",)), "has no models for subject(s) Z"),
+        "slow.npz": (_variant(test, rate_hz=10.0), "recorded at 10 Hz"),
+        "empty.npz": (_variant(test.select(np.zeros(test.n_rollouts, bool))), "holds no dances"),
+    }
+    for fname, (ds, msg) in cases.items():
+        ds.save(tmp_path / fname)
+        assert cli.main(["evaluate", "--model", model, "--data", tmp_path / fname, "--out", tmp_path / "e",
+                         "--no-progress"]) == 2
+        assert msg in _one_error(capsys, "evaluate"), fname
+    assert cli.main(["evaluate", "--model", model, "--data", exports["test"], "--out", tmp_path / "e",
+                     "--n-last", "99"]) == 2
+    assert "L must be an integer in 1..N=8" in _one_error(capsys, "evaluate")
+    assert cli.main(["evaluate", "--model", exports["npz"], "--data", exports["test"], "--out", tmp_path / "e"]) == 2
+    assert "not a estimator file" in _one_error(capsys, "evaluate")
+    paper_folder = tmp_path / "paper"
+    paper_folder.mkdir()
+    (paper_folder / runs.RECORD_NAME).write_text(json.dumps({"kind": "paper"}))
+    assert cli.main(["evaluate", "--model", model, "--data", exports["test"], "--out", paper_folder,
+                     "--no-progress"]) == 2
+    assert "holds a danceestim paper run" in _one_error(capsys, "evaluate")
+    assert not (paper_folder / "results.json").exists()
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> tuple[dict, dict]:
+    [sub] = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return dict(sub.choices), {a.dest: a.help for a in sub._choices_actions}
+
+
+def test_every_option_of_every_command_has_help():
+    parser = cli._parser()
+    commands, summaries = _subparsers(parser)
+    assert set(commands) == {"paper", "sweep", "simulate", "fit", "evaluate", "demo"}
+    for name, sub in commands.items():
+        assert summaries[name] and summaries[name].strip(), name
+        assert sub.description and sub.description.strip(), name
+        assert f"danceestim {name}" in (sub.epilog or ""), name  # examples
+        for action in sub._actions:
+            where = (name, action.option_strings)
+            assert action.help and action.help.strip() and action.help != argparse.SUPPRESS, where
+    assert "danceestim sweep --set kappa=1,2 --set n_last=1,4 --set sim.train_trials=5" in commands["sweep"].epilog
+    assert cli._FORMATS == io.FORMATS == userdata.FORMATS
+
+
+@pytest.mark.parametrize("command, base, key, value", [
+    ("paper", configs.default_config, "hmm.n_mix", "3"), ("sweep", configs.default_sweep_config, "kappa", "1.5,2.0"),
+    ("simulate", userdata.default_simulate_config, "sim.decimate", "5"),
+    ("fit", userdata.default_fit_config, "hmm.n_mix", "3")])
+def test_list_keys_names_every_key_with_its_value(capsys, command, base, key, value):
+    assert cli.main([command, "--list-keys", "--set", f"{key}={value}"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    listed = {line.split(" = ")[0]: line for line in out[1:]}
+    assert set(listed) == set(runs.flatten(configs.to_dict(base())))
+    assert listed[key].startswith(f"{key} = {value}")
+    if command == "simulate":
+        assert "# V: each paper sequence" in listed["sim.train_trials"] and "#" in listed["split"]  # from the source
+    else:
+        assert "# T" in listed["hmm.n_segments"]
