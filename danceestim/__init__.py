@@ -18,20 +18,47 @@ vmapped over many models. Library users on small CPU machines may set the latter
     XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false python my_study.py
 """
 
-from danceestim import hmm
-from danceestim.knowledge import (
-    N_TRANSITIONS,
-    PAPER_SEQUENCES,
-    STOP,
-    WALTZ,
-    Decision,
-    Outcome,
-    Step,
-    Transition,
-    check_sequence,
-    successors,
-    transition_index,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+# Names are imported on first use: ``import danceestim`` (and so the ``danceestim`` command and
+# ``python -m danceestim.experiments.cli``) loads no JAX, so the CLI installs its Ctrl-C /
+# SIGTERM handling before any heavy import can swallow a signal.
+_KNOWLEDGE = ("N_TRANSITIONS", "PAPER_SEQUENCES", "STOP", "WALTZ", "Decision", "Outcome", "Step", "Transition",
+              "check_sequence", "successors", "transition_index")
+
+if TYPE_CHECKING:
+    from danceestim import hmm
+    from danceestim.knowledge import (
+        N_TRANSITIONS,
+        PAPER_SEQUENCES,
+        STOP,
+        WALTZ,
+        Decision,
+        Outcome,
+        Step,
+        Transition,
+        check_sequence,
+        successors,
+        transition_index,
+    )
+
+
+def __getattr__(name: str):
+    if name == "hmm":
+        return importlib.import_module("danceestim.hmm")
+    if name in _KNOWLEDGE:
+        value = getattr(importlib.import_module("danceestim.knowledge"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'danceestim' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
 
 __version__ = "0.1.0"
 

@@ -448,7 +448,7 @@ def test_combination_of_several_overrides_is_valid():
     assert cfg.n_states == (3, 4) and cfg.hmm.n_states is None
 
 
-def test_run_functions_validate_first(tmp_path):
+def test_run_functions_validate_first(tmp_path, user_errors):  # wrong types on purpose: our own checks, not the type checker
     bad = dataclasses.replace(configs.default_sweep_config(), n_mix=("2",))
     with pytest.raises(ValueError, match=r"n_mix must be an integer, got str '2'"):
         sweep.run_sweep(bad, tmp_path / "s", progress=False)
