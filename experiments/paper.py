@@ -170,7 +170,7 @@ def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dic
             closed = closed_loop(cfg, methods, test, progress=progress)
     with stages.stage("write"):
         write_tables(out, results)
-        figs = write_figures(out, test, decisions)
+        figs = write_figures(out, test, decisions, cfg.hmm)
         if closed is not None:
             write_closed_loop_tables(out, closed, results)
         parquet = runs.write_parquet_copies(out, RESULT_CSVS)
@@ -308,8 +308,9 @@ def write_tables(out: pathlib.Path, results: dict) -> None:
         files.write_text(out / f"{fname}.md", f"# {title}\n\n" + format_table(rows, list(rows[0])) + "\n")
 
 
-def write_figures(out: pathlib.Path, test: Dataset, decisions: dict) -> list[str]:
-    """Fig. 11 per subject and Figs. 12/13 (subjects A and C, where run); returns the names."""
+def write_figures(out: pathlib.Path, test: Dataset, decisions: dict, hmm_config=None) -> list[str]:
+    """Fig. 11 per subject and Figs. 12/13 (subjects A and C, where run; the T_effective window
+    of ``hmm_config`` shaded); returns the names."""
     figs = []
     seq_of = np.asarray(test.meta["sequence"])
     for name, (sub_table, dec) in decisions.items():
@@ -317,7 +318,8 @@ def write_figures(out: pathlib.Path, test: Dataset, decisions: dict) -> list[str
         figs.append(f"fig11_{name}.png")
     overlay = {n: test.select(test.subject == i) for i, n in enumerate(test.subject_names) if n in ("A", "C")}
     if overlay:
-        figures.fy_overlay(out / "fig12_13_fy.png", overlay)
+        kw = {} if hmm_config is None else dict(t_effective=hmm_config.t_effective, offset=hmm_config.offset)
+        figures.fy_overlay(out / "fig12_13_fy.png", overlay, **kw)
         figs.append("fig12_13_fy.png")
     return figs
 

@@ -690,11 +690,13 @@ def _at(row, **coords) -> bool:
     return all(abs(float(row[k]) - v) < 1e-9 for k, v in coords.items())
 
 
-def _stop_mistake(rows) -> tuple[np.ndarray, np.ndarray]:
-    """STOP and mistake rates [%] of rows, in increasing kappa."""
+def _stop_mistake(rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """STOP and mistake rates [%] of rows and their kappa (the trade-off plot labels its points),
+    in increasing kappa."""
     rows = sorted(rows, key=lambda r: float(r["kappa"]))
     n = np.array([float(r["transitions"]) for r in rows])
-    return (100 * np.array([float(r["stop"]) for r in rows]) / n, 100 * np.array([float(r["mistake"]) for r in rows]) / n)
+    return (100 * np.array([float(r["stop"]) for r in rows]) / n, 100 * np.array([float(r["mistake"]) for r in rows]) / n,
+            np.array([float(r["kappa"]) for r in rows]))
 
 
 def make_sweep_figures(cfg: SweepConfig, out: pathlib.Path) -> None:

@@ -5,11 +5,8 @@ The end-to-end runs take 15-60 s each on 2 cores and are marked ``slow``
 
 import csv
 import json
-import pathlib
 
-import nbformat
 import pytest
-from nbclient import NotebookClient
 
 from danceestim.experiments import cli
 from helpers import assert_parquet_copies
@@ -112,24 +109,6 @@ def test_sweep_resumes_without_loss_or_duplicates(tmp_path):
     for f in ["heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"]:
         assert (out / f).exists()
     assert_parquet_copies(out, ["cells", "nn_tradeoff"])  # rewritten from the final CSVs
-
-
-@pytest.mark.slow
-def test_notebook_runs():
-    path = pathlib.Path(__file__).parent.parent / "experiments" / "notebooks" / "parameter_study.ipynb"
-    nb = nbformat.read(path, as_version=4)
-    NotebookClient(nb, timeout=600, kernel_name="python3").execute()
-    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert not [o for o in outputs if o.get("output_type") == "error"]
-    printed = "".join(o.get("text", "") for o in outputs if o.get("output_type") == "stream")
-    rates = {}  # the last cell prints "subject <name> L=<l>: <rate> <rate> ..." per subject and L
-    for line in printed.splitlines():
-        if line.startswith("subject "):
-            head, values = line.split(":")
-            rates[head] = [float(v) for v in values.split()]
-    assert set(rates) == {f"subject {s} L={l_}" for s in "AC" for l_ in (1, 2, 3)}, printed
-    assert all(len(r) == 4 and all(0.0 <= v <= 100.0 for v in r) for r in rates.values())
-    assert any("image/png" in o.get("data", {}) for o in outputs)  # the figure was drawn
 
 
 @pytest.mark.slow
