@@ -39,6 +39,7 @@ def test_tails_against_brute_force(rng, n, m, d, t, jump):
             np.testing.assert_allclose(got[b, k][ok], ref[ok], rtol=LL_RTOL, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_groups_and_model_axes_equal_the_per_window_kernel(rng):
     """S subjects x Q model sets, windows of uneven group sizes: every window is scored by its
     own subject's models only, exactly as ``tail_log_probs`` on that window."""
@@ -55,6 +56,7 @@ def test_groups_and_model_axes_equal_the_per_window_kernel(rng):
         np.testing.assert_allclose(got[b], ref, rtol=1e-6, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_many_windows_equal_the_vmapped_kernel(rng):
     """A full bucket beyond 1,024 windows (the batch-minor layout at scale) against the vmapped
     per-window kernel, including rows whose tail entries are far below the best one."""

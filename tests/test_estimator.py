@@ -107,6 +107,7 @@ def test_reference_probability_matches_direct(trained):
     np.testing.assert_allclose(many[1], lp, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_end_to_end_all_methods_succeed(trained):
     est, train, test = trained
     table = test.transitions()
@@ -127,6 +128,7 @@ def test_end_to_end_all_methods_succeed(trained):
     assert np.all(np.diff(stops, axis=1) >= 0)  # a larger kappa never stops less
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("user_errors")
 def test_per_subject_fit_and_save_load(tmp_path):
     rng = np.random.default_rng(2)
@@ -186,6 +188,7 @@ def test_metrics_and_bad_inputs(trained):
         StepEstimator(kappa=0.9)
 
 
+@pytest.mark.slow
 def test_discriminative_fine_tuning_improves_its_objective(tmp_path):
     rng = np.random.default_rng(3)
     train = synthetic_dataset(rng, n_trials=6, noise=6.0)  # overlapping leads
@@ -200,6 +203,7 @@ def test_discriminative_fine_tuning_improves_its_objective(tmp_path):
     assert np.all(np.isfinite(est.reference_log_probs(train.transitions().prev, est.windows(train, train.transitions()))[:, :2]))
 
 
+@pytest.mark.slow
 def test_methods_by_name_share_the_interface():
     from danceestim.methods import METHODS
 

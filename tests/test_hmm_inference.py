@@ -36,6 +36,7 @@ def test_against_brute_force(rng, n, m, d, t, jump):
     assert np.all(np.asarray(post.trans_counts)[~hmm.band_mask(n, jump)] == 0)
 
 
+@pytest.mark.slow
 def test_ragged_lengths_match_truncated(rng):
     model = random_model(rng, 3, 2, 2)
     params = hmm.from_probs(*model)

@@ -113,6 +113,7 @@ def _check_em_invariants(params0, new, ll, n):
     assert np.all(np.isfinite(np.asarray(new.chol)))
 
 
+@pytest.mark.slow
 def test_paper_case_trains_all_models_at_once(rng):
     k, v, t, d, m = 12, 15, 10, 6, 3
     obs = rng.normal(size=(k, v, t, d)) + np.linspace(0, 5, t)[:, None] + rng.normal(size=(k, 1, 1, d))
@@ -125,6 +126,7 @@ def test_paper_case_trains_all_models_at_once(rng):
     np.testing.assert_array_equal(np.asarray(hmm.to_probs(new)[1])[:, -1, -1], 1.0)
 
 
+@pytest.mark.slow
 def test_offset_data_trains(rng):
     obs = rng.normal(size=(15, 8, 3)) + np.linspace(0, 4, 8)[:, None]
     p0 = hmm.init_paper(obs, 3)
@@ -136,6 +138,7 @@ def test_offset_data_trains(rng):
     np.testing.assert_allclose(ll, ll_ref, rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_v_equal_m_and_empty_components(rng):
     obs = rng.normal(size=(3, 5, 2))
     p0 = hmm.init_paper(obs, 3)  # one sample per cluster: covariances entirely floored
@@ -156,6 +159,7 @@ def test_v_equal_m_and_empty_components(rng):
     duplicate=st.booleans(),
     seed=st.integers(0, 2**16),
 )
+@pytest.mark.slow
 def test_em_property_sweep(v, m, near_constant, duplicate, seed):
     rng = np.random.default_rng(seed)
     t, d = 5, 3
@@ -182,6 +186,7 @@ def _exhaustive_cost(x, m):
     return best
 
 
+@pytest.mark.slow
 def test_equal_size_clustering_near_optimal(rng):
     ratios = []
     for trial in range(12):
@@ -212,6 +217,7 @@ def test_init_paper_fig8_layout(rng):
     assert np.all(a[~hmm.band_mask(4, 2)] == 0)
 
 
+@pytest.mark.slow
 def test_init_left_to_right_ragged(rng):
     obs = rng.normal(size=(2, 10, 12, 3)) + np.linspace(0, 6, 12)[:, None]
     lengths = rng.integers(6, 13, size=(2, 10))
@@ -223,6 +229,7 @@ def test_init_left_to_right_ragged(rng):
         hmm.init_left_to_right(obs, lengths, 8, 2, key=jax.random.key(0))
 
 
+@pytest.mark.slow
 def test_gradient_fit_reaches_baum_welch(rng):
     obs = rng.normal(size=(15, 6, 2)) + np.linspace(0, 4, 6)[:, None]
     p0 = hmm.init_paper(obs, 2)
@@ -307,6 +314,7 @@ def test_floored_m_step_matches_float64_reference(rng):
     assert white_new.min() >= cov_floor * (1 - 1e-4)
 
 
+@pytest.mark.slow
 def test_padded_mixtures_are_the_same_model(rng):
     """pad_mixtures (the sweep trains M = 1, 2 padded to 3 together): the same likelihood
     before training; after Baum-Welch the padding weights stay exactly zero and the model

@@ -296,6 +296,7 @@ def test_tables_round_trip_float64_and_closed_loop(tmp_path, ds_closed):
     assert list(rows[0])[:6] == list(dio.STEP_COLUMNS)
 
 
+@pytest.mark.slow
 def test_read_back_data_fits_and_predicts_the_same(tmp_path):
     data = synthetic_dataset(np.random.default_rng(6), n_trials=1)  # 2 dances: all 12 transitions
     config = EstimatorConfig(n_segments=4, n_mix=1, n_iter=3)

@@ -38,6 +38,7 @@ def _stream_decisions(on, test, table, **kw):
     return np.asarray(out)
 
 
+@pytest.mark.slow
 def test_online_equals_offline_hmm_and_nn(fitted):
     pooled, _, nn, test = fitted
     table = test.transitions()
@@ -46,6 +47,7 @@ def test_online_equals_offline_hmm_and_nn(fitted):
     np.testing.assert_array_equal(_stream_decisions(nn.online(test.rate_hz), test, table), nn.predict(test))
 
 
+@pytest.mark.slow
 def test_online_kappa_and_l_are_data(fitted):
     """Other kappa and L through the same compiled executable: still the offline decisions."""
     pooled, _, _, test = fitted
@@ -62,6 +64,7 @@ def test_online_kappa_and_l_are_data(fitted):
     assert np.any(seen == int(STOP)) and np.any(seen != int(STOP))  # both kinds of answer were compared
 
 
+@pytest.mark.slow
 def test_online_per_subject_and_lag(fitted):
     """Per-subject models are picked by subject; a negative offset becomes a lag."""
     _, per_subject, _, test = fitted
@@ -79,6 +82,7 @@ def test_online_per_subject_and_lag(fitted):
     np.testing.assert_array_equal(_stream_decisions(on, test, table.select(sel)), lagged.predict(test)[sel])
 
 
+@pytest.mark.slow
 def test_pure_core_in_a_scan_vmapped_over_dances(fitted):
     """The pure core pushes every sample inside one ``lax.scan`` (vmapped over dances) and
     decides at each boundary: the offline decisions, for the HMM and the NN."""
@@ -107,6 +111,7 @@ def test_pure_core_in_a_scan_vmapped_over_dances(fitted):
         np.testing.assert_array_equal(got, method.predict(test))
 
 
+@pytest.mark.slow
 def test_export_round_trip_without_danceestim(fitted, tmp_path):
     pooled, _, nn, test = fitted
     table = test.transitions()

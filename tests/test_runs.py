@@ -162,6 +162,7 @@ def test_ctrl_c_one_line_exit_130_and_resume(env, reference, tmp_path, capsys):
     _assert_same_results(out, reference)
 
 
+@pytest.mark.slow
 def test_interrupt_while_starting_is_one_line_too(env, tmp_path):
     """Ctrl-C (or SIGTERM) while the modules still import: one line, status 130 (143), no traceback,
     and never lost (a KeyboardInterrupt raised in a gc callback or a C extension's import)."""
@@ -328,6 +329,7 @@ def _holders(env, folder, go, n, hold_s):
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(n)]
 
 
+@pytest.mark.slow
 def test_lock_one_run_per_folder(env, tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()

@@ -234,6 +234,7 @@ def _sharded_equals_unsharded(tmp_path, monkeypatch, args, n):
     _same_outputs(merged, full)
 
 
+@pytest.mark.slow
 def test_two_shards_merged_equal_one_unsharded_run(tmp_path, monkeypatch):
     _sharded_equals_unsharded(tmp_path, monkeypatch, TINY, 2)
 
