@@ -192,45 +192,60 @@ def _transition_labels(seq) -> list[str]:
     return [f"{a.name}\n→{b.name}" for a, b in zip(seq[:-1], seq[1:])]
 
 
-def outcome_grid_figure(subject: str, table: Transitions, decisions: Mapping[str, Any], sequence_of) -> Figure:
+def outcome_grid_figure(subject: str, table: Transitions, decisions: Mapping[str, Any], sequence_of, *,
+                        sequences: Mapping[str, Sequence[Any]] | None = None, trial_name: str = "trial") -> Figure:
     """Fig. 11-like: one column per method (human names, :func:`method_label`), one row per
-    paper sequence; in each panel rows = trials, columns = the sequence's transitions."""
+    step sequence that ``table``'s dances dance; in each panel rows = trials (dances),
+    columns = the sequence's transitions.
+
+    Args:
+        sequence_of: ``[R]`` each dance's position in ``sequences``.
+        sequences: name -> steps (Step values or names) of every sequence ``sequence_of``
+            counts in; default the paper's (``PAPER_SEQUENCES``). A sequence none of the
+            table's dances dances gets no row.
+        trial_name: the y-axis label ("trial"; "dance" for recordings).
+    """
     methods = list(decisions)
     if not methods:
         raise ValueError("decisions is empty: no method to draw")
-    names = list(PAPER_SEQUENCES)
+    sequences = PAPER_SEQUENCES if sequences is None else sequences
+    names = list(sequences)
     sequence_of = np.asarray(sequence_of)
-    fig = Figure(figsize=(max(4.0, 3.3 * len(methods)), 6.6), layout="constrained", dpi=DPI)
-    axes = fig.subplots(len(names), len(methods), squeeze=False)
+    danced = sequence_of[table.rollout]
+    used = [j for j in range(len(names)) if np.any(danced == j)] if len(table) else list(range(len(names)))
+    longest = max((len(sequences[names[j]]) for j in used), default=2)
+    fig = Figure(figsize=(max(4.0, 3.3 * len(methods), 0.75 * longest), 0.8 + 2.9 * max(len(used), 1)),
+                 layout="constrained", dpi=DPI)
+    axes = fig.subplots(max(len(used), 1), len(methods), squeeze=False)
     for col, m in enumerate(methods):
         o = outcomes(decisions[m], table.next)
-        for row, seq_name in enumerate(names):
+        for row, j in enumerate(used):
             ax = axes[row, col]
-            sel = sequence_of[table.rollout] == row
+            sel = danced == j
             dances = np.unique(table.rollout[sel])
             trial_row = np.searchsorted(dances, table.rollout[sel])
             for kind in Outcome:
                 hit = o[sel] == kind
                 if hit.any():
                     ax.scatter(table.index[sel][hit], trial_row[hit], c=_COLORS[kind], marker=_MARKS[kind], s=28)
-            seq = PAPER_SEQUENCES[seq_name]
+            seq = tuple(Step.parse(x) if isinstance(x, str) else Step(int(x)) for x in sequences[names[j]])
             ax.set_xticks(range(len(seq) - 1), _transition_labels(seq), fontsize=6.5)
             ax.set_xlim(-0.6, len(seq) - 1.4)
             ax.set_xlabel("step transition (current → next)", fontsize=8)
-            ax.set_ylabel("trial" if col == 0 else "", fontsize=8)
-            ax.yaxis.set_major_locator(ticker.MaxNLocator(integer=True))
+            ax.set_ylabel(trial_name if col == 0 else "", fontsize=8)
+            ax.yaxis.set_major_locator(ticker.MaxNLocator(integer=True, min_n_ticks=1))  # whole trials, even one
             ax.tick_params(axis="y", labelsize=7)
-            ax.set_title(f"{method_label(m)}: {sequence_label(seq_name)}", fontsize=9)
+            ax.set_title(f"{method_label(m)}: {sequence_label(names[j])}", fontsize=9)
             ax.set_ylim(max(len(dances), 1) - 0.5, -0.5)  # trial 0 at the top
     handles = [lines.Line2D([], [], color=_COLORS[k], marker=_MARKS[k], linestyle="", label=k.label) for k in Outcome]
     fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8)
-    fig.suptitle(f"Subject {subject}: estimate per trial and transition", fontsize=10)
+    fig.suptitle(f"Subject {subject}: estimate per {trial_name} and transition", fontsize=10)
     return fig
 
 
-def outcome_grid(path, subject: str, table: Transitions, decisions: Mapping[str, Any], sequence_of) -> Figure:
+def outcome_grid(path, subject: str, table: Transitions, decisions: Mapping[str, Any], sequence_of, **kw) -> Figure:
     """:func:`outcome_grid_figure` written to ``path`` (PNG)."""
-    return save(outcome_grid_figure(subject, table, decisions, sequence_of), path)
+    return save(outcome_grid_figure(subject, table, decisions, sequence_of, **kw), path)
 
 
 # ----------------------------------------------------------------------------- Fig. 12/13

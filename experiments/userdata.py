@@ -48,7 +48,7 @@ from danceestim.experiments.configs import SimConfig
 
 __all__ = ["FORMATS", "SPLITS", "SimulateConfig", "FitConfig", "default_simulate_config", "default_fit_config",
            "config_keys", "format_keys", "simulate", "read_data", "fit", "fit_line", "evaluate", "sequence_names",
-           "sequence_grid_figure", "read_sidecar", "sidecar_path", "saved_note", "print_evaluation",
+           "read_sidecar", "sidecar_path", "saved_note", "print_evaluation",
            "EVALUATE_OUTPUTS", "SIDECAR_SUFFIX"]
 
 FORMATS = ("npz", "rosbag", "parquet", "csv")
@@ -600,18 +600,13 @@ def _write_evaluation(folder, display, est, side, ds, table, dec, *, model, data
         written += [f"{fname}.csv", f"{fname}.md"]
     parquet = runs.write_parquet_copies(folder, TABLE_CSVS)  # as the paper run's tables (none without pyarrow)
     figs = []
-    paper_order = {tuple(int(s) for s in seq): i for i, seq in enumerate(PAPER_SEQUENCES.values())}
-    paper_only = all(seq in paper_order for seq in seq_names.values())
     for s, name in enumerate(ds.subject_names):
         sel = table.subject == s
         if not sel.any():
             continue
         fig = f"fig11_{name}.png"
-        if paper_only:  # the paper's Fig. 11 itself: rows sequence1, sequence2
-            of_paper = np.asarray([paper_order[seq] for seq in seq_names.values()])[seq_of]
-            figures.outcome_grid(folder / fig, name, table.select(sel), {"hmm": dec[sel]}, of_paper)
-        else:
-            figures.save(sequence_grid_figure(name, table.select(sel), dec[sel], seq_names, seq_of), folder / fig)
+        figures.outcome_grid(folder / fig, name, table.select(sel), {"hmm": dec[sel]}, seq_of, sequences=seq_names,
+                             trial_name="dance")
         figs.append(fig)
     res = {
         "version": RESULTS_VERSION, "kind": EVALUATE_KIND, "model": str(model), "data": str(data),
@@ -628,47 +623,6 @@ def _write_evaluation(folder, display, est, side, ds, table, dec, *, model, data
         if p.name not in keep:
             p.unlink()
     return res
-
-
-def sequence_grid_figure(subject: str, table, decisions, seq_names: Mapping[str, tuple[int, ...]],
-                         seq_of: np.ndarray):
-    """Fig. 11-like for any step sequences (``figures.outcome_grid`` draws the paper's two):
-    one panel per sequence the subject danced, rows = dances, columns = its transitions."""
-    from matplotlib import lines, ticker
-    from matplotlib.figure import Figure
-
-    from danceestim.experiments import figures
-    from danceestim.knowledge import Outcome, Step
-    from danceestim.metrics import outcomes
-
-    names = list(seq_names)
-    used = [j for j in range(len(names)) if np.any(seq_of[table.rollout] == j)]
-    longest = max(len(seq_names[names[j]]) for j in used)
-    fig = Figure(figsize=(max(4.5, 0.75 * longest), 0.8 + 2.4 * len(used)), layout="constrained", dpi=figures.DPI)
-    axes = fig.subplots(len(used), 1, squeeze=False)[:, 0]
-    o = outcomes(decisions, table.next)
-    for ax, j in zip(axes, used):
-        sel = seq_of[table.rollout] == j
-        dances = np.unique(table.rollout[sel])
-        row = np.searchsorted(dances, table.rollout[sel])
-        for kind in Outcome:
-            hit = o[sel] == kind
-            if hit.any():
-                ax.scatter(table.index[sel][hit], row[hit], c=figures._COLORS[kind], marker=figures._MARKS[kind], s=28)
-        seq = tuple(Step(x) for x in seq_names[names[j]])
-        ax.set_xticks(range(len(seq) - 1), figures._transition_labels(seq), fontsize=6.5)
-        ax.set_xlim(-0.6, len(seq) - 1.4)
-        ax.set_xlabel("step transition (current → next)", fontsize=8)
-        ax.set_ylabel("dance", fontsize=8)
-        ax.yaxis.set_major_locator(ticker.MaxNLocator(integer=True, min_n_ticks=1))  # whole dances, even just one
-        ax.tick_params(axis="y", labelsize=7)
-        ax.set_title(f"HMM: {figures.sequence_label(names[j])}", fontsize=9)
-        ax.set_ylim(max(len(dances), 1) - 0.5, -0.5)  # the first dance at the top
-    handles = [lines.Line2D([], [], color=figures._COLORS[k], marker=figures._MARKS[k], linestyle="", label=k.label)
-               for k in Outcome]
-    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8)
-    fig.suptitle(f"Subject {subject}: estimate per dance and transition", fontsize=10)
-    return fig
 
 
 def print_evaluation(res: dict) -> None:
