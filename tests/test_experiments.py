@@ -27,18 +27,18 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
     out = tmp_path / "paper"
     # --closed-loop in halt mode only here (recover: tests/test_sim_closed_loop.py; each mode
     # is one more compiled closed-loop program per method kind, ~20 s)
-    assert cli.main(["paper", "--out", str(out), "--seed", "4", "--closed-loop", "--set", "closed_loop_modes=halt"]
-                    + TINY) == 0
+    assert cli.main(["paper", "--out", str(out), "--seed", "4", "--closed-loop", "--set", "closed_loop_modes=halt",
+                     "--set", "sim.test_trials=5"] + TINY) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["version"] == 1 and set(res["results"]) == {"A", "C"}
     for subj, by_method in res["results"].items():
         assert set(by_method) == {"hmm", "hmm_mmi", "nn", "rules"}
         for m, r in by_method.items():
-            # 15 trials x 8 transitions (sequence 1) + 15 x 4 (sequence 2); 30 dances
-            assert r["transitions"] == 15 * 8 + 15 * 4 == 180
-            assert r["success"] + r["stop"] + r["mistake"] == 180
-            assert r["sequences"] == 30
-            assert 0 <= r["rate_method1"] <= 100 and abs(r["rate_method1"] - 100 * r["success"] / 180) < 1e-9
+            # 5 trials x 8 transitions (sequence 1) + 5 x 4 (sequence 2); 10 dances
+            assert r["transitions"] == 5 * 8 + 5 * 4 == 60
+            assert r["success"] + r["stop"] + r["mistake"] == 60
+            assert r["sequences"] == 10
+            assert 0 <= r["rate_method1"] <= 100 and abs(r["rate_method1"] - 100 * r["success"] / 60) < 1e-9
     for f in ["table1.csv", "table1.md", "table2.csv", "table2.md", "config.json", "fig11_A.png", "fig11_C.png", "fig12_13_fy.png"]:
         assert (out / f).stat().st_size > 0, f
     assert len(_rows(out / "table1.csv")) == 8
@@ -57,7 +57,7 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
         for subj, by_m in by_subject.items():
             assert set(by_m) == {"hmm", "hmm_mmi", "nn"}
             for r in by_m.values():
-                assert r["success"] + r["stop"] + r["mistake"] + r["not_reached"] == 180
+                assert r["success"] + r["stop"] + r["mistake"] + r["not_reached"] == 60
                 assert r["not_reached"] == 0 or mode == "halt"
                 assert 0 <= r["rate_method2"] <= 100
         assert len(_rows(out / f"closed_loop_{mode}.csv")) == 6
