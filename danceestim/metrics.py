@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
-from danceestim.data import Transitions, check_table
-from danceestim.validation import int_ids
-from danceestim.knowledge import STOP, Outcome, Step
+from danceestim.data import Dataset, Transitions, check_table
+from danceestim.validation import check_int, check_real, int_ids
+from danceestim.knowledge import STOP, Outcome, Step, Transition, transition_index
 
-__all__ = ["Outcome", "outcomes", "summarize", "summarize_closed_loop", "confusion", "format_table"]
+__all__ = ["Outcome", "outcomes", "summarize", "summarize_closed_loop", "confusion", "format_table", "lead_forces",
+           "LEAD_TRANSITIONS"]
+
+LEAD_TRANSITIONS = (("CCR", "CCL"), ("CCR", "RT"))
+"""The transitions of the paper's Figs. 12 and 13 (Sec. V-C: the novice's Fy at CCR->CCL spans
+about 40-60 N, at CCR->RT about 30-50 N)."""
 
 
 def _check(decisions, truth) -> tuple[np.ndarray, np.ndarray]:
@@ -119,3 +126,93 @@ def format_table(rows: list[dict], columns: list[str]) -> str:
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def lead_forces(
+    dataset: Dataset,
+    transitions: Sequence[tuple[Step | str | int, Step | str | int]] = LEAD_TRANSITIONS,
+    *,
+    channel: int = 1,
+    t_instant: float = 0.02,
+    before: float = 1.0,
+    after: float = 0.5,
+    percentiles: tuple[float, float] = (5.0, 95.0),
+    values: bool = False,
+) -> dict[str, dict[str, dict]]:
+    """The lead force at step transitions, per subject and transition (the paper's Figs. 12/13).
+
+    Args:
+        dataset: the dances (any :class:`~danceestim.data.Dataset`; real recordings too).
+        transitions: ``(prev, next)`` pairs (names, Steps or values), each a waltz transition.
+        channel: the F/T channel (0..5: Fx Fy Fz Mx My Mz; default 1, Fy).
+        t_instant: the "instantaneous" value at a boundary is the mean of the samples in the
+            ``t_instant`` seconds before it (as the baselines' ``extract_instant``), at least one.
+        before, after: seconds of the mean curve before and after the boundary.
+        percentiles: ``(lo, hi)`` of the instantaneous values over the trials (``fy_range``).
+        values: also return every trial's instantaneous value (``"fy"``, in dance order).
+
+    Returns:
+        ``{subject name: {"CCR->CCL": {"fy_range": [p_lo, p_hi], "fy_median", "n", "mean_curve",
+        "t"}, ...}}``: ``n`` transitions of that kind found, ``fy_range`` and ``fy_median`` of
+        their instantaneous values (N or N m, whatever ``channel`` is), ``mean_curve`` the mean
+        over them of the channel at times ``t`` (s, relative to the boundary, one per sample;
+        samples outside a dance are left out of the mean). Plain Python floats (JSON-ready). A
+        subject without such a transition has no entry for it.
+
+    Raises:
+        TypeError, ValueError: not a Dataset, a transition that breaks the waltz rules, a
+            channel outside 0..5, non-finite or negative times, percentiles outside 0..100 or
+            not increasing, a ``t_instant`` shorter than one sample.
+    """
+    if not isinstance(dataset, Dataset):
+        raise TypeError(f"dataset must be a Dataset, got {type(dataset).__name__}")
+    if isinstance(transitions, (str, bytes)) or not isinstance(transitions, Sequence):
+        raise TypeError(f"transitions must be a sequence of (prev, next) pairs, got {type(transitions).__name__}")
+    pairs = []
+    for t in transitions:
+        if isinstance(t, (str, bytes)) or not isinstance(t, Sequence) or len(t) != 2:
+            raise TypeError(f"transitions must be (prev, next) pairs, got {t!r}")
+        transition_index(*t)  # a ValueError naming the rule it breaks
+        pairs.append(Transition(Step.parse(t[0]), Step.parse(t[1])))
+    channel = check_int("channel", channel, lo=0, hi=dataset.forces.shape[-1] - 1)
+    rate = float(dataset.rate_hz)
+    t_instant = check_real("t_instant", t_instant, lo=0.0, lo_open=True)
+    before = check_real("before", before, lo=0.0)
+    after = check_real("after", after, lo=0.0)
+    if not (isinstance(percentiles, (tuple, list)) and len(percentiles) == 2):
+        raise TypeError(f"percentiles must be a (lo, hi) pair, got {percentiles!r}")
+    p_lo, p_hi = (check_real("percentiles", p, lo=0.0, hi=100.0) for p in percentiles)
+    if p_lo > p_hi:
+        raise ValueError(f"percentiles must be increasing, got {percentiles!r}")
+    n_inst = int(round(t_instant * rate))
+    if n_inst < 1:
+        raise ValueError(f"t_instant={t_instant} s at {rate} Hz is shorter than one sample")
+    lo, hi = int(round(before * rate)), int(round(after * rate))
+    offsets = np.arange(-lo, hi)
+    table = dataset.transitions()
+    f = np.asarray(dataset.forces[:, :, channel], np.float64)
+    out: dict[str, dict[str, dict]] = {}
+    for s, name in enumerate(dataset.subject_names):
+        entries = {}
+        for pair in pairs:
+            sel = (table.subject == s) & (table.prev == pair.prev) & (table.next == pair.next)
+            rows, bounds = table.rollout[sel].astype(np.int64), table.boundary[sel].astype(np.int64)
+            if not len(rows):
+                continue
+            if np.any(bounds < n_inst):
+                raise ValueError(f"a {pair} boundary of subject {name} lies less than t_instant after its dance's start")
+            inst = np.array([f[r, b - n_inst: b].mean() for r, b in zip(rows, bounds)])
+            idx = bounds[:, None] + offsets[None, :]  # [n, L]
+            inside = (idx >= 0) & (idx < dataset.n_samples[rows][:, None])
+            trace = np.where(inside, f[rows[:, None], np.clip(idx, 0, f.shape[1] - 1)], 0.0)
+            count = inside.sum(0)
+            keep = count > 0
+            entry = {"fy_range": [float(np.percentile(inst, p_lo)), float(np.percentile(inst, p_hi))],
+                     "fy_median": float(np.median(inst)), "n": int(len(inst)),
+                     "mean_curve": (trace.sum(0)[keep] / count[keep]).tolist(),
+                     "t": (offsets[keep] / rate).tolist()}
+            if values:
+                entry["fy"] = inst.tolist()
+            entries[str(pair)] = entry
+        out[name] = entries
+    return out

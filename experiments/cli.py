@@ -217,6 +217,7 @@ commands:
   fit        train the HMM step estimator on recordings (any format simulate writes, or a robot's ROS bags)
   evaluate   a fitted model on recordings: Tables I-II per subject and sequence, Fig. 11
   demo       a smoke test of the HMM engine alone (no simulator), 10-30 s
+  calibrate  search subject C's leader parameters with the simulator and the estimator in the loop
 
 examples:
   danceestim paper --set sim.subjects=A,C --set sim.test_trials=5
@@ -406,6 +407,10 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="seed of the generated data (default 0)")
     for cmd in (p, s, m, f, e, d):
         cmd.add_argument("--no-compile-cache", action="store_true", help=_CACHE_HELP)
+    # listed here for the help; `danceestim calibrate ARGS` runs experiments.calibrate.main(ARGS)
+    # before this parser sees them (its options are its own: danceestim calibrate --help)
+    sub.add_parser("calibrate", help="fit subject C's leader to the paper's evidence (Fy ranges, rates); "
+                   "see danceestim calibrate --help", add_help=False)
     return ap
 
 
@@ -444,6 +449,10 @@ def _saved_note(command: str, cfg, out, shard=None) -> str:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    if argv[:1] == ["calibrate"]:  # its own options and output (experiments/calibrate.py)
+        from danceestim.experiments import calibrate
+
+        return calibrate.main(argv[1:])
     args = _parser().parse_args(argv)
     if args.command == "sweep":
         args.out_given, args.shard_spec = args.out is not None, None

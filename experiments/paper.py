@@ -19,6 +19,8 @@ anything runs (``--fresh`` starts over); ``run.lock`` keeps a second run out whi
      "results": {subject: {method: {"success", "stop", "mistake", "transitions", "sequences",
                                     "successful_sequences", "rate_method1", "rate_method2"}}},
      "confusion": {subject: {method: [[5 x 6 counts: true step x decided step, last = STOP]]}},
+     "lead_forces": {subject: {"CCR->CCL" | "CCR->RT": {"fy_range": [p5, p95] (N, instantaneous Fy at
+         the boundary over the test trials), "fy_median", "n", "mean_curve", "t"}}} (Sec. V-C),
      "nn_selected": {subject: {"width", "learning_rate", "val_loss"}},
      "timings_s": {stage: seconds}, "figures": [file names],
      "compiles": {"compiled", "loaded_from_cache", "compile_s"}: XLA programs of this run,
@@ -51,7 +53,7 @@ from danceestim import files
 from danceestim.baselines import NeuralNetwork, NNConfig, ThresholdRules
 from danceestim.data import Dataset, Transitions
 from danceestim.estimator import StepEstimator
-from danceestim.metrics import confusion, format_table, summarize
+from danceestim.metrics import confusion, format_table, lead_forces, summarize
 from danceestim.experiments import figures, runs
 from danceestim.experiments.configs import PaperConfig, to_dict
 
@@ -178,7 +180,7 @@ def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dic
     nn_selected = {name: {"width": nn.width, "learning_rate": nn.learning_rate, "val_loss": nn.val_loss}
                    for name, nn in zip(train.subject_names, methods.nn)}
     res = {"version": RESULTS_VERSION, "config": to_dict(cfg), "seeds": seeds, "results": results,
-           "confusion": conf, "nn_selected": nn_selected, "timings_s": stages.timings, "figures": figs,
+           "confusion": conf, "lead_forces": lead_forces(test), "nn_selected": nn_selected, "timings_s": stages.timings, "figures": figs,
            "compiles": compiles.so_far(), "fingerprint": arts["results"].fingerprint, "parquet": parquet}
     if closed is not None:
         res["closed_loop"] = closed

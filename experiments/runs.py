@@ -484,8 +484,18 @@ changes the float32 rounding)."""
 
 def dance_artefacts(flat: Mapping[str, Any]) -> list[Artefact]:
     """The cached training and test dances (``train.npz``, ``test.npz``) of a run whose flat
-    config is ``flat``: each depends on :data:`DANCE_KEYS` and its own trial count."""
-    return [Artefact(f"{split}.npz", (f"{split}.npz",), {k: flat[k] for k in DANCE_KEYS + (f"sim.{split}_trials",)})
+    config is ``flat``: each depends on :data:`DANCE_KEYS`, its own trial count, what the
+    simulator computes (``sim.SIM_VERSION``) and the subjects' parameters (``sim.SUBJECTS``:
+    a recalibrated leader never reuses dances of the old one)."""
+    import dataclasses as _dc
+
+    from danceestim.sim import SIM_VERSION
+    from danceestim.sim.human import SUBJECTS
+
+    leaders = {n: _dc.asdict(SUBJECTS[n]) for n in flat["sim.subjects"] if n in SUBJECTS}
+    made_by = {"sim_version": SIM_VERSION, "leaders": digest(leaders)}
+    return [Artefact(f"{split}.npz", (f"{split}.npz",),
+                     {**{k: flat[k] for k in DANCE_KEYS + (f"sim.{split}_trials",)}, **made_by})
             for split in ("train", "test")]
 
 

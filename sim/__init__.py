@@ -15,7 +15,13 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-__all__ = ["simulate", "plan_worlds", "WorldPlan", "SUBJECTS", "Subject", "sample_subjects"]
+__all__ = ["simulate", "plan_worlds", "WorldPlan", "SUBJECTS", "Subject", "sample_subjects", "SIM_VERSION"]
+
+SIM_VERSION = 2
+"""Version of what the simulator computes from a key (the dances, not the file layout): 2 = each
+dance starts with a lead-in measure before ``boundaries[0]``, the leader turns his frame about
+his own axis, vague leads are the mean of the candidates' leads, the stiffer Motion Generator
+and the calibrated subjects (issue 13). Stored in ``Dataset.meta["sim_version"]``."""
 
 _HOME = {"simulate": "danceestim.sim.rollout", "plan_worlds": "danceestim.sim.rollout", "WorldPlan": "danceestim.sim.rollout",
          "SUBJECTS": "danceestim.sim.human", "Subject": "danceestim.sim.human", "sample_subjects": "danceestim.sim.human"}

@@ -7,13 +7,24 @@ loop) so both backends run the same equations.
   (``human.hand_target``) and the robot's hold point; the wrench is applied to the upper body
   through ``xfrc_applied`` (force at the centre of mass plus ``r x F`` for the hold point).
 * ``motion_generator``: the robot follows its own step trajectory (feed-forward reference
-  velocity plus a weak pull back to the reference pose, so yielding never accumulates into
-  drift) with admittance to the measured force/moment:
+  velocity plus a pull back to the reference pose, so yielding never accumulates into drift)
+  with admittance to the measured force/moment:
   ``v = v_ref + k_p (p_ref - p) + R(yaw) f_h / c``, ``omega = omega_ref + k_p (yaw_ref - yaw)
   + tau_h / c_rot``, where ``f_h = -f_sensor`` is the push the sensor attributes to the partner
   (MuJoCo's force sensor reports the wrench the base exerts on the upper body, opposite to an
-  external push in steady state). A steady 30 N lead then offsets the robot by
-  30 / (c k_p) = 5 cm from its own plan.
+  external push in steady state; it includes the upper body's inertial reaction
+  ``m_upper a``, which is ~0 at a step boundary, where the steps' min-jerk accelerations
+  vanish). The robot's stiffness about its own plan is ``c k_p`` = 2000 N/m: a steady 50 N
+  lead offsets it by 2.5 cm. In series with the leader's arms (``k`` ~1500 N/m) a hand offset
+  ``d`` transmits ``k d / (1 + k / (c k_p))`` = 0.57 ``k d`` (settling in ``1 / (k_p + k / c)``
+  = 0.11 s), so a lead of ~50 N at the boundary (the paper's novice, Sec. V-C) is a ~6 cm
+  shift of his hands.
+
+Why these gains (issue 13): with ``c`` = 300 N s/m and ``k_p`` = 2/s (600 N/m) the robot gave
+way to any lead, transmitting 0.29 ``k d``: leads of 10-40 N arrived as 5-12 N at the boundary,
+five to ten times below the paper's 30-60 N. A trajectory-following partner robot holds its
+own step firmly and yields a few centimetres; ``k_p`` = 5/s (time constant 0.2 s) and ``c`` =
+400 N s/m do that, and the larger ``c`` also lowers the inertial feedback gain below.
 """
 
 from __future__ import annotations
@@ -34,12 +45,12 @@ __all__ = [
 # The body's geometry (hold offset and height, the upper body's centre of mass, the arms'
 # rotational lever) is not repeated here: it comes from the compiled MJCF as a
 # ``sim.model.Geometry`` argument. These numbers are the controller's own design.
-ADMITTANCE_LIN = 300.0  # N s/m: 30 N of lead gives 0.1 m/s of yielding
+ADMITTANCE_LIN = 400.0  # N s/m: 40 N of lead gives 0.1 m/s of yielding
 ADMITTANCE_ROT = 40.0  # N m s/rad
-TRACK_GAIN = 2.0  # 1/s: pull back to the reference pose (time constant 0.5 s)
+TRACK_GAIN = 5.0  # 1/s: pull back to the reference pose (time constant 0.2 s); c k_p = 2000 N/m
 SENSOR_FILTER_TAU = 0.01  # s: first-order low-pass of the F/T reading fed to the admittance.
 # Without it the loop is unstable at 1 kHz: the reading includes the upper body's inertial
-# reaction (30 kg x acceleration), fed back one step late with gain kv * m_upper / (c * m) = 5.
+# reaction (30 kg x acceleration), fed back one step late with gain kv * m_upper / (c * m) = 3.75.
 
 def filter_sensor(prev: Float[ArrayLike, " D"], reading: Float[ArrayLike, " D"], dt: Scalar) -> Float[ArrayLike, " D"]:
     """One step of the F/T low-pass used by the Motion Generator (not by the recording).

@@ -2,24 +2,45 @@
 
 A leader holds the robot's upper body in dance frame; his hands are a spring-damper (see
 ``controller.coupling_wrench``) whose rest pose is where the follower should be, taken from the
-Knowledge trajectories, *plus the lead*: some ``lead_time`` before each step boundary the
-leader starts pushing (and, for turns, twisting) towards the next step. The push is
-``lead_gain`` newtons in the direction the next step starts moving, blended with a generic
-forward push by ``1 - distinctness`` (a vague lead), rotated by a per-trial direction error,
-scaled by a per-trial amplitude factor and shifted by a per-trial timing jitter. The whole
-hand trajectory also runs ``lag`` seconds ahead of (or behind) the music, drawn per trial.
+Knowledge trajectories, *plus the lead*. Every dance starts with a lead-in: one measure
+(:data:`LEAD_IN_MEASURES`) of :func:`lead_in_step` of its first step (a legal predecessor,
+always a closed change), danced and recorded before the dance's first step (the Dataset's
+``boundaries[0]``) but not one of its steps, so the first estimated transition starts from
+steady dancing like every later one (the robot itself starts from rest at ``t = 0``, one measure
+earlier).
 
-Parameter choices (physical reasoning, not tuned to any estimation method):
+The lead into step ``k`` (the lead-in's boundary included) has two parts, each a push rising
+over ``lead_time`` and released over 0.25 s after its peak, scaled by a per-boundary amplitude
+factor (``amp_std``), rotated by a per-boundary direction error (``dir_std``) and shifted by a
+per-boundary timing error (``jitter_std``):
+
+* the step's own lead, ``distinctness`` of it: ``lead_gain`` newtons (against a rigid robot:
+  the hands ``lead_gain / stiffness`` ahead) in the direction the step starts moving, and for
+  turns a twist of ``twist_gain`` N m, the leader turning his frame about *his own* axis (the
+  hold point moves sideways with it, so a reverse turn's twist pushes the follower to the
+  leader's left, the way a closed change left goes); it peaks ``intent_advance`` seconds before
+  the boundary (a novice shows where he means to go before he commits), its strength varies
+  per boundary by ``intent_std``;
+* the vague lead, ``1 - distinctness`` of it: the mean of the own leads of every candidate
+  successor of the step being left, the same whatever comes next, peaking at the boundary.
+
+The whole hand trajectory also runs ``lag`` seconds ahead of (or behind) the music, drawn per
+trial, at a per-trial tempo.
+
+Parameter choices: A and B by physical reasoning, C calibrated (``experiments.calibrate``, see
+the README's "Calibration"):
 
 * arm stiffness 1500 N/m and damping 120 N s/m: measured human arm endpoint stiffness in
   relaxed posture is a few hundred to ~2000 N/m;
-* lead forces 10-40 N: ballroom leads are gentle; the paper's novice Fy at CCR transitions was
-  30-60 N *including* the robot's inertia, which this model adds through the physics;
-* experienced leaders (A, B) start leading ~0.3 s (about half a beat at 90 bpm) before the
-  boundary, with 10-15 % amplitude and 0.1-0.15 rad direction variation and 20-30 ms jitter;
-  the novice C leads later and weaker, with 40 % amplitude and 0.5 rad direction variation,
-  100 ms jitter and a less distinct lead (distinctness 0.5), so his instantaneous force at
-  the boundary overlaps between transitions while the time course over the window differs;
+* lead size: the paper's novice C applied 40-60 N of Fy at CCR->CCL and 30-50 N at CCR->RT at
+  the transition (Sec. V-C); the robot's Motion Generator (``controller``) transmits about 0.57
+  of a rigid-equivalent lead at the boundary, so leads of 100-200 N rigid-equivalent, the hands
+  7-13 cm ahead of the planned hold, give 40-90 N of |F_xy| there. The experienced A and B lead
+  with ~100-110 N (a ~7 cm lead), fully distinct at the boundary, 8-12 % amplitude and
+  0.04-0.06 rad direction variation, 20-30 ms timing jitter, starting ~0.3 s (half a beat at
+  90 bpm) before it: their CCR->CCL and CCR->RT leads are clearly apart in Fy (Fig. 12);
+* the novice C leads mostly vaguely at the boundary, so his instantaneous forces overlap
+  between candidates (Fig. 13), while his own lead comes early in the window and unevenly;
 * tempo 90 bpm (a slow waltz, 2 s a measure), trial std 1-4 bpm; sensor noise 0.5-1 N.
 """
 
@@ -37,11 +58,13 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 from danceestim.knowledge import (
     BEATS_PER_MEASURE,
     STEP_GEOMETRY,
+    WALTZ,
     Step,
     compose,
     follower_pose,
     sequence_start_poses,
     step_pose,
+    successors,
 )
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int
@@ -51,7 +74,7 @@ from danceestim.sim.model import Geometry
 __all__ = [
     "Subject", "SUBJECTS", "sample_subjects", "TrialParams", "TrialNormals", "trial_normals",
     "trials_from_normals", "draw_trial",
-    "leader_pose", "reference_pose", "lead_wrench", "hand_target",
+    "leader_pose", "lead_in_pose", "lead_in_step", "LEAD_IN_MEASURES", "reference_pose", "lead_wrench", "hand_target",
 ]
 
 
@@ -64,6 +87,8 @@ class Subject:
     lead_gain: float = 30.0
     twist_gain: float = 6.0  # N m of yaw lead for turning steps
     distinctness: float = 1.0
+    intent_advance: float = 0.0  # s: the step's own lead peaks this long before the boundary
+    intent_std: float = 0.0  # relative per-boundary variation of the step's own lead (1 + std z, >= 0)
     amp_std: float = 0.10
     dir_std: float = 0.10
     jitter_std: float = 0.02
@@ -94,12 +119,15 @@ class Subject:
 _FIELDS = [f.name for f in dataclasses.fields(Subject) if f.name != "name"]
 
 SUBJECTS: dict[str, Subject] = {
-    "A": Subject("A", lead_time=0.32, lead_gain=32.0, twist_gain=7.0, distinctness=1.0, amp_std=0.10,
-                 dir_std=0.10, jitter_std=0.02, lag_std=0.02, tempo_std=1.0, sensor_noise=0.5),
-    "B": Subject("B", lead_time=0.28, lead_gain=28.0, twist_gain=6.0, distinctness=0.9, amp_std=0.15,
-                 dir_std=0.15, jitter_std=0.03, lag_std=0.03, tempo_std=2.0, sensor_noise=0.5),
-    "C": Subject("C", lead_time=0.22, lead_gain=18.0, twist_gain=4.0, distinctness=0.5, amp_std=0.40,
-                 dir_std=0.50, jitter_std=0.10, lag_mean=0.05, lag_std=0.08, tempo_std=4.0, sensor_noise=1.0),
+    "A": Subject("A", lead_time=0.30, lead_gain=110.0, twist_gain=4.0, distinctness=1.0, amp_std=0.08,
+                 dir_std=0.04, jitter_std=0.02, lag_std=0.02, tempo_std=1.0, sensor_noise=0.5),
+    "B": Subject("B", lead_time=0.28, lead_gain=100.0, twist_gain=4.0, distinctness=0.9, amp_std=0.12,
+                 dir_std=0.06, jitter_std=0.03, lag_std=0.03, tempo_std=2.0, sensor_noise=0.5),
+    # C: calibrated (experiments/calibrate.py, seed 0; README "Calibration"); lag_mean, tempo_std and
+    # sensor_noise were not searched
+    "C": Subject("C", lead_time=0.3452, lead_gain=170.5463, twist_gain=17.501, distinctness=0.225,
+                 intent_advance=0.2152, intent_std=0.4476, amp_std=0.0552, dir_std=0.1255, jitter_std=0.0025,
+                 lag_mean=0.05, lag_std=0.0, tempo_std=4.0, sensor_noise=1.0),
 }
 
 
@@ -143,14 +171,19 @@ class TrialParams(NamedTuple):
     worlds (``W`` leading) for ``run_worlds``."""
 
     steps: Int[Array, " steps"]  # int32 (padding repeats the last step)
-    start_times: Float[Array, " steps+1"]  # s (padding repeats the end time)
+    start_times: Float[Array, " steps+1"]  # s (padding repeats the end time); start_times[0] = the lead-in's length
     start_poses: Float[Array, "steps+1 3"]  # leader pose at each step start
+    lead_in: Int[Array, ""]  # int32: the step the couple dances before steps[0] (recorded, not evaluated)
+    lead_in_pose: Float[Array, " 3"]  # leader pose where the lead-in starts (it ends at start_poses[0])
     n_steps: Int[Array, ""]  # int32: real steps
     lag: Float[Array, ""]  # s
     lead_time: Float[Array, ""]  # s
-    lead_amp: Float[Array, " steps+1"]  # N, per boundary (index k = boundary into step k)
-    lead_dir: Float[Array, "steps+1 2"]  # unit push direction in the leader's start frame of step k
-    twist: Float[Array, " steps+1"]  # N m
+    lead_amp: Float[Array, " steps+1"]  # N, per boundary (index k = boundary into step k; 0: out of the lead-in)
+    lead_dir: Float[Array, "steps+1 2"]  # the step's own push direction x distinctness, leader's start frame of step k
+    twist: Float[Array, " steps+1"]  # N m: the step's own twist x distinctness
+    vague_dir: Float[Array, "steps+1 2"]  # the vague push (mean of the candidates' directions) x (1 - distinctness)
+    vague_twist: Float[Array, " steps+1"]  # N m: the candidates' mean twist x (1 - distinctness)
+    intent_advance: Float[Array, ""]  # s: the step's own part peaks this long before the boundary
     jitter: Float[Array, " steps+1"]  # s
     stiffness: Float[Array, ""]  # N/m
     damping: Float[Array, ""]  # N s/m
@@ -164,7 +197,35 @@ def _initial_direction(step: Step) -> np.ndarray:
 
 _INIT_DIR = np.stack([_initial_direction(s) for s in Step]).astype(np.float32)  # [5, 2]
 _TURN_SIGN = np.sign([STEP_GEOMETRY[s].turn for s in Step]).astype(np.float32)
-_GENERIC_DIR = np.array([1.0, 0.0], np.float32)  # a vague lead: "go" forward
+# A vague lead out of step p: the mean of the leads of p's candidate successors (push direction
+# and twist), the same for every candidate; ``distinctness`` blends each step's own lead with it.
+_VAGUE_DIR = np.stack([_INIT_DIR[[int(n) for n in successors(p)]].mean(0) for p in Step]).astype(np.float32)  # [5, 2]
+_VAGUE_TWIST = np.array([_TURN_SIGN[[int(n) for n in successors(p)]].mean() for p in Step], np.float32)  # [5]
+
+LEAD_IN_MEASURES = 1
+"""Measures the couple dances before a simulated dance's first step (the lead-in): recorded but
+not evaluated, so the first estimated transition starts from steady dancing."""
+
+
+def lead_in_step(first: Step | str | int) -> Step:
+    """The lead-in danced before ``first``: its first legal predecessor in ``WALTZ`` order,
+    always a closed change (CCR before CCL and RT; CCL before CCR, NT and ST)."""
+    first = Step.parse(first)
+    for t in WALTZ:
+        if t.next == first:
+            return t.prev
+    raise ValueError(f"no step may precede {first.name}")  # pragma: no cover -- every waltz step has one
+
+
+def _pose_inverse(p: np.ndarray) -> np.ndarray:
+    c, sn = np.cos(p[2]), np.sin(p[2])
+    return np.array([-c * p[0] - sn * p[1], sn * p[0] - c * p[1], -p[2]])
+
+
+def _lead_in_pose(steps: tuple[int, ...]) -> np.ndarray:
+    """Leader pose where the lead-in of ``steps`` starts: it ends where ``steps[0]`` starts (the origin)."""
+    end = np.asarray(step_pose(int(lead_in_step(steps[0])), 1.0), np.float64)
+    return _pose_inverse(end)
 
 
 class TrialNormals(NamedTuple):
@@ -176,17 +237,21 @@ class TrialNormals(NamedTuple):
     amp: Float[ArrayLike, " steps+1"]
     dir: Float[ArrayLike, " steps+1"]
     jitter: Float[ArrayLike, " steps+1"]
+    intent: Float[ArrayLike, " steps+1"]
 
 
 def trial_normals(key: PRNGKeyArray, k_max: int) -> TrialNormals:
     """The random part of one trial: its key split five ways, one standard normal draw each
-    (tempo, lag, then one per boundary for amplitude, direction and timing). Traceable, so
-    ``sim.plan_worlds`` draws every world in one ``jit(vmap)``."""
+    (tempo, lag, then one per boundary for amplitude, direction and timing), and one per
+    boundary for the strength of the step's own (early) lead from ``fold_in(key, 5)`` (added
+    in issue 13: the five draws before it are unchanged). Traceable, so ``sim.plan_worlds``
+    draws every world in one ``jit(vmap)``."""
     k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
     shape = (k_max + 1,)
     return TrialNormals(
         tempo=jax.random.normal(k_tempo), lag=jax.random.normal(k_lag), amp=jax.random.normal(k_amp, shape),
         dir=jax.random.normal(k_dir, shape), jitter=jax.random.normal(k_jit, shape),
+        intent=jax.random.normal(jax.random.fold_in(key, 5), shape),
     )
 
 
@@ -239,28 +304,40 @@ def trials_from_normals(
     tempo = np.maximum(tempo, 0.5 * par("tempo_bpm"))
     dur = BEATS_PER_MEASURE * 60.0 / tempo  # measure_duration, per world (tempo > 0 here)
     ks = np.arange(kp1)
-    starts = np.minimum(ks, n[:, None]) * dur[:, None]
+    starts = (np.minimum(ks, n[:, None]) + LEAD_IN_MEASURES) * dur[:, None]  # the lead-in comes first
+    lead_in_of = {s: int(lead_in_step(s[0])) for s in dict.fromkeys(seqs)}
+    lead_in = np.array([lead_in_of[s] for s in seqs], np.int64)[sequence]  # [W]
+    start_pose = np.stack([_lead_in_pose(s) for s in seqs])[sequence]  # [W, 3]
     nxt = np.concatenate([padded, padded[:, -1:]], 1)  # step entered at boundary k
+    prev = np.concatenate([lead_in[:, None], padded], 1)[:, :kp1]  # step left at boundary k (0: the lead-in)
     d32 = par32("distinctness")[..., None]
-    base_dir = d32 * _INIT_DIR[nxt] + (1 - par("distinctness")).astype(np.float32)[:, None, None] * _GENERIC_DIR
-    base_dir /= np.linalg.norm(base_dir, axis=-1, keepdims=True)
-    ang = par32("dir_std") * z.dir
+    vague = (1 - par("distinctness")).astype(np.float32)[:, None, None]
+    ang = par32("dir_std") * z.dir  # one direction error per boundary, for both parts of the lead
     c, sn = np.cos(ang), np.sin(ang)
-    bx, by = base_dir[..., 0], base_dir[..., 1]
-    lead_dir = np.stack([c * bx - sn * by, sn * bx + c * by], -1)
+
+    def turned(v):  # [W, K + 1, 2] rotated by the direction error
+        return np.stack([c * v[..., 0] - sn * v[..., 1], sn * v[..., 0] + c * v[..., 1]], -1)
+
+    intent = np.maximum(0.0, 1.0 + par32("intent_std") * z.intent)  # [W, K + 1]: the own lead's strength
+    lead_dir = turned(d32 * _INIT_DIR[nxt]) * intent[..., None]
+    vague_dir = turned(vague * _VAGUE_DIR[prev])
     amp = np.maximum(0.0, 1.0 + par32("amp_std") * z.amp)
-    valid_b = (ks >= 1) & (ks < n[:, None])  # real boundaries only
+    valid_b = ks < n[:, None]  # every boundary into a step, the lead-in's included; none at the end
     lead_amp = np.where(valid_b, par32("lead_gain") * amp, np.float32(0.0))
-    twist = np.where(valid_b, par32("twist_gain") * amp * _TURN_SIGN[nxt] * d32[..., 0], np.float32(0.0))
+    twist_amp = np.where(valid_b, par32("twist_gain") * amp, np.float32(0.0))
+    twist = twist_amp * (d32[..., 0] * _TURN_SIGN[nxt]) * intent
+    vague_twist = twist_amp * (vague[..., 0] * _VAGUE_TWIST[prev])
     jitter = par32("jitter_std") * z.jitter
     lag = par("lag_mean") + par("lag_std") * z.lag.astype(np.float64)
     f32 = lambda x: jnp.asarray(np.asarray(x, np.float64).astype(np.float32))  # noqa: E731
     return TrialParams(
         steps=jnp.asarray(padded.astype(np.int32)), start_times=f32(starts), start_poses=f32(poses),
+        lead_in=jnp.asarray(lead_in.astype(np.int32)), lead_in_pose=f32(start_pose),
         n_steps=jnp.asarray(n.astype(np.int32)), lag=f32(lag), lead_time=f32(par("lead_time")),
         lead_amp=jnp.asarray(lead_amp), lead_dir=jnp.asarray(lead_dir), twist=jnp.asarray(twist),
-        jitter=jnp.asarray(jitter), stiffness=f32(par("stiffness")), damping=f32(par("damping")),
-        sensor_noise=f32(par("sensor_noise")),
+        vague_dir=jnp.asarray(vague_dir), vague_twist=jnp.asarray(vague_twist),
+        intent_advance=f32(par("intent_advance")), jitter=jnp.asarray(jitter), stiffness=f32(par("stiffness")),
+        damping=f32(par("damping")), sensor_noise=f32(par("sensor_noise")),
     )
 
 
@@ -293,7 +370,15 @@ def leader_pose(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
     dur = jnp.maximum(tp.start_times[k + 1] - tp.start_times[k], 1e-6)
     phase = jnp.where(k < tp.n_steps, (t - tp.start_times[k]) / dur, 1.0)
     local = step_pose(tp.steps[k], jnp.clip(phase, 0.0, 1.0))
-    return compose(tp.start_poses[k], local)
+    dancing = compose(tp.start_poses[k], local)
+    return jnp.where(t < tp.start_times[0], lead_in_pose(tp, t), dancing)
+
+
+def lead_in_pose(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
+    """The leader's pose in the lead-in (``0 <= t <= start_times[0]``; clipped outside): the
+    step ``tp.lead_in`` from ``tp.lead_in_pose``, ending where the dance's first step starts."""
+    phase = jnp.clip(t / jnp.maximum(tp.start_times[0], 1e-6), 0.0, 1.0)
+    return compose(tp.lead_in_pose, step_pose(tp.lead_in, phase))
 
 
 def reference_pose(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
@@ -306,18 +391,30 @@ def _smooth(x):
     return x * x * (3.0 - 2.0 * x)
 
 
+def _profile(t, peak, lead_time):
+    """Rises over ``lead_time`` up to ``peak`` (per boundary), released over 0.25 s after it."""
+    rise = _smooth((t - (peak - lead_time)) / lead_time)
+    fall = 1.0 - _smooth((t - peak) / 0.25)
+    return rise * fall
+
+
 def lead_wrench(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
-    """The leader's intentional push ``(fx, fy, tau_z)`` in the world frame at time ``t``."""
+    """The leader's intentional push ``(fx, fy, tau_z)`` in the world frame at time ``t``.
+
+    Two parts per boundary, each a profile rising over ``lead_time`` and released over 0.25 s:
+    the step's own lead (``lead_dir``, ``twist``), peaking ``intent_advance`` before the
+    boundary as this leader times it, and the vague lead (``vague_dir``, ``vague_twist``: the
+    same for every candidate), peaking at it."""
     bt = tp.start_times + tp.jitter  # boundary times as this leader times them
-    rise = _smooth((t - (bt - tp.lead_time)) / tp.lead_time)  # ramps up before the boundary
-    fall = 1.0 - _smooth((t - bt) / 0.25)  # released over 0.25 s after it
-    prof = rise * fall * tp.lead_amp  # [K + 1]
+    own = _profile(t, bt - tp.intent_advance, tp.lead_time)  # [K + 1]
+    vague = _profile(t, bt, tp.lead_time)
     yaw = tp.start_poses[:, 2]  # leader heading at each boundary
     c, s = jnp.cos(yaw), jnp.sin(yaw)
-    dx, dy = tp.lead_dir[:, 0], tp.lead_dir[:, 1]
-    fx = jnp.sum(prof * (c * dx - s * dy))
-    fy = jnp.sum(prof * (s * dx + c * dy))
-    tz = jnp.sum(rise * fall * tp.twist)
+    dx = own * tp.lead_dir[:, 0] + vague * tp.vague_dir[:, 0]
+    dy = own * tp.lead_dir[:, 1] + vague * tp.vague_dir[:, 1]
+    fx = jnp.sum(tp.lead_amp * (c * dx - s * dy))
+    fy = jnp.sum(tp.lead_amp * (s * dx + c * dy))
+    tz = jnp.sum(own * tp.twist + vague * tp.vague_twist)
     return jnp.stack([fx, fy, tz])
 
 
@@ -330,15 +427,20 @@ def hand_target(geom: Geometry, tp: TrialParams, t: Scalar) -> tuple[Float[Array
         t: time (s).
 
     Returns:
-        ``(pose, vel)``: the follower pose at ``t + lag`` offset by the lead push divided by
-        the arm stiffness (so the spring alone transmits the lead to the robot), and its
-        time derivative.
+        ``(pose, vel)``: the follower pose of the leader at ``t + lag``, his frame turned by the
+        lead's twist about *his own* vertical axis (``tau_z`` over the arms' rotational
+        stiffness ``stiffness * geom.rot_stiffness_arm``: a leader turns his frame, he does not
+        rotate the follower about hers; the hold point, ``HOLD_DISTANCE - hold_offset`` in
+        front of him, moves sideways with it), then shifted by the lead push over the arm
+        stiffness (so the spring alone transmits the lead to the robot); and its time
+        derivative.
     """
     def pose_at(tt):
-        ref = reference_pose(tp, tt + tp.lag)
+        lp = leader_pose(tp, tt + tp.lag)
         lw = lead_wrench(tp, tt)
         rot_stiff = tp.stiffness * geom.rot_stiffness_arm  # N m/rad: the same arms at the hold point
-        return ref + jnp.stack([lw[0] / tp.stiffness, lw[1] / tp.stiffness, lw[2] / rot_stiff])
+        turned = compose(lp, jnp.stack([0.0 * lw[2], 0.0 * lw[2], lw[2] / rot_stiff]))
+        return follower_pose(turned) + jnp.stack([lw[0] / tp.stiffness, lw[1] / tp.stiffness, 0.0 * lw[2]])
 
     pose, vel = jax.jvp(pose_at, (t,), (jnp.ones_like(t),))
     return pose, vel

@@ -13,6 +13,10 @@ centre of mass), read from the compiled MJCF. Each physics step (1 kHz):
    rows, so no solver), on the model with MJX's cheap options (:func:`sim.model.for_mjx`).
    Only the physics state and the sensor reading are carried from step to step.
 
+Every dance starts with a lead-in measure (``human.lead_in_step`` of its first step, known to
+the robot) from rest at ``t = 0``: recorded, before the Dataset's ``boundaries[0]``, but not one
+of its steps, so its first transition is entered from steady dancing.
+
 F/T is recorded as the mean over blocks of ``decimate`` physics steps (``decimate = 1``:
 raw 1 kHz). Sensor noise (white, per 1 kHz sample) is added after the scan, scaled by
 ``1/sqrt(decimate)`` as averaging would. Worlds run in chunks of ``chunk_size`` (memory stays
@@ -46,9 +50,10 @@ from danceestim.sim._shapes import Scalar, WorldKeys
 from danceestim.sim.model import Geometry, for_mjx, geometry, ids, mj_model, mjx_model
 from danceestim.sim.model import mjx as load_mjx
 
-__all__ = ["simulate", "WorldPlan", "plan_worlds", "run_worlds", "ClosedLoop", "ClosedOut", "run_closed_worlds",
-           "closed_loop_summary", "ON_ERROR", "DETECT_FORCE_N", "DETECT_ARM_S"]
+__all__ = ["SIM_VERSION", "simulate", "WorldPlan", "plan_worlds", "run_worlds", "ClosedLoop", "ClosedOut",
+           "run_closed_worlds", "closed_loop_summary", "ON_ERROR", "DETECT_FORCE_N", "DETECT_ARM_S", "DETECT_DISARM_S"]
 
+from danceestim.sim import SIM_VERSION  # noqa: E402  (the version lives where importing it is cheap)
 TAIL_S = 0.5  # seconds simulated after the last step ends
 BUCKET_S = 2.0  # padded dance length is rounded up to a multiple of this (fewer compiles)
 BACKENDS = ("mjx", "native")
@@ -132,6 +137,11 @@ def _qacc_smooth(m, d):
     return d.replace(qacc=d.qacc_smooth)
 
 
+def _start_pose(tp: human.TrialParams) -> Float[Array, " 3"]:
+    """Where the robot stands at ``t = 0``, at rest: the follower pose where the lead-in starts."""
+    return follower_pose(tp.lead_in_pose)
+
+
 def _mjx_init(m, qpos3):
     mjx = load_mjx()
 
@@ -161,7 +171,7 @@ def _rollout_one(
 
     upper = ids()["upper"]
     dt = m.opt.timestep
-    d = _mjx_init(m, follower_pose(tp.start_poses[0]))
+    d = _mjx_init(m, _start_pose(tp))
     with jax.numpy_rank_promotion("allow"):
         blank = mjx.make_data(m)  # constants: every field the step reads but the state is overwritten first
 
@@ -190,10 +200,11 @@ def _rollout_one(
 # ----------------------------------------------------------------------------- closed loop, one world
 
 ON_ERROR = ("halt", "recover")
-DETECT_FORCE_N = 80.0  # N: recover mode's wrong-step detector (|F_xy| of the recorded F/T), see run_closed_worlds
+DETECT_FORCE_N = 150.0  # N: recover mode's wrong-step detector (|F_xy| of the recorded F/T), see run_closed_worlds
 DETECT_ARM_S = 0.3  # s after the boundary: the detector is armed once the lead is released (0.25 s)
+DETECT_DISARM_S = 0.8  # s before the next boundary it is disarmed: the next lead builds up from ~0.7 s before
 _STAND = -1  # robot plan codes besides a step: standing with the reference frozen (STOP, halted, dance over)
-_YIELD = -2  # recover mode: stopped and yielding (reference = measured pose, pure admittance)
+_YIELD = -2  # recover mode after a STOP: standing and yielding (reference = measured pose, pure admittance)
 _NOT_REACHED = int(Decision.NOT_REACHED)
 _HOLD_INV = (HOLD_DISTANCE, 0.0, -float(np.pi))  # leader pose = compose(follower pose, _HOLD_INV)
 
@@ -273,7 +284,8 @@ def _robot_reference(tp: human.TrialParams, robot: _Robot, t):
     phase = (t - tp.start_times[k]) / dur
     local = step_pose(jnp.maximum(step, 0), jnp.clip(phase, 0.0, 1.0))
     local = jnp.where(step >= 0, local, jnp.zeros_like(local))
-    return follower_pose(compose(pose, local))
+    planned = compose(pose, local)
+    return follower_pose(jnp.where(t < tp.start_times[0], human.lead_in_pose(tp, t), planned))  # the lead-in: known
 
 
 def _at_boundary(core, tp, loop: ClosedLoop, robot: _Robot, b, qpos, recover: bool) -> _Robot:
@@ -325,14 +337,16 @@ def _at_boundary(core, tp, loop: ClosedLoop, robot: _Robot, b, qpos, recover: bo
 
 def _detect(tp, robot: _Robot, sample, b, t_end) -> _Robot:
     """Recover mode, after sample ``b``: while executing a decided step of the dance, an
-    interaction force above :data:`DETECT_FORCE_N` means the step is wrong: the robot stops it
-    and yields (reference = its measured pose), and believes its second guess."""
-    armed = (t_end >= tp.start_times[robot.k] + DETECT_ARM_S) & (t_end < tp.start_times[tp.n_steps])
-    fire = ((robot.step >= 0) & (robot.k >= 1) & armed
-            & (jnp.hypot(sample[0], sample[1]) > DETECT_FORCE_N))
+    interaction force above :data:`DETECT_FORCE_N` means the step is wrong: the robot switches
+    to its second guess in phase (the same start pose, the same phase: both candidates leave
+    from the end of the previous step) and believes it; once per step."""
+    nxt = tp.start_times[jnp.minimum(robot.k + 1, tp.n_steps)]
+    armed = (t_end >= tp.start_times[robot.k] + DETECT_ARM_S) & (t_end < nxt - DETECT_DISARM_S)
     i = jnp.clip(robot.k - 1, 0, robot.detected.shape[0] - 1)
+    fire = ((robot.step >= 0) & (robot.k >= 1) & armed & (robot.detected[i] < 0)
+            & (jnp.hypot(sample[0], sample[1]) > DETECT_FORCE_N))
     return robot._replace(
-        step=jnp.where(fire, _YIELD, robot.step), belief=jnp.where(fire, robot.alt, robot.belief),
+        step=jnp.where(fire, robot.alt, robot.step), belief=jnp.where(fire, robot.alt, robot.belief),
         detected=robot.detected.at[i].set(jnp.where(fire, b, robot.detected[i])),
     )
 
@@ -356,7 +370,7 @@ def _rollout_one_closed(
     upper = ids()["upper"]
     dt = m.opt.timestep
     kmax = tp.steps.shape[0]
-    d = _mjx_init(m, follower_pose(tp.start_poses[0]))
+    d = _mjx_init(m, _start_pose(tp))
     with jax.numpy_rank_promotion("allow"):
         blank = mjx.make_data(m)
     noise = jax.random.normal(noise_key, (n_blocks, 6), jnp.float32) * tp.sensor_noise / jnp.sqrt(float(decimate))
@@ -596,21 +610,28 @@ def run_closed_worlds(tps: human.TrialParams, keys: WorldKeys, n_blocks: int, de
     Recover (beyond the paper): a wrong step is detected from the interaction force the robot
     measures, ``|F_xy|`` of its recorded F/T sample above :data:`DETECT_FORCE_N` while it
     executes a decided step, from :data:`DETECT_ARM_S` after the boundary (the lead itself is
-    released by then). Measured (key 0, subjects A, B, C, 5 trials each of both paper
-    sequences, open loop, i.e. always the correct step): the largest ``|F_xy|`` sample of a
-    dance is 20-40 N (median 25 N; the lead near the boundaries plus the upper body's
-    inertia), 72 N at most (one novice C dance); after a wrong step (an estimator with its
-    models permuted among each step's candidates, subjects A and C) it passes 60 N about
-    0.6 s into the step and peaks at 125-145 N. 80 N leaves margin above every correct step
-    seen and fires ~0.7 s (a third of a step) into a wrong one. (The running likelihood of its own step's
-    model was the other candidate; the HMMs only model the last ``t_effective`` before a
-    boundary, not a whole step, so they say nothing mid-step.) On detection it stops the
-    step and yields: its reference becomes its measured pose (pure admittance, the leader's
-    hands drag it along) and it believes the leader is dancing its second guess (the
-    runner-up candidate at that boundary). At a boundary where it stands or yields (after a
-    STOP, its best candidate is its belief) it *rejoins*: its start pose is resynchronised to
-    its measured pose (as a leader pose, through the inverse hold), it decides the next step
-    with ``prev`` = its belief, and executes it. The robot never reads the leader's plan:
+    released by then) until :data:`DETECT_DISARM_S` before the next one (where the next lead
+    builds up: with the leads of issue 13, 80-150 N of |F_xy| at a boundary, a detector armed
+    to the end of the step fired on every correct one). Measured (keys 0 and 1, subjects A,
+    B, C, 5 trials each of both paper sequences, open loop, i.e. always the correct step): in
+    that window the largest ``|F_xy|`` sample of a step is 30-50 N for A and B (median 33 N)
+    and at most 108 N for C (median 38 N); after a wrong step (an estimator with its models
+    permuted among each step's candidates) it passes 150 N 0.75-0.9 s into the step and
+    reaches ~220 N in the window. 150 N leaves margin above every correct step seen. (The
+    running likelihood of its own step's model was the other candidate; the HMMs only model
+    the last ``t_effective`` before a boundary, not a whole step, so they say nothing
+    mid-step.) On detection it *switches* to its second guess (the runner-up candidate at that
+    boundary), in phase: both candidates leave from the end of its previous step, so its
+    reference becomes that step's trajectory from the same start pose at the same phase, and
+    its tracking pulls it over (the follow-up paper's error recovery: detect the mistake early
+    and switch to the step the human actually leads); it believes that step and decides the
+    next boundary from it. One detection per step. (Until issue 13 it yielded instead,
+    reference = its measured pose, pure admittance, and rejoined at the next boundary; with the
+    stiffer Motion Generator the window before that boundary, recorded while it yielded, was
+    unlike any training window and every later decision failed.) After a STOP it stands and
+    yields; at the next boundary it *rejoins*: its start pose is resynchronised to its measured
+    pose (as a leader pose, through the inverse hold), it decides the next step with ``prev`` =
+    its best candidate, and executes it. The robot never reads the leader's plan:
     only its F/T stream, its measured pose, the Knowledge and the music's timing.
     """
     if on_error not in ON_ERROR:
@@ -630,9 +651,10 @@ def run_closed_worlds(tps: human.TrialParams, keys: WorldKeys, n_blocks: int, de
 
 
 def _rollout_native(
-    tp: human.TrialParams, noise_key: PRNGKeyArray, *, n_blocks: int, decimate: int
+    tp: human.TrialParams, noise_key: PRNGKeyArray, *, n_blocks: int, decimate: int, qvel_out: np.ndarray | None = None
 ) -> Float[np.ndarray, "F D"]:
-    """The same rollout on plain MuJoCo (float64), one ``mj_step`` at a time."""
+    """The same rollout on plain MuJoCo (float64), one ``mj_step`` at a time; ``qvel_out``
+    (``[n_blocks * decimate, 3]``, optional) receives the base's velocity after every step."""
     import mujoco
 
     model, geom = mj_model(), geometry()
@@ -641,7 +663,7 @@ def _rollout_native(
     n = n_blocks * decimate
     ts = jnp.arange(n, dtype=jnp.float32) * model.opt.timestep
     hp, hv, rp, rv = (np.asarray(a, np.float64) for a in _targets_over_time(geom, tp, ts))
-    data.qpos[:3] = np.asarray(follower_pose(tp.start_poses[0]), np.float64)
+    data.qpos[:3] = np.asarray(_start_pose(tp), np.float64)
     mujoco.mj_forward(model, data)
     k, c = float(tp.stiffness), float(tp.damping)
     out = np.zeros((n, 6))
@@ -654,6 +676,8 @@ def _rollout_native(
         data.ctrl[:] = ctrl
         mujoco.mj_step(model, data)
         out[i] = data.sensordata[:6]
+        if qvel_out is not None:
+            qvel_out[i] = data.qvel[:3]
     out = out.reshape(n_blocks, decimate, 6).mean(1)
     noise = np.asarray(jax.random.normal(noise_key, out.shape, jnp.float32)) * float(tp.sensor_noise) / np.sqrt(decimate)
     return out + noise
@@ -732,7 +756,8 @@ def _draw_worlds(
     return lax.map(one, (subject, sequence, trial))
 
 
-def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray) -> WorldPlan:
+def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray,
+                shared_draws: bool = False) -> WorldPlan:
     """Trial parameters of every world (subject-major, then sequence, then trial).
 
     The random draws are jitted calls of :data:`PLAN_CHUNK` worlds each (compiled once per
@@ -744,7 +769,12 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
         subjects, sequences, n_trials: as for :func:`simulate`.
         key: PRNG key; world ``(i, j, trial)`` draws from ``fold_in`` of subject ``i``,
             sequence ``j`` and the trial, split into its trial and sensor-noise keys.
+        shared_draws: every subject draws subject 0's normals and noise (world ``(i, j,
+            trial)`` folds in 0 for ``i``): common random numbers, so that subjects differ only
+            by their parameters (``experiments.calibrate`` compares candidate leaders so).
     """
+    if not isinstance(shared_draws, bool):
+        raise TypeError(f"shared_draws must be True or False, got {shared_draws!r}")
     subs = _resolve_subjects(subjects)
     seqs = _resolve_sequences(sequences)
     n_trials = check_int("n_trials", n_trials, lo=1)
@@ -752,7 +782,8 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
     i, j, tr = (x.ravel().astype(np.int32) for x in np.indices((len(subs), len(seqs), n_trials)))
     w = i.shape[0]
     pad = lambda x: np.pad(x, (0, -w % PLAN_CHUNK))  # noqa: E731  (a world's draws do not depend on the others)
-    chunks = [_draw_worlds(key, *(x[a : a + PLAN_CHUNK] for x in (pad(i), pad(j), pad(tr))), k_max)
+    i_draw = np.zeros_like(i) if shared_draws else i
+    chunks = [_draw_worlds(key, *(x[a : a + PLAN_CHUNK] for x in (pad(i_draw), pad(j), pad(tr))), k_max)
               for a in range(0, w, PLAN_CHUNK)]  # dispatched asynchronously, fetched once
     z = jax.tree.map(lambda *x: np.concatenate(x)[:w], *jax.device_get([c[0] for c in chunks]))
     noise_keys = jnp.concatenate([c[1] for c in chunks])[:w] if len(chunks) > 1 else chunks[0][1][:w]
@@ -765,7 +796,7 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
 
 def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray, backend: str = "mjx",
              decimate: int = 10, chunk_size: int = 256, progress: bool | None = None, estimator=None,
-             on_error: str = "halt") -> Dataset:
+             on_error: str = "halt", shared_draws: bool = False) -> Dataset:
     """Simulate dances of ``subjects`` x ``sequences`` x ``n_trials`` and record the F/T sensor.
 
     Args:
@@ -785,11 +816,18 @@ def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PR
             estimator's subject ids must be this simulation's subject indices.
         on_error: closed loop: ``"halt"`` (the paper's protocol: the dance ends at the first
             STOP or mistake) or ``"recover"`` (the robot detects a wrong step from the
-            interaction force, stops it and rejoins at the next boundary).
+            interaction force and switches to its second guess in phase; after a STOP it
+            rejoins at the next boundary).
+        shared_draws: every subject dances subject 0's trial draws and sensor noise (common
+            random numbers, see :func:`plan_worlds`); the default gives each its own.
 
     Returns:
         A :class:`danceestim.data.Dataset`, one rollout per world in :func:`plan_worlds`' order.
-        Closed loop adds ``decisions``, ``executed``, ``peak_force`` and ``detected``.
+        Closed loop adds ``decisions``, ``executed``, ``peak_force`` and ``detected``. Every
+        dance starts with a lead-in measure (:func:`sim.human.lead_in_step` of its first step;
+        ``meta["lead_in"]``) recorded before ``boundaries[0]``, not among its ``steps``: its
+        transitions (``Dataset.transitions()``) start at ``steps[0] -> steps[1]``, entered
+        from steady dancing. The robot knows the lead-in and the first step (closed loop too).
 
     Counting closed-loop outcomes: in halt mode transitions after the first error are never
     reached (-2). Method 1 (per-transition success rate) should count only reached
@@ -802,7 +840,7 @@ def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PR
         raise ValueError("the closed loop (estimator=) runs in MJX only: use backend='mjx'")
     if on_error not in ON_ERROR:
         raise ValueError(f"on_error must be 'halt' or 'recover', got {on_error!r}")
-    plan = plan_worlds(subjects, sequences, n_trials, key=key)
+    plan = plan_worlds(subjects, sequences, n_trials, key=key, shared_draws=shared_draws)
     rate = 1.0 / (float(mj_model().opt.timestep) * decimate)
     n_blocks = _recorded_length(plan, rate)
     if estimator is None:
@@ -913,12 +951,14 @@ def _dataset(plan: WorldPlan, forces: Float[np.ndarray, "W F D"], rate: float, *
     n_samples = np.minimum(n_blocks, np.take_along_axis(bounds, n, 1)[:, 0] + round(TAIL_S * rate)).astype(np.int32)
     key_data = _key_words(key)
     meta = {"backend": backend, "decimate": decimate, "sequence": plan.sequence.tolist(),
-            "sequences": [list(s) for s in seqs], "key": key_data,
+            "sequences": [list(s) for s in seqs], "key": key_data, "sim_version": SIM_VERSION,
+            "lead_in": {"measures": human.LEAD_IN_MEASURES, "steps": [int(human.lead_in_step(s[0])) for s in seqs]},
             "subjects": {s.name: {f: getattr(s, f) for f in human._FIELDS} for s in plan.subjects}}
     extra = {}
     if closed is not None:
         out, kind, on_error = closed
-        meta["closed_loop"] = {"method": kind, "on_error": on_error, "detect_force_n": DETECT_FORCE_N}
+        meta["closed_loop"] = {"method": kind, "on_error": on_error, "detect_force_n": DETECT_FORCE_N,
+                               "detect_window_s": [DETECT_ARM_S, DETECT_DISARM_S]}
         extra = dict(decisions=out.decisions.astype(np.int32), executed=out.executed.astype(np.int32),
                      peak_force=_peak_force(out.force_xy, bounds, n[:, 0], out.decisions),
                      detected=out.detected.astype(np.int32))

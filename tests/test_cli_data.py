@@ -230,7 +230,11 @@ def _subparsers(parser: argparse.ArgumentParser) -> tuple[dict, dict]:
 def test_every_option_of_every_command_has_help():
     parser = cli._parser()
     commands, summaries = _subparsers(parser)
-    assert set(commands) == {"paper", "sweep", "simulate", "fit", "evaluate", "demo"}
+    assert set(commands) == {"paper", "sweep", "simulate", "fit", "evaluate", "demo", "calibrate"}
+    from danceestim.experiments import calibrate  # its own parser (danceestim calibrate ARGS -> calibrate.main)
+
+    assert summaries["calibrate"].strip()
+    commands["calibrate"] = calibrate._parser()
     for name, sub in commands.items():
         assert summaries[name] and summaries[name].strip(), name
         assert sub.description and sub.description.strip(), name

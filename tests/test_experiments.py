@@ -42,6 +42,11 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
     for f in ["table1.csv", "table1.md", "table2.csv", "table2.md", "config.json", "fig11_A.png", "fig11_C.png", "fig12_13_fy.png"]:
         assert (out / f).stat().st_size > 0, f
     assert len(_rows(out / "table1.csv")) == 8
+    for subj in ("A", "C"):  # Sec. V-C as a file: Fy at the boundary over the test trials
+        for t in ("CCR->CCL", "CCR->RT"):
+            lf = res["lead_forces"][subj][t]
+            assert lf["n"] > 0 and lf["fy_range"][0] <= lf["fy_median"] <= lf["fy_range"][1]
+            assert len(lf["mean_curve"]) == len(lf["t"]) > 1
     assert_parquet_copies(out, ["table1", "table2", "closed_loop_halt"])  # the CSV results, also as Parquet
     assert sorted(res["parquet"]) == ["closed_loop_halt.parquet", "table1.parquet", "table2.parquet"]
     printed = capsys.readouterr().out

@@ -10,10 +10,11 @@ import pytest
 from mujoco import mjx
 
 from danceestim import sim
-from danceestim import Step
+from danceestim import PAPER_SEQUENCES, Step
 from danceestim.data import Dataset
 from danceestim.features import extract_windows
-from danceestim.knowledge import measure_duration, sequence_start_poses
+from danceestim.metrics import lead_forces
+from danceestim.knowledge import measure_duration, sequence_start_poses, step_pose, successors
 from danceestim.sim import controller, human, rollout
 from danceestim.sim.model import ASSET, Geometry, for_mjx, geometry, ids, mj_model, mjx_model
 
@@ -125,7 +126,7 @@ def _windows(ds, prev, nxt, t_effective=0.4, n_segments=4):
 def test_leads_differ_and_novice_varies_more():
     seqs = [["CCL", "CCR", "CCL"], ["CCL", "CCR", "RT"]]
     ds = sim.simulate(["A", "C"], seqs, 8, key=jax.random.key(11))
-    spread = {}
+    spread, apart = {}, {}
     for s, name in enumerate(ds.subject_names):
         sub = ds.select(ds.subject == s)
         w_ccl = _windows(sub, Step.CCR, Step.CCL)
@@ -138,19 +139,93 @@ def test_leads_differ_and_novice_varies_more():
         # trial-to-trial spread of the instantaneous lead at the boundary (20 ms mean)
         inst = [_windows(sub, Step.CCR, n, t_effective=0.02, n_segments=1)[:, 0] for n in (Step.CCL, Step.RT)]
         spread[name] = 0.5 * sum(np.linalg.norm(x.std(0)) for x in inst)
-    # The admittance yields to the push, which compresses amplitude differences, and A's own
-    # 10 % variation of a 32 N lead already spreads ~3 N: measured ratio ~1.7 (seed 11).
+        apart[name] = np.linalg.norm(inst[0].mean(0) - inst[1].mean(0)) / spread[name]
+    # Measured (seed 11): instantaneous spread 10.5 N for A, 15.1 N for C; the two leads' mean
+    # gap over that spread 3.6 for A (apart), 0.6 for C (overlapping, Fig. 13).
     assert spread["C"] > 1.3 * spread["A"], spread
+    assert apart["A"] > 2.0 and apart["C"] < 1.0, apart
+
+
+@pytest.mark.slow
+def test_lead_forces_have_the_papers_magnitudes():
+    """Sec. V-C, Figs. 12/13: the novice's instantaneous Fy at the boundary lies in the paper's
+    30-60 N for both CCR transitions, the two overlapping; the experienced A's two are apart.
+    (Measured, seeds 21 and 22, 12 trials: C CCR->CCL median 43-48 N, 5-95 % 30-66 N; CCR->RT
+    48-51 N, 29-63 N: RT sits ~8 N above the paper's 30-50 N, see the calibration's residuals;
+    A CCR->CCL 30-49 N, CCR->RT 12-20 N.)"""
+    ds = sim.simulate(["A", "C"], [PAPER_SEQUENCES["sequence1"]], 12, key=jax.random.key(21))
+    lf = lead_forces(ds)
+    ccl, rt = lf["C"]["CCR->CCL"], lf["C"]["CCR->RT"]
+    assert ccl["n"] == rt["n"] == 12
+    for e in (ccl, rt):  # five to ten times the ~5-10 N before issue 13
+        assert 30.0 <= e["fy_median"] <= 60.0, e["fy_range"]
+        assert 20.0 <= e["fy_range"][0] and e["fy_range"][1] <= 75.0, e["fy_range"]
+    assert ccl["fy_range"][0] < rt["fy_median"] < ccl["fy_range"][1]  # overlapping leads
+    assert rt["fy_range"][0] < ccl["fy_median"] < rt["fy_range"][1]
+    a_ccl, a_rt = lf["A"]["CCR->CCL"], lf["A"]["CCR->RT"]
+    assert a_rt["fy_range"][1] < a_ccl["fy_range"][0], (a_ccl["fy_range"], a_rt["fy_range"])  # apart
+    assert a_ccl["fy_median"] > 30.0
 
 
 def test_sample_subjects():
-    pop = sim.sample_subjects(jax.random.key(0), 5, skill=np.linspace(0, 1, 5))
+    """Each parameter interpolates C (skill 0) to A (skill 1), times a +-10 % individual
+    factor (exp(0.1 z): 5 sigma is exp(0.5)); the arms and tempo are not varied."""
+    skill = np.linspace(0, 1, 5)
+    pop = sim.sample_subjects(jax.random.key(0), 5, skill=skill)
     assert len(pop) == 5
-    assert pop[0].amp_std > pop[-1].amp_std and pop[0].lead_gain < pop[-1].lead_gain
-    again = sim.sample_subjects(jax.random.key(0), 5, skill=np.linspace(0, 1, 5))
+    lo, hi = sim.SUBJECTS["C"], sim.SUBJECTS["A"]
+    for p, sk in zip(pop, skill):
+        for f in human._FIELDS:
+            want = getattr(lo, f) + sk * (getattr(hi, f) - getattr(lo, f))
+            got = getattr(p, f)
+            if f in ("stiffness", "damping", "tempo_bpm"):
+                assert got == pytest.approx(want), f
+            elif f == "distinctness":
+                assert min(1.0, want * np.exp(-0.5)) <= got <= min(1.0, want * np.exp(0.5)), f
+            else:  # every default subject's value is >= 0
+                assert want * np.exp(-0.5) <= got <= want * np.exp(0.5), (f, got, want)
+    again = sim.sample_subjects(jax.random.key(0), 5, skill=skill)
     assert pop == again
     with pytest.raises(ValueError, match="skill"):
         sim.sample_subjects(jax.random.key(0), 2, skill=2.0)
+
+
+def test_every_dance_starts_with_a_lead_in():
+    """Each dance first dances a lead-in measure (a legal predecessor of its first step),
+    recorded before ``boundaries[0]`` and not one of its transitions: the first evaluated
+    transition is steps[0] -> steps[1], and the robot enters steps[0] already dancing (moving,
+    led), not from rest as it stands at t = 0."""
+    seqs = [["CCL", "NT"], ["NT", "NT", "ST"]]
+    plan = sim.plan_worlds(["A"], seqs, 1, key=jax.random.key(4))
+    ds = sim.simulate(["A"], seqs, 1, key=jax.random.key(4))
+    assert ds.meta["lead_in"] == {"measures": 1, "steps": [int(Step.CCR), int(Step.CCL)]}
+    assert ds.meta["sim_version"] == rollout.SIM_VERSION
+    for w in range(2):
+        lead_in, first = Step(int(plan.trials.lead_in[w])), Step(int(ds.steps[w, 0]))
+        assert first in successors(lead_in)
+        measure = float(plan.trials.start_times[w, 1] - plan.trials.start_times[w, 0])
+        assert ds.boundaries[w, 0] == round(measure * ds.rate_hz) > 0  # one measure of lead-in
+        # the leader's plan: the lead-in from its start pose ends where the first step starts
+        tp = jax.tree.map(lambda x: x[w], plan.trials)
+        np.testing.assert_allclose(human.leader_pose(tp, 0.0), tp.lead_in_pose, atol=1e-6)
+        np.testing.assert_allclose(human.leader_pose(tp, tp.start_times[0]), tp.start_poses[0], atol=1e-5)
+        # recorded: the lead into the first step peaks in the last 0.4 s before boundaries[0]
+        b0 = int(ds.boundaries[w, 0])
+        assert np.hypot(ds.forces[w, b0 - 40: b0, 0], ds.forces[w, b0 - 40: b0, 1]).max() > 20.0
+    tab = ds.transitions()
+    assert len(tab) == (2 - 1) + (3 - 1)  # no lead-in transition in the table
+    first_rows = tab.index == 0
+    np.testing.assert_array_equal(tab.prev[first_rows], ds.steps[:, 0])
+    np.testing.assert_array_equal(tab.boundary[first_rows], ds.boundaries[:, 1])
+    # steady dancing: the robot's speed entering steps[0] is like entering steps[1], not zero
+    tp = jax.tree.map(lambda x: x[0], plan.trials)
+    n_blocks = ds.forces.shape[1]
+    qvel = np.zeros((n_blocks * 10, 3))  # every 1 kHz physics step
+    rollout._rollout_native(tp, plan.noise_keys[0], n_blocks=n_blocks, decimate=10, qvel_out=qvel)
+    speed = np.hypot(qvel[:, 0], qvel[:, 1])
+    t0, t1 = (int(round(float(tp.start_times[k]) * 1000)) for k in (0, 1))
+    assert speed[0] < 1e-3  # it starts from rest, one measure before the dance
+    assert speed[t0] > 0.01 and 1 / 3 < speed[t0] / speed[t1] < 3, (speed[0], speed[t0], speed[t1])
 
 
 def test_bad_inputs():
@@ -239,32 +314,47 @@ def test_geometry_refuses_what_the_controller_cannot_model():
 
 def _old_draw_trial(key, s, steps, k_max):
     """The per-world draw ``plan_worlds`` replaced (as of 9632b62), kept as the reference: one
-    trial at a time, with host syncs."""
+    trial at a time, with host syncs; since issue 13 with the lead-in measure (every start time
+    one measure later, the lead-in's own boundary led), the vague lead (the mean of the
+    candidates' leads) as a second part and the intent advance."""
     n = len(steps)
     k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
     tempo = max(s.tempo_bpm + s.tempo_std * float(jax.random.normal(k_tempo)), 0.5 * s.tempo_bpm)
     dur = measure_duration(tempo)
     padded = list(steps) + [steps[-1]] * (k_max - n)
-    starts = np.minimum(np.arange(k_max + 1), n) * dur
+    starts = (np.minimum(np.arange(k_max + 1), n) + 1) * dur
     poses = sequence_start_poses(steps)
     poses = np.concatenate([poses, np.repeat(poses[-1:], k_max - n, 0)])
+    lead_in = int(human.lead_in_step(steps[0]))
+    assert Step(steps[0]) in successors(lead_in)  # a legal predecessor
+    end = np.asarray(step_pose(lead_in, 1.0), np.float64)  # the lead-in ends at the origin
+    c0, s0 = np.cos(end[2]), np.sin(end[2])
+    start_pose = np.array([-c0 * end[0] - s0 * end[1], s0 * end[0] - c0 * end[1], -end[2]])
     nxt = np.array(padded + [padded[-1]], np.int64)
-    base_dir = s.distinctness * human._INIT_DIR[nxt] + (1 - s.distinctness) * human._GENERIC_DIR
-    base_dir /= np.linalg.norm(base_dir, axis=-1, keepdims=True)
+    prev = np.array([lead_in] + padded, np.int64)[: k_max + 1]
     ang = s.dir_std * np.asarray(jax.random.normal(k_dir, (k_max + 1,)))
     c, sn = np.cos(ang), np.sin(ang)
-    lead_dir = np.stack([c * base_dir[:, 0] - sn * base_dir[:, 1], sn * base_dir[:, 0] + c * base_dir[:, 1]], -1)
+
+    def turned(v):
+        return np.stack([c * v[:, 0] - sn * v[:, 1], sn * v[:, 0] + c * v[:, 1]], -1)
+
+    intent = np.maximum(0.0, 1.0 + s.intent_std * np.asarray(jax.random.normal(jax.random.fold_in(key, 5), (k_max + 1,))))
+    own_dir = turned(s.distinctness * human._INIT_DIR[nxt]) * intent[:, None]
+    vague_dir = turned((1 - s.distinctness) * human._VAGUE_DIR[prev])
     amp = np.maximum(0.0, 1.0 + s.amp_std * np.asarray(jax.random.normal(k_amp, (k_max + 1,))))
-    valid_b = (np.arange(k_max + 1) >= 1) & (np.arange(k_max + 1) < n)
+    valid_b = np.arange(k_max + 1) < n
     lead_amp = np.where(valid_b, s.lead_gain * amp, 0.0)
-    twist = np.where(valid_b, s.twist_gain * amp * human._TURN_SIGN[nxt] * s.distinctness, 0.0)
+    twist_amp = np.where(valid_b, s.twist_gain * amp, 0.0)
     jitter = s.jitter_std * np.asarray(jax.random.normal(k_jit, (k_max + 1,)))
     lag = s.lag_mean + s.lag_std * float(jax.random.normal(k_lag))
     f32 = lambda x: np.asarray(jax.numpy.asarray(x, np.float32))  # noqa: E731
     return human.TrialParams(
         steps=np.asarray(padded, np.int32), start_times=f32(starts), start_poses=f32(poses),
+        lead_in=np.asarray(lead_in, np.int32), lead_in_pose=f32(start_pose),
         n_steps=np.asarray(n, np.int32), lag=f32(lag), lead_time=f32(s.lead_time), lead_amp=f32(lead_amp),
-        lead_dir=f32(lead_dir), twist=f32(twist), jitter=f32(jitter), stiffness=f32(s.stiffness),
+        lead_dir=f32(own_dir), twist=f32(twist_amp * (s.distinctness * human._TURN_SIGN[nxt]) * intent),
+        vague_dir=f32(vague_dir), vague_twist=f32(twist_amp * ((1 - s.distinctness) * human._VAGUE_TWIST[prev])),
+        intent_advance=f32(s.intent_advance), jitter=f32(jitter), stiffness=f32(s.stiffness),
         damping=f32(s.damping), sensor_noise=f32(s.sensor_noise),
     )
 

@@ -101,8 +101,8 @@ def test_halt_protocol_stop_and_mistake(setup):
 
 def test_recover_detects_a_forced_mistake_and_rejoins(setup):
     """Only RT's two candidate models swapped, in a dance where RT leads only the first
-    transition: the robot takes RT for CCL, finds it wrong from the force, yields, believes
-    its second guess (CCL) and rejoins at the next boundary."""
+    transition: the robot takes RT for CCL, finds it wrong from the force, switches to its
+    second guess (CCL) in phase and dances on from it."""
     _, est, key, opened, _ = setup
     core = est.online_core(opened.rate_hz)
     perm = np.arange(12)
@@ -116,12 +116,13 @@ def test_recover_detects_a_forced_mistake_and_rejoins(setup):
     delay = (ds.detected[:, 0] - ds.boundaries[:, 1]) / ds.rate_hz
     assert (ds.detected[:, 0] >= 0).all() and (delay >= rollout.DETECT_ARM_S).all() and (delay < 1.5).all(), delay
     assert (ds.executed[:, 1] == int(Step.RT)).all()
-    # rejoined: it dances some of the leader's steps again. (Not all: the first decision after
-    # yielding is made on a window recorded while the leader dragged it, unlike any training
-    # window; measured here, 3 of 6 later steps right.)
-    assert (ds.executed[:, 2:] == ds.steps[:, 2:]).any(axis=1).all(), ds.executed
+    # switched in phase: the window before the next boundary is recorded while it dances the
+    # leader's step, so it decides right from there on (measured: every later step, both
+    # dances; when it yielded instead, before issue 13, 3 of 6)
+    assert (ds.executed[:, 2:] == ds.steps[:, 2:]).all(), ds.executed
     s = rollout.closed_loop_summary(ds)
-    assert s["detected"] >= 2 and s["reached"] == 8 and s["never_reached"] == 0
+    assert s["detected"] == 2 and s["false_alarms"] == 0 and s["reached"] == 8 and s["never_reached"] == 0
+    assert s["completed"] == 2 and s["peak_force_error"] > 1.5 * s["peak_force_correct"]
 
 
 @pytest.mark.slow

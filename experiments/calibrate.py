@@ -1,0 +1,623 @@
+"""Calibrate the simulated novice C against the paper's evidence (issue 13), with the simulator
+and the estimators in the loop.
+
+Targets (paper Sec. V): C's instantaneous Fy at the boundary, CCR->CCL 40-60 N and CCR->RT
+30-50 N (read as the 5th-95th percentiles over trials, :func:`danceestim.metrics.lead_forces`),
+and C's success rates, HMM 89.29 % / 50.00 % and NN 71.28 % / 10.00 % (method 1 / method 2),
+with the paper run's estimator settings (``PaperConfig().hmm``, ``.nn``). A and B (experienced,
+reported qualitatively) are checked, not fitted: near-perfect rates, HMM >= NN, their two leads
+of Figs. 12/13 separated.
+
+The search (cheap on a 2-core host: one compiled simulation per round for every candidate):
+
+1. a coarse Latin-hypercube batch of candidate C leaders over :data:`SPACE` (C's other
+   parameters stay as in ``sim.SUBJECTS["C"]``);
+2. refinement rounds: Gaussian perturbations (in the unit cube, shrinking) of the best so far,
+   ranked by their *smoothed* score (the score of their metrics averaged with their nearest
+   evaluated neighbours': a candidate's own rates are noisy, see :func:`_smoothed_scores`);
+3. finalists: half the points a quadratic response surface of every metric over the
+   refinement rounds predicts best (:func:`_surrogate_points`: it averages the loop's noise),
+   half the best candidates (smoothed); all re-evaluated at the paper's trial counts on fresh
+   calibration keys; the lowest mean score over the keys wins;
+4. the report: on *another* seed (``report_seed``), the paper's protocol (``sim.simulate`` of
+   A, B and the calibrated C, split into training and test keys as ``danceestim paper`` does)
+   with the HMM and NN: the residual table, target against simulated, and A's and B's checks.
+
+In every round all candidates dance the same trial draws (``sim.simulate(...,
+shared_draws=True)``: common random numbers, so candidates differ by their parameters only) at
+the paper's training count (V = 15) and a small test count; both paper sequences are simulated
+as separate batches (the short sequence is not padded to the long one's length) and joined.
+Score: the sum over targets of ``((simulated - target) / scale)^2`` (:data:`SCALES`: method 2
+counts dances, so it is noisier and weighs less).
+
+Outputs in ``out`` (each written whole, crash-safe): ``candidates.csv`` (every candidate
+evaluated: round, parameters, metrics, score; rewritten after each round), ``state.json``
+(the settings and the stages done: a rerun with the same settings resumes after the last
+finished stage, other settings are refused unless ``fresh``), ``calibration.json`` (the chosen
+parameters, the residuals, the checks, a ``sim.Subject`` literal to paste into
+``sim/human.py``), ``residuals.csv`` and ``calibration.md``.
+
+Run: ``python -m danceestim.experiments.calibrate [--out results/calibration]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from danceestim import files
+
+__all__ = ["PAPER_TARGETS", "SCALES", "SPACE", "CalibrationConfig", "CalibrationError", "run_calibration",
+           "evaluate_candidates", "score", "main"]
+
+PAPER_TARGETS = {
+    "fy_ccl_p5": 40.0, "fy_ccl_p95": 60.0, "fy_rt_p5": 30.0, "fy_rt_p95": 50.0,
+    "hmm_rate_method1": 89.29, "hmm_rate_method2": 50.00, "nn_rate_method1": 71.28, "nn_rate_method2": 10.00,
+}
+"""Subject C in the paper: Fy ranges at CCR->CCL and CCR->RT (Sec. V-C), Table II's rates."""
+
+SCALES = {"fy_ccl_p5": 4.0, "fy_ccl_p95": 4.0, "fy_rt_p5": 4.0, "fy_rt_p95": 4.0,
+          "hmm_rate_method1": 3.0, "hmm_rate_method2": 10.0, "nn_rate_method1": 3.0, "nn_rate_method2": 10.0}
+"""What one unit of the score is per target (N, rate points). Method 2 counts 30 dances at the
+paper's trial counts (a 50 % rate has a sampling error of ~9 points), method 1 counts 180
+transitions (~2.3 points at 89 %), the Fy percentiles 15 values each (~3 N)."""
+
+SPACE: tuple[tuple[str, float, float], ...] = (
+    ("lead_gain", 40.0, 200.0),  # N: rigid-equivalent push k * d (the hands 3-13 cm ahead at k = 1500 N/m)
+    ("twist_gain", 0.0, 20.0),  # N m: frame turn of the turning steps
+    ("distinctness", 0.0, 1.0),  # share of the step's own lead (the rest: the candidates' mean lead)
+    ("intent_advance", 0.0, 0.30),  # s: the own lead peaks this long before the boundary
+    ("intent_std", 0.0, 1.0),  # relative variation of the own lead per boundary
+    ("amp_std", 0.02, 0.30),  # relative lead amplitude variation per boundary
+    ("dir_std", 0.0, 0.15),  # rad: direction error per boundary
+    ("jitter_std", 0.0, 0.12),  # s: timing error per boundary
+    ("lead_time", 0.15, 0.40),  # s: how long the lead builds up
+    ("lag_std", 0.0, 0.15),  # s: per-trial lag of the hands behind the music
+)
+"""The searched parameters of subject C with their bounds (physical ranges, wide)."""
+
+STATE_VERSION = 1
+SMOOTH_K = 5  # candidates whose metrics are averaged to rank one (itself and its nearest neighbours)
+SMOOTH_RADIUS = 0.15  # ... within this distance in the unit cube (the coarse round's points are farther apart)
+PARENT_DIST = 0.1  # refinement parents are at least this far apart in the unit cube (several basins)
+
+
+class CalibrationError(ValueError):
+    """The output folder cannot take this calibration (another one's state, unreadable state)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationConfig:
+    """Settings of a calibration run (the defaults are the recorded run's)."""
+
+    seed: int = 0  # calibration keys
+    report_seed: int = 1  # the report's paper-protocol run (not the paper run's seed 0 ...)
+    coarse: int = 200  # candidates of the Latin-hypercube round
+    refine: tuple[int, ...] = (80, 80, 80)  # candidates of each refinement round
+    refine_sigma: tuple[float, ...] = (0.08, 0.05, 0.03)  # their perturbation (unit cube), per round
+    parents: int = 8  # the best candidates (smoothed score) refinement perturbs
+    loop_train_trials: int = 15  # V in the loop (the paper's)
+    loop_test_trials: int = 10  # test trials per sequence in the loop
+    final: int = 8  # the best candidates re-evaluated at the paper's counts
+    final_seeds: int = 3  # on this many fresh calibration keys
+    train_trials: int = 15  # the paper's counts (final re-evaluation and report)
+    test_trials: int = 15
+    chunk_size: int = 256
+
+    def validate(self) -> "CalibrationConfig":
+        from danceestim.validation import check_int, check_real
+
+        check_int("seed", self.seed, lo=0)
+        check_int("report_seed", self.report_seed, lo=0)
+        if self.report_seed == self.seed:
+            raise ValueError("report_seed must differ from seed: the report is made on other dances than the fit")
+        check_int("coarse", self.coarse, lo=1)
+        if len(self.refine) != len(self.refine_sigma):
+            raise ValueError(f"refine and refine_sigma need one entry per round, got {self.refine} and {self.refine_sigma}")
+        for n in self.refine:
+            check_int("refine", n, lo=1)
+        for s in self.refine_sigma:
+            check_real("refine_sigma", s, lo=0.0, lo_open=True)
+        check_int("parents", self.parents, lo=1)
+        for name in ("loop_train_trials", "train_trials"):
+            check_int(name, getattr(self, name), lo=2)  # V >= M = 2 and the NN's validation split
+        check_int("loop_test_trials", self.loop_test_trials, lo=1)
+        check_int("test_trials", self.test_trials, lo=1)
+        check_int("final", self.final, lo=1)
+        check_int("final_seeds", self.final_seeds, lo=1)
+        check_int("chunk_size", self.chunk_size, lo=1)
+        return self
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def _features_md5() -> str:
+    import danceestim.features as features
+
+    return hashlib.md5(pathlib.Path(features.__file__).read_bytes()).hexdigest()
+
+
+def _join(parts):
+    """One Dataset of dances simulated in separate batches (same subjects): forces padded to
+    the longest, steps and boundaries to the most steps (-1)."""
+    from danceestim.data import Dataset
+
+    s_max = max(p.forces.shape[1] for p in parts)
+    k_max = max(p.steps.shape[1] for p in parts)
+
+    def pad(a, width, value, axis=1):
+        w = [(0, 0)] * a.ndim
+        w[axis] = (0, width - a.shape[axis])
+        return np.pad(a, w, constant_values=value)
+
+    first = parts[0]
+    return Dataset(
+        forces=np.concatenate([pad(p.forces, s_max, 0.0) for p in parts]),
+        n_samples=np.concatenate([p.n_samples for p in parts]),
+        steps=np.concatenate([pad(p.steps, k_max, -1) for p in parts]),
+        boundaries=np.concatenate([pad(p.boundaries, k_max + 1, -1) for p in parts]),
+        subject=np.concatenate([p.subject for p in parts]), trial=np.concatenate([p.trial for p in parts]),
+        rate_hz=first.rate_hz, subject_names=first.subject_names, seed=first.seed,
+        meta={"joined": [p.meta.get("sequences") for p in parts]},
+    )
+
+
+def _simulate(subjects, n_trials: int, key, *, chunk_size: int, progress: bool, split: bool):
+    """Both paper sequences ``n_trials`` times per subject: one batch per sequence (``split``,
+    shared draws: the loop) or the paper run's own single call (the report)."""
+    import jax
+
+    from danceestim import PAPER_SEQUENCES, sim
+
+    seqs = list(PAPER_SEQUENCES.values())
+    if not split:
+        return sim.simulate(subjects, PAPER_SEQUENCES, n_trials, key=key, chunk_size=chunk_size, progress=progress)
+    parts = [sim.simulate(subjects, [seq], n_trials, key=jax.random.fold_in(key, j), chunk_size=chunk_size,
+                          progress=progress, shared_draws=True) for j, seq in enumerate(seqs)]
+    return _join(parts)
+
+
+def _pooled_fy(datasets) -> dict[str, dict[str, np.ndarray]]:
+    from danceestim.metrics import lead_forces
+
+    out: dict[str, dict[str, list]] = {}
+    for ds in datasets:
+        for name, by_t in lead_forces(ds, values=True).items():
+            for t, entry in by_t.items():
+                out.setdefault(name, {}).setdefault(t, []).extend(entry["fy"])
+    return {n: {t: np.asarray(v) for t, v in by.items()} for n, by in out.items()}
+
+
+def evaluate_candidates(subjects, key, *, train_trials: int, test_trials: int, chunk_size: int = 256,
+                        progress: bool = True, split: bool = True, paper_config=None) -> list[dict]:
+    """Simulate, train and test every subject of ``subjects`` (``sim.Subject`` objects, unique
+    names) with the paper's HMM and NN; one row of metrics per subject.
+
+    Args:
+        subjects: the leaders (candidates; or A, B, C for the report).
+        key: PRNG key; split into training and test keys as ``danceestim paper`` does.
+        train_trials, test_trials: trials of each paper sequence.
+        split: the loop's simulation (one batch per sequence, shared draws), else the paper's.
+        paper_config: an ``experiments.configs.PaperConfig`` (default: the paper run's) whose
+            ``hmm`` and ``nn`` settings are used.
+
+    Returns:
+        Per subject: ``hmm_rate_method1/2``, ``nn_rate_method1/2``, the counts, and
+        ``fy_ccl_p5/p95``, ``fy_rt_p5/p95`` (percentiles of the instantaneous Fy at CCR->CCL and
+        CCR->RT over the training and test dances together).
+    """
+    import jax
+
+    from danceestim.estimator import StepEstimator
+    from danceestim.experiments.configs import PaperConfig
+    from danceestim.baselines import NeuralNetwork
+    from danceestim.experiments.paper import fit_subject_nn
+    from danceestim.metrics import summarize
+
+    cfg = paper_config or PaperConfig()
+    k_train, k_test = jax.random.split(key)
+    train = _simulate(subjects, train_trials, k_train, chunk_size=chunk_size, progress=progress, split=split)
+    test = _simulate(subjects, test_trials, k_test, chunk_size=chunk_size, progress=progress, split=split)
+    hmm = StepEstimator(cfg.hmm).fit(train, by_subject=True)
+    table = test.transitions()
+    dec_hmm = hmm.predict(test, table)
+    fy = _pooled_fy([train, test])
+    rows = []
+    from tqdm.auto import tqdm
+
+    for s in tqdm(range(len(subjects)), desc="NN baselines", unit="subject", disable=not progress, leave=False):
+        name = test.subject_names[s]
+        sel = table.subject == s
+        sub = table.select(sel)
+        # the paper's per-subject NN seed (config seed + subject) in the report; in the loop one
+        # seed for every candidate, as the dances (common random numbers)
+        nn = fit_subject_nn(cfg.nn, train, s) if not split else NeuralNetwork(cfg.nn).fit(train.select(train.subject == s))
+        res_h, res_n = summarize(dec_hmm[sel], sub), summarize(nn.predict(test, sub), sub)
+        row = {"subject": name}
+        for m, r in (("hmm", res_h), ("nn", res_n)):
+            for k in ("rate_method1", "rate_method2", "success", "stop", "mistake"):
+                row[f"{m}_{k}"] = r[k]
+        for t, tag in (("CCR->CCL", "ccl"), ("CCR->RT", "rt")):
+            v = fy.get(name, {}).get(t, np.zeros(0))
+            row[f"fy_{tag}_p5"] = float(np.percentile(v, 5)) if v.size else float("nan")
+            row[f"fy_{tag}_p95"] = float(np.percentile(v, 95)) if v.size else float("nan")
+            row[f"fy_{tag}_median"] = float(np.median(v)) if v.size else float("nan")
+        rows.append(row)
+    return rows
+
+
+def score(row: dict, targets: dict = PAPER_TARGETS, scales: dict = SCALES) -> float:
+    """Sum over the targets of ``((row[k] - target) / scale)^2`` (inf where a metric is NaN)."""
+    total = 0.0
+    for k, target in targets.items():
+        v = float(row[k])
+        if not np.isfinite(v):
+            return float("inf")
+        total += ((v - target) / scales[k]) ** 2
+    return total
+
+
+# ----------------------------------------------------------------------------- the search
+
+
+def _to_params(u: np.ndarray) -> list[dict]:
+    lo = np.array([b[1] for b in SPACE])
+    hi = np.array([b[2] for b in SPACE])
+    x = lo + np.clip(u, 0.0, 1.0) * (hi - lo)
+    return [{name: float(v) for (name, _, _), v in zip(SPACE, row)} for row in x]
+
+
+def _to_unit(params: dict) -> np.ndarray:
+    return np.array([(params[n] - lo) / (hi - lo) for n, lo, hi in SPACE])
+
+
+def _latin_hypercube(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
+    """``n`` points in ``[0, 1]^d``, one per stratum of every axis."""
+    u = (np.arange(n)[:, None] + rng.uniform(size=(n, d))) / n
+    for j in range(d):
+        u[:, j] = u[rng.permutation(n), j]
+    return u
+
+
+def _candidates(base, params: list[dict], prefix: str):
+    return [dataclasses.replace(base, name=f"{prefix}{i:04d}", **p).check() for i, p in enumerate(params)]
+
+
+def _smoothed_scores(rows: list[dict], k: int = SMOOTH_K) -> np.ndarray:
+    """Per candidate, the score of its metrics averaged with its ``k - 1`` nearest evaluated
+    neighbours (unit cube): the loop's rates are noisy (a few test dances, the NN's own
+    training), neighbours share the trial draws and differ little in parameters, so the mean
+    ranks candidates by their expected score better than their own noisy one. Only neighbours
+    within :data:`SMOOTH_RADIUS` count."""
+    if not rows:
+        return np.zeros(0)
+    u = np.stack([_to_unit(r) for r in rows])
+    m = np.array([[r[t] for t in PAPER_TARGETS] for r in rows], np.float64)
+    d = np.linalg.norm(u[:, None, :] - u[None, :, :], axis=-1)
+    near = np.argsort(d, axis=1)[:, : min(k, len(rows))]
+    close = np.take_along_axis(d, near, 1) <= SMOOTH_RADIUS  # itself always (distance 0)
+    mean = np.nansum(m[near] * close[..., None], axis=1) / close.sum(1, keepdims=True)
+    return np.array([score(dict(zip(PAPER_TARGETS, row))) for row in mean])
+
+
+def _ranked(rows: list[dict]) -> list[dict]:
+    smooth = _smoothed_scores(rows)
+    return [rows[i] for i in np.lexsort((np.array([r["score"] for r in rows]), smooth))]
+
+
+def _quadratic_features(u: np.ndarray, center: np.ndarray) -> np.ndarray:
+    x = u - center
+    iu = np.triu_indices(x.shape[1])
+    return np.concatenate([np.ones((len(x), 1)), x, (x[:, :, None] * x[:, None, :])[:, iu[0], iu[1]]], 1)
+
+
+def _surrogate_points(rows: list[dict], n: int, rng: np.random.Generator, *, pool: int = 20000,
+                      ridge: float = 1e-2, spread: float = 0.02, min_dist: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n`` points the response surface predicts best: per target metric a quadratic
+    ridge regression on the unit-cube parameters of ``rows`` (the refinement rounds: a local
+    region), minimised over ``pool`` points drawn around them (``spread`` in the unit cube; at
+    least ``min_dist`` apart). Returns ``(points [n, d], predicted scores [n])``; it averages the
+    loop's noise over every evaluated candidate instead of trusting any one."""
+    u = np.stack([_to_unit(r) for r in rows])
+    m = np.array([[r[t] for t in PAPER_TARGETS] for r in rows], np.float64)
+    ok = np.isfinite(m).all(1)
+    u, m = u[ok], m[ok]
+    center = u.mean(0)
+    f = _quadratic_features(u, center)
+    scale = np.linalg.norm(f, axis=0) + 1e-12
+    fs = f / scale
+    coef = np.linalg.solve(fs.T @ fs + ridge * np.eye(fs.shape[1]), fs.T @ m)  # [features, targets]
+    # interpolation only: the pool lies near evaluated points (a quadratic extrapolates badly)
+    cand = np.clip(u[rng.integers(len(u), size=pool)] + spread * rng.normal(size=(pool, u.shape[1])), 0.0, 1.0)
+    pred = (_quadratic_features(cand, center) / scale) @ coef
+    scores = np.array([score(dict(zip(PAPER_TARGETS, row))) for row in pred])
+    chosen: list[int] = []
+    for i in np.argsort(scores):
+        if all(np.linalg.norm(cand[i] - cand[j]) >= min_dist for j in chosen):
+            chosen.append(int(i))
+        if len(chosen) == n:
+            break
+    return cand[chosen], scores[chosen]
+
+
+def _round_points(cfg: CalibrationConfig, r: int, rows: list[dict]) -> np.ndarray:
+    rng = np.random.default_rng([cfg.seed, r])
+    if r == 0:
+        return _latin_hypercube(rng, cfg.coarse, len(SPACE))
+    parents: list[np.ndarray] = []
+    for row in _ranked(rows):  # the best, at least PARENT_DIST apart (not all from one basin)
+        x = _to_unit(row)
+        if all(np.linalg.norm(x - p) >= PARENT_DIST for p in parents):
+            parents.append(x)
+        if len(parents) == cfg.parents:
+            break
+    parents = np.stack(parents)
+    n, sigma = cfg.refine[r - 1], cfg.refine_sigma[r - 1]
+    pick = parents[np.arange(n) % len(parents)]
+    return np.clip(pick + sigma * rng.normal(size=pick.shape), 0.0, 1.0)
+
+
+def _say(progress: bool, msg: str) -> None:
+    if progress:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def _load_state(out: pathlib.Path, cfg: CalibrationConfig, fresh: bool) -> dict:
+    path = out / "state.json"
+    want = {"version": STATE_VERSION, "config": dataclasses.asdict(cfg)}
+    if path.exists() and not fresh:
+        try:
+            state = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise CalibrationError(f"{path}: unreadable calibration state ({exc}); use fresh=True (--fresh) to start "
+                                   "over") from None
+        if state.get("version") != STATE_VERSION or state.get("config") != json.loads(json.dumps(want["config"])):
+            raise CalibrationError(f"{out} holds a calibration with other settings; use fresh=True (--fresh) or another folder")
+        return state
+    return {**want, "done": [], "rows": [], "features_md5": _features_md5()}
+
+
+def _save(out: pathlib.Path, state: dict) -> None:
+    files.write_json(out / "state.json", state)
+    if state["rows"]:
+        cols = list(dict.fromkeys(k for r in state["rows"] for k in r))
+        files.write_csv(out / "candidates.csv", state["rows"], cols)
+
+
+def run_calibration(out="results/calibration", config: CalibrationConfig | None = None, *, progress: bool = True,
+                    fresh: bool = False, base=None) -> dict:
+    """The calibration (see the module docstring) into ``out``; returns ``calibration.json``'s
+    contents.
+
+    Args:
+        out: the output folder (created).
+        config: the settings (default :class:`CalibrationConfig`).
+        progress: progress bars and one line per stage on stderr.
+        fresh: start over in a folder holding another calibration (or this one's stages).
+        base: the ``sim.Subject`` whose other parameters the candidates keep (default
+            ``sim.SUBJECTS["C"]``); A and B of the report are ``sim.SUBJECTS``'.
+    """
+    import jax
+
+    from danceestim import sim
+
+    cfg = (config or CalibrationConfig()).validate()
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state = _load_state(out, cfg, fresh)
+    base = base or sim.SUBJECTS["C"]
+    t_start = time.perf_counter()
+    n_rounds = 1 + len(cfg.refine)
+    for r in range(n_rounds):
+        tag = f"round{r}"
+        if tag in state["done"]:
+            continue
+        u = _round_points(cfg, r, state["rows"])
+        params = _to_params(u)
+        t0 = time.perf_counter()
+        _say(progress, f"calibrate: {tag}: {len(params)} candidates ({'Latin hypercube' if r == 0 else 'refinement'})")
+        rows = evaluate_candidates(_candidates(base, params, f"R{r}_"), jax.random.fold_in(jax.random.key(cfg.seed), r),
+                                   train_trials=cfg.loop_train_trials, test_trials=cfg.loop_test_trials,
+                                   chunk_size=cfg.chunk_size, progress=progress)
+        for i, (p, row) in enumerate(zip(params, rows)):
+            state["rows"].append({"round": r, "index": i, **p, **{k: v for k, v in row.items() if k != "subject"},
+                                  "score": score(row)})
+        for row, sm in zip(state["rows"], _smoothed_scores(state["rows"])):
+            row["smoothed_score"] = float(sm)
+        state["done"].append(tag)
+        state.setdefault("timings_s", {})[tag] = time.perf_counter() - t0
+        _save(out, state)
+        best = _ranked(state["rows"])[0]
+        _say(progress, f"calibrate: {tag} done in {state['timings_s'][tag]:.0f} s; best so far: smoothed score "
+                       f"{best['smoothed_score']:.2f}, own {best['score']:.2f} (round {best['round']} #{best['index']})")
+
+    if "final" not in state["done"]:
+        t0 = time.perf_counter()
+        # half the finalists from the response surface over the refinement rounds, half the best
+        # candidates evaluated (smoothed score)
+        local = [r for r in state["rows"] if r["round"] >= 1] or state["rows"]
+        n_sur = cfg.final // 2 if len(local) > 2 * len(SPACE) ** 2 else 0  # enough points for a quadratic fit
+        sur, sur_scores = _surrogate_points(local, n_sur, np.random.default_rng([cfg.seed, 999])) if n_sur else ([], [])
+        top = _ranked(state["rows"])[: cfg.final - len(sur)]
+        params = _to_params(np.asarray(sur).reshape(-1, len(SPACE))) + [{n: row[n] for n, _, _ in SPACE} for row in top]
+        state["surrogate_predicted"] = [float(x) for x in sur_scores]
+        _say(progress, f"calibrate: final: the best {len(params)} at {cfg.train_trials}/{cfg.test_trials} trials on "
+                       f"{cfg.final_seeds} fresh key(s)")
+        per_seed = []
+        for j in range(cfg.final_seeds):
+            key = jax.random.fold_in(jax.random.key(cfg.seed), 1000 + j)
+            per_seed.append(evaluate_candidates(_candidates(base, params, f"F{j}_"), key, train_trials=cfg.train_trials,
+                                                test_trials=cfg.test_trials, chunk_size=cfg.chunk_size,
+                                                progress=progress))
+        finals = []
+        for i, p in enumerate(params):  # ranked by the mean of the per-key scores (consistency counts)
+            mean = {k: float(np.mean([runs[i][k] for runs in per_seed])) for k in PAPER_TARGETS}
+            finals.append({"params": p, "metrics": mean, "score": float(np.mean([score(runs[i]) for runs in per_seed])),
+                           "score_of_mean": score(mean),
+                           "per_seed": [{k: runs[i][k] for k in PAPER_TARGETS} for runs in per_seed]})
+        state["final"] = sorted(finals, key=lambda x: x["score"])
+        state["done"].append("final")
+        state.setdefault("timings_s", {})["final"] = time.perf_counter() - t0
+        _save(out, state)
+        _say(progress, f"calibrate: final done; chosen score {state['final'][0]['score']:.2f}")
+
+    chosen = state["final"][0]["params"]
+    calibrated_c = dataclasses.replace(base, name="C", **chosen).check()
+    if "report" not in state["done"]:
+        t0 = time.perf_counter()
+        subjects = [sim.SUBJECTS["A"], sim.SUBJECTS["B"], calibrated_c]
+        _say(progress, f"calibrate: report: A, B and the calibrated C, the paper's protocol on seed {cfg.report_seed}")
+        rows = evaluate_candidates(subjects, jax.random.key(cfg.report_seed), train_trials=cfg.train_trials,
+                                   test_trials=cfg.test_trials, chunk_size=cfg.chunk_size, progress=progress, split=False)
+        state["report"] = rows
+        state["done"].append("report")
+        state.setdefault("timings_s", {})["report"] = time.perf_counter() - t0
+        _save(out, state)
+    result = _result(cfg, state, calibrated_c)
+    result["timings_s"]["this_call"] = time.perf_counter() - t_start
+    files.write_json(out / "calibration.json", result)
+    files.write_csv(out / "residuals.csv", result["residuals"])
+    files.write_text(out / "calibration.md", _markdown(result))
+    return result
+
+
+def _subject_literal(s) -> str:
+    from danceestim.sim.human import _FIELDS
+
+    vals = ", ".join(f"{f}={round(getattr(s, f), 4)!r}" for f in _FIELDS)
+    return f"Subject({s.name!r}, {vals})"
+
+
+def _result(cfg: CalibrationConfig, state: dict, calibrated_c) -> dict:
+    report = {r["subject"]: r for r in state["report"]}
+    c = report["C"]
+    residuals = [{"target": k, "paper": t, "simulated": c[k], "residual": c[k] - t, "scale": SCALES[k]}
+                 for k, t in PAPER_TARGETS.items()]
+    checks = {}
+    for name in ("A", "B"):
+        r = report[name]
+        checks[name] = {
+            "hmm_rate_method1": r["hmm_rate_method1"], "hmm_rate_method2": r["hmm_rate_method2"],
+            "nn_rate_method1": r["nn_rate_method1"], "nn_rate_method2": r["nn_rate_method2"],
+            "hmm_ge_nn": bool(r["hmm_rate_method1"] >= r["nn_rate_method1"]
+                              and r["hmm_rate_method2"] >= r["nn_rate_method2"]),
+            "fy_ccl": [r["fy_ccl_p5"], r["fy_ccl_p95"]], "fy_rt": [r["fy_rt_p5"], r["fy_rt_p95"]],
+            "leads_separated": bool(r["fy_rt_p95"] < r["fy_ccl_p5"] or r["fy_ccl_p95"] < r["fy_rt_p5"]),
+        }
+    return {
+        "version": STATE_VERSION, "config": state["config"], "features_md5": state["features_md5"],
+        "space": [list(b) for b in SPACE], "targets": PAPER_TARGETS, "scales": SCALES,
+        "chosen": state["final"][0], "finalists": state["final"], "subject_c": dataclasses.asdict(calibrated_c),
+        "subject_literal": _subject_literal(calibrated_c), "report_seed": cfg.report_seed,
+        "report": state["report"], "residuals": residuals, "report_score": score(c), "checks": checks,
+        "candidates": len(state["rows"]), "timings_s": dict(state.get("timings_s", {})),
+    }
+
+
+def _markdown(res: dict) -> str:
+    from danceestim.metrics import format_table
+
+    lines = ["# Calibration of subject C (issue 13)", "",
+             f"{res['candidates']} candidates in the loop (seed {res['config']['seed']}), the best "
+             f"{len(res['finalists'])} re-evaluated at the paper's trial counts; report on seed {res['report_seed']} "
+             f"(the paper's protocol). features.py md5 {res['features_md5']}.", "",
+             "## Subject C: paper vs simulated (report seed)", "",
+             format_table([{k: (round(v, 2) if isinstance(v, float) else v) for k, v in r.items()} for r in res["residuals"]],
+                          ["target", "paper", "simulated", "residual", "scale"]),
+             "", f"Score (sum of squared scaled residuals): {res['report_score']:.2f}", "",
+             "## Subjects A and B (checked, not fitted)", ""]
+    rows = [{"subject": n, **{k: (round(v, 2) if isinstance(v, float) else v) for k, v in c.items()
+                              if not isinstance(v, list)},
+             "fy_ccl": "%.1f..%.1f" % tuple(c["fy_ccl"]), "fy_rt": "%.1f..%.1f" % tuple(c["fy_rt"])}
+            for n, c in res["checks"].items()]
+    lines.append(format_table(rows, list(rows[0])))
+    lines += ["", "## Calibrated C", "", "```python", res["subject_literal"], "```", ""]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+_EPILOG = """\
+examples:
+  danceestim calibrate                          the recorded calibration (~15 min on 2 cores), results/calibration/
+  danceestim calibrate --out /tmp/cal           elsewhere; rerun the same command to resume after an interrupt
+  danceestim calibrate --coarse 8 --refine 4 --refine-sigma 0.1 --final 2 --final-seeds 1
+                                                a small search (minutes)
+  danceestim calibrate --fresh                  start over in a folder holding another calibration
+
+Prints the residual table (C: paper vs simulated on --report-seed) and the calibrated
+sim.Subject literal (calibration.json "subject_literal"): paste it into sim/human.py's
+SUBJECTS to make it the default C.
+"""
+
+
+def _parser() -> argparse.ArgumentParser:
+    d = CalibrationConfig()
+    ap = argparse.ArgumentParser(prog="danceestim calibrate", description="Calibrate the simulated novice C "
+                                 "(simulator and estimators in the loop) against the paper's Fy ranges and rates.",
+                                 epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="results/calibration", help="output folder (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=d.seed, help="calibration seed (default: %(default)s)")
+    ap.add_argument("--report-seed", type=int, default=d.report_seed, help="seed of the report (default: %(default)s)")
+    ap.add_argument("--coarse", type=int, default=d.coarse, help="Latin-hypercube candidates (default: %(default)s)")
+    ap.add_argument("--refine", type=int, nargs="*", default=list(d.refine),
+                    help="candidates per refinement round (default: %(default)s)")
+    ap.add_argument("--refine-sigma", type=float, nargs="*", default=list(d.refine_sigma),
+                    help="their perturbation in the unit cube, per round (default: %(default)s)")
+    ap.add_argument("--parents", type=int, default=d.parents, help="best candidates refined (default: %(default)s)")
+    ap.add_argument("--loop-test-trials", type=int, default=d.loop_test_trials,
+                    help="test trials per sequence in the loop (default: %(default)s)")
+    ap.add_argument("--loop-train-trials", type=int, default=d.loop_train_trials,
+                    help="training trials per sequence in the loop (default: %(default)s)")
+    ap.add_argument("--final", type=int, default=d.final, help="finalists (default: %(default)s)")
+    ap.add_argument("--final-seeds", type=int, default=d.final_seeds, help="keys per finalist (default: %(default)s)")
+    ap.add_argument("--train-trials", type=int, default=d.train_trials, help="paper's training trials (default: %(default)s)")
+    ap.add_argument("--test-trials", type=int, default=d.test_trials, help="paper's test trials (default: %(default)s)")
+    ap.add_argument("--chunk-size", type=int, default=d.chunk_size, help="worlds per compiled call (default: %(default)s)")
+    ap.add_argument("--fresh", action="store_true", help="start over in --out")
+    ap.add_argument("--quiet", action="store_true", help="no progress output")
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``danceestim calibrate`` / ``python -m danceestim.experiments.calibrate``: exit status 0, or
+    2 with one line on stderr for bad settings or a folder holding another calibration."""
+    args = _parser().parse_args(argv)
+    try:
+        cfg = CalibrationConfig(
+            seed=args.seed, report_seed=args.report_seed, coarse=args.coarse, refine=tuple(args.refine),
+            refine_sigma=tuple(args.refine_sigma), parents=args.parents, loop_train_trials=args.loop_train_trials,
+            loop_test_trials=args.loop_test_trials, final=args.final, final_seeds=args.final_seeds,
+            train_trials=args.train_trials, test_trials=args.test_trials, chunk_size=args.chunk_size).validate()
+    except (TypeError, ValueError) as exc:
+        print(f"danceestim calibrate: {exc}", file=sys.stderr)
+        return 2
+    try:
+        res = run_calibration(args.out, cfg, progress=not args.quiet, fresh=args.fresh)
+    except CalibrationError as exc:
+        print(f"danceestim calibrate: {exc}", file=sys.stderr)
+        return 2
+    if not args.quiet:
+        print(_markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    from danceestim.runtime import configure_xla
+
+    configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # before JAX starts: the worlds split over the cores
+    from danceestim.experiments.cli import use_compile_cache
+
+    use_compile_cache()
+    sys.exit(main())
