@@ -462,7 +462,9 @@ def write_parquet_copies(folder: pathlib.Path, csv_names: Iterable[str]) -> list
     if not paths:
         return []
     if importlib.util.find_spec("pyarrow") is None:
-        print(PARQUET_NOTE)
+        from tqdm.auto import tqdm
+
+        tqdm.write(PARQUET_NOTE)  # on its own line, above any progress bar of the run
         return []
     written = []
     for p in paths:
