@@ -38,11 +38,9 @@ discriminatively, ``hmm_mmi_steps``; 0 leaves it out), ``nn`` and ``rules`` (the
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import pathlib
-import time
 from typing import NamedTuple
 
 import jax
@@ -134,29 +132,9 @@ def run_paper(cfg: PaperConfig, out, *, progress: bool = True, fresh: bool = Fal
     return runs.run_in_folder(cfg, out, _prepare, _run, progress=progress, fresh=fresh)
 
 
-class _Stages:
-    """The stages of a paper run (four, five with the closed loop): a progress bar and each
-    stage's wall time."""
-
-    def __init__(self, progress: bool, total: int = 4):
-        self.timings: dict[str, float] = {}
-        self.bar = tqdm(total=total, desc="paper experiment", unit="stage", disable=not progress)
-
-    @contextlib.contextmanager
-    def stage(self, name: str):
-        self.bar.set_postfix_str(name)
-        t0 = time.perf_counter()
-        yield
-        self.timings[name] = time.perf_counter() - t0
-        self.bar.update()
-
-    def close(self) -> None:
-        self.bar.close()
-
-
 def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dict:
     compiles = runs.CompileCount()
-    stages = _Stages(progress, total=5 if cfg.closed_loop else 4)
+    stages = runs.Stages("paper experiment", 5 if cfg.closed_loop else 4, progress=progress)  # closed loop: a 5th
     with stages.stage("simulate"):
         train, test, seeds = simulate_split(cfg, out, arts, progress=progress)
     with stages.stage("train"):

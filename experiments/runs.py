@@ -433,6 +433,31 @@ def run_in_folder(cfg, out, prepare, work, *, progress: bool, fresh: bool):
         return work(cfg, folder, arts, progress)
 
 
+# ---------------------------------------------------------------------------- stages
+class Stages:
+    """A command's stages: a progress bar over them (``progress=False``: none) and each stage's
+    wall time in :attr:`timings` (seconds, rounded to ``digits`` where given)."""
+
+    def __init__(self, desc: str, total: int, *, progress: bool, leave: bool = True, digits: int | None = None):
+        from tqdm.auto import tqdm
+
+        self.timings: dict[str, float] = {}
+        self.digits = digits
+        self.bar = tqdm(total=total, desc=desc, unit="stage", disable=not progress, leave=leave)
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        self.bar.set_postfix_str(name)
+        t0 = time.perf_counter()
+        yield
+        dt = time.perf_counter() - t0
+        self.timings[name] = dt if self.digits is None else round(dt, self.digits)
+        self.bar.update()
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 # ---------------------------------------------------------------------------- Parquet copies
 PARQUET_NOTE = 'Parquet copies of the CSV results skipped (pyarrow not installed: pip install "danceestim[parquet]")'
 

@@ -35,7 +35,6 @@ import json
 import pathlib
 import sys
 import textwrap
-import time
 import tokenize
 from collections.abc import Mapping
 from typing import Any
@@ -43,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from danceestim.estimator import EstimatorConfig
-from danceestim.experiments import configs
+from danceestim.experiments import configs, runs
 from danceestim.experiments.configs import SimConfig
 
 __all__ = ["FORMATS", "SPLITS", "SimulateConfig", "FitConfig", "default_simulate_config", "default_fit_config",
@@ -213,27 +212,6 @@ def format_keys(cfg) -> str:
 
 
 # ---------------------------------------------------------------------------- progress
-class _Stages:
-    """A progress bar over a command's stages (off with ``progress=False``)."""
-
-    def __init__(self, desc: str, names: tuple[str, ...], progress: bool):
-        from tqdm.auto import tqdm
-
-        self.timings: dict[str, float] = {}
-        self.bar = tqdm(total=len(names), desc=desc, unit="stage", disable=not progress, leave=False)
-
-    @contextlib.contextmanager
-    def stage(self, name: str):
-        self.bar.set_postfix_str(name)
-        t0 = time.perf_counter()
-        yield
-        self.timings[name] = round(time.perf_counter() - t0, 3)
-        self.bar.update()
-
-    def close(self) -> None:
-        self.bar.close()
-
-
 # ---------------------------------------------------------------------------- paths
 def _check_file_target(out, what: str) -> pathlib.Path:
     """``out`` will be written as one file: not a folder, and its folder takes a file (a
@@ -373,7 +351,7 @@ def fit(cfg: FitConfig, data, out, *, by_subject: bool = False, progress: bool =
 
     cfg = cfg.validate()
     out = _check_file_target(out, "--out")
-    stages = _Stages("fit", ("read", "train", "save"), progress)
+    stages = runs.Stages("fit", 3, progress=progress, leave=False, digits=3)  # read, train, save
     with stages.stage("read"):
         ds = read_data(data, **read_kw)
         _check_rate(ds, cfg.hmm, str(data))
@@ -503,7 +481,7 @@ def evaluate(model, data, out, *, kappa: float | int | None = None, n_last: int 
     l_ = int(check_l(c.n_last if n_last is None else n_last, c.states))
     side = read_sidecar(model)
     folder = _check_folder_target(out)
-    stages = _Stages("evaluate", ("read", "estimate", "write"), progress)
+    stages = runs.Stages("evaluate", 3, progress=progress, leave=False, digits=3)  # read, estimate, write
     with stages.stage("read"):
         ds = read_data(data, **read_kw)
         _check_rate(ds, c, str(data))
