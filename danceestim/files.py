@@ -97,7 +97,7 @@ def write_csv(path, rows: Iterable[Mapping[str, Any]], fieldnames: Sequence[str]
     write_text(path, buf.getvalue())
 
 
-def _typed(name: str, values: list) -> list:
+def _typed(values: list) -> list:
     """One column's values as one Python type: bool, int, float (None where empty) or str.
 
     Values may be native (the rows of a computation) or strings (rows read back from a CSV):
@@ -133,7 +133,7 @@ def typed_columns(rows: Iterable[Mapping[str, Any]], fieldnames: Sequence[str] |
         if not rows:
             raise ValueError("no rows and no fieldnames")
         fieldnames = list(rows[0])
-    return {f: _typed(f, [r.get(f) for r in rows]) for f in fieldnames}
+    return {f: _typed([r.get(f) for r in rows]) for f in fieldnames}
 
 
 def write_parquet(path, rows: Iterable[Mapping[str, Any]], fieldnames: Sequence[str] | None = None) -> None:
