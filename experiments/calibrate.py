@@ -2,11 +2,22 @@
 and the estimators in the loop.
 
 Targets (paper Sec. V): C's instantaneous Fy at the boundary, CCR->CCL 40-60 N and CCR->RT
-30-50 N (read as the 5th-95th percentiles over trials, :func:`danceestim.metrics.lead_forces`),
-and C's success rates, HMM 89.29 % / 50.00 % and NN 71.28 % / 10.00 % (method 1 / method 2),
-with the paper run's estimator settings (``PaperConfig().hmm``, ``.nn``). A and B (experienced,
-reported qualitatively) are checked, not fitted: near-perfect rates, HMM >= NN, their two leads
-of Figs. 12/13 separated.
+30-50 N (read as the 5th-95th percentiles over the test trials, as ``danceestim paper`` writes
+them to ``results.json["lead_forces"]``, :func:`danceestim.metrics.lead_forces`), the gap of
+their medians (CCL ~10 N above RT: the ranges' midpoints), and C's success rates, HMM
+89.29 % / 50.00 % and NN 71.28 % / 10.00 % (method 1 / method 2), with the paper run's
+estimator settings (``PaperConfig().hmm``, ``.nn``). A and B (experienced, reported
+qualitatively) are checked, not fitted: near-perfect rates, HMM >= NN, their two leads of
+Figs. 12/13 separated.
+
+Every evaluation is the paper run's protocol (:func:`evaluate_candidates`): one
+``sim.simulate`` call of both paper sequences for all leaders (each its own trial draws, as a
+subject of ``danceestim paper``), training and test keys split from one key as the paper run
+splits its seed, the HMM fitted per subject, each subject's NN by
+``experiments.paper.fit_subject_nn`` (its own seed), Fy from the test dances. A candidate may
+dance ``replicates`` independent copies of the experiment in the same call (each a subject of
+its own), its metrics the mean over them: one paper run's NN rate varies by ~5 points
+(method 1) from key to key, so a single run says little about the leader.
 
 The search (cheap on a 2-core host: one compiled simulation per round for every candidate):
 
@@ -17,16 +28,14 @@ The search (cheap on a 2-core host: one compiled simulation per round for every 
    evaluated neighbours': a candidate's own rates are noisy, see :func:`_smoothed_scores`);
 3. finalists: half the points a quadratic response surface of every metric over the
    refinement rounds predicts best (:func:`_surrogate_points`: it averages the loop's noise),
-   half the best candidates (smoothed); all re-evaluated at the paper's trial counts on fresh
-   calibration keys; the lowest mean score over the keys wins;
-4. the report: on *another* seed (``report_seed``), the paper's protocol (``sim.simulate`` of
-   A, B and the calibrated C, split into training and test keys as ``danceestim paper`` does)
-   with the HMM and NN: the residual table, target against simulated, and A's and B's checks.
+   half the best candidates (smoothed); each re-run ``final_replicates`` times on each of
+   ``final_seeds`` fresh calibration keys; the lowest score of the mean metrics (the expected
+   paper run) wins;
+4. the report: on *another* seed (``report_seed``), A, B and the calibrated C exactly as
+   ``danceestim paper --seed report_seed`` runs them (the same dances, bit for bit): the
+   residual table, target against expected (finals) and simulated (report), and A's and B's
+   checks.
 
-In every round all candidates dance the same trial draws (``sim.simulate(...,
-shared_draws=True)``: common random numbers, so candidates differ by their parameters only) at
-the paper's training count (V = 15) and a small test count; both paper sequences are simulated
-as separate batches (the short sequence is not padded to the long one's length) and joined.
 Score: the sum over targets of ``((simulated - target) / scale)^2`` (:data:`SCALES`: method 2
 counts dances, so it is noisier and weighs less).
 
@@ -61,33 +70,43 @@ __all__ = ["PAPER_TARGETS", "SCALES", "SPACE", "CalibrationConfig", "Calibration
 
 PAPER_TARGETS = {
     "fy_ccl_p5": 40.0, "fy_ccl_p95": 60.0, "fy_rt_p5": 30.0, "fy_rt_p95": 50.0,
+    "fy_gap_median": 10.0,
     "hmm_rate_method1": 89.29, "hmm_rate_method2": 50.00, "nn_rate_method1": 71.28, "nn_rate_method2": 10.00,
 }
-"""Subject C in the paper: Fy ranges at CCR->CCL and CCR->RT (Sec. V-C), Table II's rates."""
+"""Subject C in the paper: Fy ranges at CCR->CCL and CCR->RT (Sec. V-C), the gap of their
+medians (CCL's above RT's: the ranges' midpoints, 50 and 40 N), Table II's rates."""
 
-SCALES = {"fy_ccl_p5": 4.0, "fy_ccl_p95": 4.0, "fy_rt_p5": 4.0, "fy_rt_p95": 4.0,
-          "hmm_rate_method1": 3.0, "hmm_rate_method2": 10.0, "nn_rate_method1": 3.0, "nn_rate_method2": 10.0}
+SCALES = {"fy_ccl_p5": 3.0, "fy_ccl_p95": 3.0, "fy_rt_p5": 3.0, "fy_rt_p95": 3.0, "fy_gap_median": 2.5,
+          "hmm_rate_method1": 2.5, "hmm_rate_method2": 7.5, "nn_rate_method1": 2.5, "nn_rate_method2": 7.5}
 """What one unit of the score is per target (N, rate points). Method 2 counts 30 dances at the
-paper's trial counts (a 50 % rate has a sampling error of ~9 points), method 1 counts 180
-transitions (~2.3 points at 89 %), the Fy percentiles 15 values each (~3 N)."""
+paper's trial counts (a 50 % rate has a sampling error of ~9 points in one run), method 1 180
+transitions (~2.3 points at 89 %), the Fy percentiles 15-30 test values each (~3 N); the
+finals average ``final_seeds x final_replicates`` runs, so these are tolerances of the expected
+run rather than of one run. The Fy targets weigh about as much as the rates (issue 13: the
+previous 4 N let the search trade a 1.7 times too wide range for a point of rate)."""
 
 SPACE: tuple[tuple[str, float, float], ...] = (
-    ("lead_gain", 40.0, 200.0),  # N: rigid-equivalent push k * d (the hands 3-13 cm ahead at k = 1500 N/m)
-    ("twist_gain", 0.0, 20.0),  # N m: frame turn of the turning steps
-    ("distinctness", 0.0, 1.0),  # share of the step's own lead (the rest: the candidates' mean lead)
-    ("intent_advance", 0.0, 0.30),  # s: the own lead peaks this long before the boundary
-    ("intent_std", 0.0, 1.0),  # relative variation of the own lead per boundary
-    ("amp_std", 0.02, 0.30),  # relative lead amplitude variation per boundary
-    ("dir_std", 0.0, 0.15),  # rad: direction error per boundary
-    ("jitter_std", 0.0, 0.12),  # s: timing error per boundary
+    ("lead_gain", 100.0, 260.0),  # N: rigid-equivalent push k * d (the hands 7-17 cm ahead at k = 1500 N/m)
+    ("twist_gain", 0.0, 15.0),  # N m: frame turn of the turning steps
+    ("distinctness", 0.1, 0.5),  # share of the step's own lead (the rest: the candidates' mean lead)
+    ("intent_advance", 0.05, 0.25),  # s: the own lead peaks this long before the boundary
+    ("intent_std", 0.0, 0.8),  # relative variation of the own lead per boundary
+    ("amp_std", 0.02, 0.20),  # relative lead amplitude variation per boundary
+    ("dir_std", 0.02, 0.15),  # rad: direction error per boundary
+    ("jitter_std", 0.02, 0.08),  # s: timing error per boundary (at least the experienced A's)
     ("lead_time", 0.15, 0.40),  # s: how long the lead builds up
-    ("lag_std", 0.0, 0.15),  # s: per-trial lag of the hands behind the music
+    ("lag_std", 0.02, 0.08),  # s: per-trial lag of the hands behind the music (at least A's)
+    ("tempo_std", 1.0, 4.0),  # bpm: per-trial tempo variation (A's 1 .. the previous C's 4)
 )
-"""The searched parameters of subject C with their bounds (physical ranges, wide)."""
+"""The searched parameters of subject C with their bounds: physical ranges, narrowed to where
+the previous, wider search (issue 13, first calibration) and its checks found the targets; a
+novice's timing (``jitter_std``, ``lag_std``) no better than the experienced A's (0.02 s),
+where the first search, unbounded, had settled on almost none."""
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: the paper run's protocol with replicates, the median gap target, SPACE with tempo_std
 SMOOTH_K = 5  # candidates whose metrics are averaged to rank one (itself and its nearest neighbours)
 SMOOTH_RADIUS = 0.15  # ... within this distance in the unit cube (the coarse round's points are farther apart)
+LITERAL_DIGITS = 4  # decimals of the calibrated parameters (the sim.Subject literal and the report's C)
 PARENT_DIST = 0.1  # refinement parents are at least this far apart in the unit cube (several basins)
 
 
@@ -101,14 +120,16 @@ class CalibrationConfig:
 
     seed: int = 0  # calibration keys
     report_seed: int = 1  # the report's paper-protocol run (not the paper run's seed 0 ...)
-    coarse: int = 200  # candidates of the Latin-hypercube round
-    refine: tuple[int, ...] = (80, 80, 80)  # candidates of each refinement round
+    coarse: int = 110  # candidates of the Latin-hypercube round
+    refine: tuple[int, ...] = (45, 45, 45)  # candidates of each refinement round
     refine_sigma: tuple[float, ...] = (0.08, 0.05, 0.03)  # their perturbation (unit cube), per round
     parents: int = 8  # the best candidates (smoothed score) refinement perturbs
     loop_train_trials: int = 15  # V in the loop (the paper's)
-    loop_test_trials: int = 10  # test trials per sequence in the loop
+    loop_test_trials: int = 15  # test trials per sequence in the loop (the paper's)
+    loop_replicates: int = 1  # paper runs per candidate in the loop (the smoothing averages neighbours)
     final: int = 8  # the best candidates re-evaluated at the paper's counts
-    final_seeds: int = 3  # on this many fresh calibration keys
+    final_seeds: int = 2  # on this many fresh calibration keys
+    final_replicates: int = 4  # paper runs per finalist and key
     train_trials: int = 15  # the paper's counts (final re-evaluation and report)
     test_trials: int = 15
     chunk_size: int = 256
@@ -134,6 +155,8 @@ class CalibrationConfig:
         check_int("test_trials", self.test_trials, lo=1)
         check_int("final", self.final, lo=1)
         check_int("final_seeds", self.final_seeds, lo=1)
+        check_int("loop_replicates", self.loop_replicates, lo=1)
+        check_int("final_replicates", self.final_replicates, lo=1)
         check_int("chunk_size", self.chunk_size, lo=1)
         return self
 
@@ -147,111 +170,95 @@ def _features_md5() -> str:
     return hashlib.md5(pathlib.Path(features.__file__).read_bytes()).hexdigest()
 
 
-def _join(parts):
-    """One Dataset of dances simulated in separate batches (same subjects): forces padded to
-    the longest, steps and boundaries to the most steps (-1)."""
-    from danceestim.data import Dataset
-
-    s_max = max(p.forces.shape[1] for p in parts)
-    k_max = max(p.steps.shape[1] for p in parts)
-
-    def pad(a, width, value, axis=1):
-        w = [(0, 0)] * a.ndim
-        w[axis] = (0, width - a.shape[axis])
-        return np.pad(a, w, constant_values=value)
-
-    first = parts[0]
-    return Dataset(
-        forces=np.concatenate([pad(p.forces, s_max, 0.0) for p in parts]),
-        n_samples=np.concatenate([p.n_samples for p in parts]),
-        steps=np.concatenate([pad(p.steps, k_max, -1) for p in parts]),
-        boundaries=np.concatenate([pad(p.boundaries, k_max + 1, -1) for p in parts]),
-        subject=np.concatenate([p.subject for p in parts]), trial=np.concatenate([p.trial for p in parts]),
-        rate_hz=first.rate_hz, subject_names=first.subject_names, seed=first.seed,
-        meta={"joined": [p.meta.get("sequences") for p in parts]},
-    )
+METRICS = tuple(PAPER_TARGETS) + ("fy_ccl_median", "fy_rt_median")
+"""What :func:`evaluate_candidates` averages over a candidate's replicates (besides the counts)."""
 
 
-def _simulate(subjects, n_trials: int, key, *, chunk_size: int, progress: bool, split: bool):
-    """Both paper sequences ``n_trials`` times per subject: one batch per sequence (``split``,
-    shared draws: the loop) or the paper run's own single call (the report)."""
-    import jax
-
-    from danceestim import PAPER_SEQUENCES, sim
-
-    seqs = list(PAPER_SEQUENCES.values())
-    if not split:
-        return sim.simulate(subjects, PAPER_SEQUENCES, n_trials, key=key, chunk_size=chunk_size, progress=progress)
-    parts = [sim.simulate(subjects, [seq], n_trials, key=jax.random.fold_in(key, j), chunk_size=chunk_size,
-                          progress=progress, shared_draws=True) for j, seq in enumerate(seqs)]
-    return _join(parts)
-
-
-def _pooled_fy(datasets) -> dict[str, dict[str, np.ndarray]]:
-    from danceestim.metrics import lead_forces
-
-    out: dict[str, dict[str, list]] = {}
-    for ds in datasets:
-        for name, by_t in lead_forces(ds, values=True).items():
-            for t, entry in by_t.items():
-                out.setdefault(name, {}).setdefault(t, []).extend(entry["fy"])
-    return {n: {t: np.asarray(v) for t, v in by.items()} for n, by in out.items()}
+def _replicate_name(name: str, r: int, replicates: int) -> str:
+    return name if replicates == 1 else f"{name}~{r}"
 
 
 def evaluate_candidates(subjects, key, *, train_trials: int, test_trials: int, chunk_size: int = 256,
-                        progress: bool = True, split: bool = True, paper_config=None) -> list[dict]:
+                        progress: bool = True, replicates: int = 1, paper_config=None) -> list[dict]:
     """Simulate, train and test every subject of ``subjects`` (``sim.Subject`` objects, unique
-    names) with the paper's HMM and NN; one row of metrics per subject.
+    names) with the paper's HMM and NN, as ``danceestim paper`` does; one row of metrics per
+    subject.
+
+    The paper run's protocol: training and test keys split from ``key`` as the paper run
+    splits its seed's key, one ``sim.simulate`` call of both paper sequences for all subjects
+    (each with its own trial draws), the HMM fitted per subject, each subject's NN by
+    ``experiments.paper.fit_subject_nn`` (its own seed), Fy at the boundary from the test
+    dances (``results.json["lead_forces"]``). With ``subjects = [A, B, C]`` and ``key =
+    jax.random.key(seed)`` it reproduces ``danceestim paper --seed seed`` (same dances, bit for
+    bit, same NN seeds).
 
     Args:
         subjects: the leaders (candidates; or A, B, C for the report).
-        key: PRNG key; split into training and test keys as ``danceestim paper`` does.
+        key: PRNG key.
         train_trials, test_trials: trials of each paper sequence.
-        split: the loop's simulation (one batch per sequence, shared draws), else the paper's.
+        replicates: independent copies of the experiment per subject (each a subject of the
+            simulation, named ``name~r``, with its own draws and NN seed); the row holds the
+            mean of every metric over them and, for the targets, ``<metric>_sd`` their spread.
         paper_config: an ``experiments.configs.PaperConfig`` (default: the paper run's) whose
             ``hmm`` and ``nn`` settings are used.
 
     Returns:
-        Per subject: ``hmm_rate_method1/2``, ``nn_rate_method1/2``, the counts, and
-        ``fy_ccl_p5/p95``, ``fy_rt_p5/p95`` (percentiles of the instantaneous Fy at CCR->CCL and
-        CCR->RT over the training and test dances together).
+        Per subject: ``hmm_rate_method1/2``, ``nn_rate_method1/2``, the counts (summed over
+        replicates), ``fy_ccl_p5/p95/median``, ``fy_rt_p5/p95/median`` (the percentiles of the
+        instantaneous Fy at CCR->CCL and CCR->RT over the test dances) and ``fy_gap_median``
+        (CCL's median minus RT's).
     """
     import jax
+    from tqdm.auto import tqdm
 
+    from danceestim import PAPER_SEQUENCES, sim
     from danceestim.estimator import StepEstimator
     from danceestim.experiments.configs import PaperConfig
-    from danceestim.baselines import NeuralNetwork
     from danceestim.experiments.paper import fit_subject_nn
-    from danceestim.metrics import summarize
+    from danceestim.metrics import lead_forces, summarize
 
+    from danceestim.validation import check_int
+
+    replicates = check_int("replicates", replicates, lo=1)
     cfg = paper_config or PaperConfig()
+    copies = [dataclasses.replace(s, name=_replicate_name(s.name, r, replicates))
+              for s in subjects for r in range(replicates)]
     k_train, k_test = jax.random.split(key)
-    train = _simulate(subjects, train_trials, k_train, chunk_size=chunk_size, progress=progress, split=split)
-    test = _simulate(subjects, test_trials, k_test, chunk_size=chunk_size, progress=progress, split=split)
+    kw = dict(key=None, decimate=cfg.sim.decimate, chunk_size=chunk_size, progress=progress)
+    train = sim.simulate(copies, PAPER_SEQUENCES, train_trials, **{**kw, "key": k_train})
+    test = sim.simulate(copies, PAPER_SEQUENCES, test_trials, **{**kw, "key": k_test})
     hmm = StepEstimator(cfg.hmm).fit(train, by_subject=True)
     table = test.transitions()
     dec_hmm = hmm.predict(test, table)
-    fy = _pooled_fy([train, test])
-    rows = []
-    from tqdm.auto import tqdm
-
-    for s in tqdm(range(len(subjects)), desc="NN baselines", unit="subject", disable=not progress, leave=False):
+    fy = lead_forces(test)
+    per_copy = []
+    for s in tqdm(range(len(copies)), desc="NN baselines", unit="subject", disable=not progress, leave=False):
         name = test.subject_names[s]
         sel = table.subject == s
         sub = table.select(sel)
-        # the paper's per-subject NN seed (config seed + subject) in the report; in the loop one
-        # seed for every candidate, as the dances (common random numbers)
-        nn = fit_subject_nn(cfg.nn, train, s) if not split else NeuralNetwork(cfg.nn).fit(train.select(train.subject == s))
+        nn = fit_subject_nn(cfg.nn, train, s)
         res_h, res_n = summarize(dec_hmm[sel], sub), summarize(nn.predict(test, sub), sub)
-        row = {"subject": name}
+        row = {}
         for m, r in (("hmm", res_h), ("nn", res_n)):
             for k in ("rate_method1", "rate_method2", "success", "stop", "mistake"):
                 row[f"{m}_{k}"] = r[k]
         for t, tag in (("CCR->CCL", "ccl"), ("CCR->RT", "rt")):
-            v = fy.get(name, {}).get(t, np.zeros(0))
-            row[f"fy_{tag}_p5"] = float(np.percentile(v, 5)) if v.size else float("nan")
-            row[f"fy_{tag}_p95"] = float(np.percentile(v, 95)) if v.size else float("nan")
-            row[f"fy_{tag}_median"] = float(np.median(v)) if v.size else float("nan")
+            e = fy.get(name, {}).get(t)
+            lo, hi = e["fy_range"] if e else (float("nan"), float("nan"))
+            row[f"fy_{tag}_p5"], row[f"fy_{tag}_p95"] = float(lo), float(hi)
+            row[f"fy_{tag}_median"] = float(e["fy_median"]) if e else float("nan")
+        row["fy_gap_median"] = row["fy_ccl_median"] - row["fy_rt_median"]
+        per_copy.append(row)
+    rows = []
+    for i, subj in enumerate(subjects):
+        reps = per_copy[i * replicates:(i + 1) * replicates]
+        row = {"subject": subj.name, "replicates": replicates}
+        for k in reps[0]:
+            vals = [r[k] for r in reps]
+            row[k] = int(sum(vals)) if isinstance(vals[0], (int, np.integer)) else float(np.mean(vals))
+        if replicates > 1:
+            for k in PAPER_TARGETS:
+                row[f"{k}_sd"] = float(np.std([r[k] for r in reps]))
         rows.append(row)
     return rows
 
@@ -428,9 +435,10 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
         _say(progress, f"calibrate: {tag}: {len(params)} candidates ({'Latin hypercube' if r == 0 else 'refinement'})")
         rows = evaluate_candidates(_candidates(base, params, f"R{r}_"), jax.random.fold_in(jax.random.key(cfg.seed), r),
                                    train_trials=cfg.loop_train_trials, test_trials=cfg.loop_test_trials,
-                                   chunk_size=cfg.chunk_size, progress=progress)
+                                   chunk_size=cfg.chunk_size, progress=progress, replicates=cfg.loop_replicates)
         for i, (p, row) in enumerate(zip(params, rows)):
-            state["rows"].append({"round": r, "index": i, **p, **{k: v for k, v in row.items() if k != "subject"},
+            state["rows"].append({"round": r, "index": i, **p, **{k: v for k, v in row.items()
+                                                                   if k not in ("subject", "replicates")},
                                   "score": score(row)})
         for row, sm in zip(state["rows"], _smoothed_scores(state["rows"])):
             row["smoothed_score"] = float(sm)
@@ -446,24 +454,30 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
         # half the finalists from the response surface over the refinement rounds, half the best
         # candidates evaluated (smoothed score)
         local = [r for r in state["rows"] if r["round"] >= 1] or state["rows"]
-        n_sur = cfg.final // 2 if len(local) > 2 * len(SPACE) ** 2 else 0  # enough points for a quadratic fit
+        d = len(SPACE)
+        n_feat = 1 + d + d * (d + 1) // 2
+        n_sur = cfg.final // 2 if len(local) >= 1.5 * n_feat else 0  # enough points for a (ridge) quadratic fit
         sur, sur_scores = _surrogate_points(local, n_sur, np.random.default_rng([cfg.seed, 999])) if n_sur else ([], [])
         top = _ranked(state["rows"])[: cfg.final - len(sur)]
         params = _to_params(np.asarray(sur).reshape(-1, len(SPACE))) + [{n: row[n] for n, _, _ in SPACE} for row in top]
         state["surrogate_predicted"] = [float(x) for x in sur_scores]
-        _say(progress, f"calibrate: final: the best {len(params)} at {cfg.train_trials}/{cfg.test_trials} trials on "
+        _say(progress, f"calibrate: final: the best {len(params)}, {cfg.final_replicates} paper run(s) each on "
                        f"{cfg.final_seeds} fresh key(s)")
         per_seed = []
         for j in range(cfg.final_seeds):
             key = jax.random.fold_in(jax.random.key(cfg.seed), 1000 + j)
             per_seed.append(evaluate_candidates(_candidates(base, params, f"F{j}_"), key, train_trials=cfg.train_trials,
                                                 test_trials=cfg.test_trials, chunk_size=cfg.chunk_size,
-                                                progress=progress))
+                                                progress=progress, replicates=cfg.final_replicates))
         finals = []
-        for i, p in enumerate(params):  # ranked by the mean of the per-key scores (consistency counts)
+        runs_per = cfg.final_seeds * cfg.final_replicates
+        for i, p in enumerate(params):  # ranked by the score of the mean over every run: the expected paper run
             mean = {k: float(np.mean([runs[i][k] for runs in per_seed])) for k in PAPER_TARGETS}
-            finals.append({"params": p, "metrics": mean, "score": float(np.mean([score(runs[i]) for runs in per_seed])),
-                           "score_of_mean": score(mean),
+            # the spread of one run: within keys (replicates) and between them
+            sd = {k: float(np.sqrt(np.mean([runs[i].get(f"{k}_sd", 0.0) ** 2 + (runs[i][k] - mean[k]) ** 2
+                                            for runs in per_seed]))) for k in PAPER_TARGETS}
+            finals.append({"params": p, "metrics": mean, "metrics_sd": sd, "runs": runs_per, "score": score(mean),
+                           "mean_key_score": float(np.mean([score(runs[i]) for runs in per_seed])),
                            "per_seed": [{k: runs[i][k] for k in PAPER_TARGETS} for runs in per_seed]})
         state["final"] = sorted(finals, key=lambda x: x["score"])
         state["done"].append("final")
@@ -471,14 +485,15 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
         _save(out, state)
         _say(progress, f"calibrate: final done; chosen score {state['final'][0]['score']:.2f}")
 
-    chosen = state["final"][0]["params"]
+    # the report's C is the literal sim/human.py gets (LITERAL_DIGITS decimals): pasted, it dances the report's dances
+    chosen = {k: round(v, LITERAL_DIGITS) for k, v in state["final"][0]["params"].items()}
     calibrated_c = dataclasses.replace(base, name="C", **chosen).check()
     if "report" not in state["done"]:
         t0 = time.perf_counter()
         subjects = [sim.SUBJECTS["A"], sim.SUBJECTS["B"], calibrated_c]
         _say(progress, f"calibrate: report: A, B and the calibrated C, the paper's protocol on seed {cfg.report_seed}")
         rows = evaluate_candidates(subjects, jax.random.key(cfg.report_seed), train_trials=cfg.train_trials,
-                                   test_trials=cfg.test_trials, chunk_size=cfg.chunk_size, progress=progress, split=False)
+                                   test_trials=cfg.test_trials, chunk_size=cfg.chunk_size, progress=progress)
         state["report"] = rows
         state["done"].append("report")
         state.setdefault("timings_s", {})["report"] = time.perf_counter() - t0
@@ -494,15 +509,16 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
 def _subject_literal(s) -> str:
     from danceestim.sim.human import _FIELDS
 
-    vals = ", ".join(f"{f}={round(getattr(s, f), 4)!r}" for f in _FIELDS)
+    vals = ", ".join(f"{f}={round(getattr(s, f), LITERAL_DIGITS)!r}" for f in _FIELDS)
     return f"Subject({s.name!r}, {vals})"
 
 
 def _result(cfg: CalibrationConfig, state: dict, calibrated_c) -> dict:
     report = {r["subject"]: r for r in state["report"]}
     c = report["C"]
-    residuals = [{"target": k, "paper": t, "simulated": c[k], "residual": c[k] - t, "scale": SCALES[k]}
-                 for k, t in PAPER_TARGETS.items()]
+    chosen = state["final"][0]
+    residuals = [{"target": k, "paper": t, "expected": chosen["metrics"][k], "expected_sd": chosen["metrics_sd"][k],
+                  "simulated": c[k], "residual": c[k] - t, "scale": SCALES[k]} for k, t in PAPER_TARGETS.items()]
     checks = {}
     for name in ("A", "B"):
         r = report[name]
@@ -528,13 +544,18 @@ def _markdown(res: dict) -> str:
     from danceestim.metrics import format_table
 
     lines = ["# Calibration of subject C (issue 13)", "",
-             f"{res['candidates']} candidates in the loop (seed {res['config']['seed']}), the best "
-             f"{len(res['finalists'])} re-evaluated at the paper's trial counts; report on seed {res['report_seed']} "
-             f"(the paper's protocol). features.py md5 {res['features_md5']}.", "",
-             "## Subject C: paper vs simulated (report seed)", "",
+             f"{res['candidates']} candidates in the loop (calibration seed {res['config']['seed']}, each one paper "
+             f"run per replicate: {res['config']['loop_replicates']}), the best {len(res['finalists'])} re-run "
+             f"{res['chosen']['runs']} times each on fresh calibration keys; report on seed {res['report_seed']} "
+             f"(exactly `danceestim paper --seed {res['report_seed']}`'s dances). features.py md5 "
+             f"{res['features_md5']}.", "",
+             "## Subject C: paper vs simulated", "",
+             f"expected: the chosen C's mean over its {res['chosen']['runs']} final runs (sd: of one run); simulated: "
+             f"the report seed's single run; residual: simulated - paper.", "",
              format_table([{k: (round(v, 2) if isinstance(v, float) else v) for k, v in r.items()} for r in res["residuals"]],
-                          ["target", "paper", "simulated", "residual", "scale"]),
-             "", f"Score (sum of squared scaled residuals): {res['report_score']:.2f}", "",
+                          ["target", "paper", "expected", "expected_sd", "simulated", "residual", "scale"]),
+             "", f"Score (sum of squared scaled residuals): expected {res['chosen']['score']:.2f}, report seed "
+             f"{res['report_score']:.2f}", "",
              "## Subjects A and B (checked, not fitted)", ""]
     rows = [{"subject": n, **{k: (round(v, 2) if isinstance(v, float) else v) for k, v in c.items()
                               if not isinstance(v, list)},
@@ -550,9 +571,9 @@ def _markdown(res: dict) -> str:
 
 _EPILOG = """\
 examples:
-  danceestim calibrate                          the recorded calibration (~15 min on 2 cores), results/calibration/
+  danceestim calibrate                          the recorded calibration (~12 min on 2 cores), results/calibration/
   danceestim calibrate --out /tmp/cal           elsewhere; rerun the same command to resume after an interrupt
-  danceestim calibrate --coarse 8 --refine 4 --refine-sigma 0.1 --final 2 --final-seeds 1
+  danceestim calibrate --coarse 8 --refine 4 --refine-sigma 0.1 --final 2 --final-seeds 1 --final-replicates 2
                                                 a small search (minutes)
   danceestim calibrate --fresh                  start over in a folder holding another calibration
 
@@ -580,8 +601,12 @@ def _parser() -> argparse.ArgumentParser:
                     help="test trials per sequence in the loop (default: %(default)s)")
     ap.add_argument("--loop-train-trials", type=int, default=d.loop_train_trials,
                     help="training trials per sequence in the loop (default: %(default)s)")
+    ap.add_argument("--loop-replicates", type=int, default=d.loop_replicates,
+                    help="paper runs per candidate in the loop (default: %(default)s)")
     ap.add_argument("--final", type=int, default=d.final, help="finalists (default: %(default)s)")
     ap.add_argument("--final-seeds", type=int, default=d.final_seeds, help="keys per finalist (default: %(default)s)")
+    ap.add_argument("--final-replicates", type=int, default=d.final_replicates,
+                    help="paper runs per finalist and key (default: %(default)s)")
     ap.add_argument("--train-trials", type=int, default=d.train_trials, help="paper's training trials (default: %(default)s)")
     ap.add_argument("--test-trials", type=int, default=d.test_trials, help="paper's test trials (default: %(default)s)")
     ap.add_argument("--chunk-size", type=int, default=d.chunk_size, help="worlds per compiled call (default: %(default)s)")
@@ -598,7 +623,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = CalibrationConfig(
             seed=args.seed, report_seed=args.report_seed, coarse=args.coarse, refine=tuple(args.refine),
             refine_sigma=tuple(args.refine_sigma), parents=args.parents, loop_train_trials=args.loop_train_trials,
-            loop_test_trials=args.loop_test_trials, final=args.final, final_seeds=args.final_seeds,
+            loop_test_trials=args.loop_test_trials, loop_replicates=args.loop_replicates, final=args.final,
+            final_seeds=args.final_seeds, final_replicates=args.final_replicates,
             train_trials=args.train_trials, test_trials=args.test_trials, chunk_size=args.chunk_size).validate()
     except (TypeError, ValueError) as exc:
         print(f"danceestim calibrate: {exc}", file=sys.stderr)

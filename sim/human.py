@@ -39,9 +39,11 @@ the README's "Calibration"):
   with ~100-110 N (a ~7 cm lead), fully distinct at the boundary, 8-12 % amplitude and
   0.04-0.06 rad direction variation, 20-30 ms timing jitter, starting ~0.3 s (half a beat at
   90 bpm) before it: their CCR->CCL and CCR->RT leads are clearly apart in Fy (Fig. 12);
-* the novice C leads mostly vaguely at the boundary, so his instantaneous forces overlap
-  between candidates (Fig. 13), while his own lead comes early in the window and unevenly;
-* tempo 90 bpm (a slow waltz, 2 s a measure), trial std 1-4 bpm; sensor noise 0.5-1 N.
+* the novice C leads mostly vaguely at the boundary (a fifth of it his own lead), so his
+  instantaneous forces overlap between candidates (Fig. 13), while his own lead comes a little
+  early (~70 ms) and very unevenly (70 % strength variation); his hands lag the music by
+  50 +- 76 ms from trial to trial, his timing per boundary varies by ~30 ms;
+* tempo 90 bpm (a slow waltz, 2 s a measure), trial std 1-2 bpm; sensor noise 0.5-1 N.
 """
 
 from __future__ import annotations
@@ -123,11 +125,11 @@ SUBJECTS: dict[str, Subject] = {
                  dir_std=0.04, jitter_std=0.02, lag_std=0.02, tempo_std=1.0, sensor_noise=0.5),
     "B": Subject("B", lead_time=0.28, lead_gain=100.0, twist_gain=4.0, distinctness=0.9, amp_std=0.12,
                  dir_std=0.06, jitter_std=0.03, lag_std=0.03, tempo_std=2.0, sensor_noise=0.5),
-    # C: calibrated (experiments/calibrate.py, seed 0; README "Calibration"); lag_mean, tempo_std and
-    # sensor_noise were not searched
-    "C": Subject("C", lead_time=0.3452, lead_gain=170.5463, twist_gain=17.501, distinctness=0.225,
-                 intent_advance=0.2152, intent_std=0.4476, amp_std=0.0552, dir_std=0.1255, jitter_std=0.0025,
-                 lag_mean=0.05, lag_std=0.0, tempo_std=4.0, sensor_noise=1.0),
+    # C: calibrated (experiments/calibrate.py, calibration seed 0, every candidate a paper run, the finalists
+    # 8 runs each; README "Calibration"); lag_mean and sensor_noise were not searched
+    "C": Subject("C", lead_time=0.2127, lead_gain=162.2578, twist_gain=5.1482, distinctness=0.2001,
+                 intent_advance=0.0684, intent_std=0.6897, amp_std=0.0933, dir_std=0.0291, jitter_std=0.0285,
+                 lag_mean=0.05, lag_std=0.0756, tempo_std=1.0, sensor_noise=1.0),
 }
 
 

@@ -10,7 +10,8 @@ import pytest
 from danceestim.experiments import calibrate as cal
 
 TINY = cal.CalibrationConfig(coarse=3, refine=(2,), refine_sigma=(0.1,), parents=2, loop_train_trials=2,
-                             loop_test_trials=1, final=1, final_seeds=1, train_trials=2, test_trials=1, chunk_size=8)
+                             loop_test_trials=1, final=1, final_seeds=1, final_replicates=2, train_trials=2,
+                             test_trials=1, chunk_size=8)
 
 
 def test_score_is_the_scaled_squared_residuals():
@@ -19,8 +20,22 @@ def test_score_is_the_scaled_squared_residuals():
     row["hmm_rate_method1"] += 2 * cal.SCALES["hmm_rate_method1"]
     row["fy_rt_p5"] -= cal.SCALES["fy_rt_p5"]
     assert cal.score(row) == pytest.approx(5.0)
+    row["fy_gap_median"] += 0.5 * cal.SCALES["fy_gap_median"]  # CCL's median above RT's (issue 13)
+    assert cal.score(row) == pytest.approx(5.25)
     row["nn_rate_method2"] = float("nan")
     assert cal.score(row) == float("inf")
+
+
+def test_targets_are_the_papers():
+    """Sec. V-C and Table II for subject C; every target has a scale."""
+    t = cal.PAPER_TARGETS
+    assert (t["fy_ccl_p5"], t["fy_ccl_p95"], t["fy_rt_p5"], t["fy_rt_p95"]) == (40.0, 60.0, 30.0, 50.0)
+    assert t["fy_gap_median"] == pytest.approx(0.5 * (t["fy_ccl_p5"] + t["fy_ccl_p95"] - t["fy_rt_p5"] - t["fy_rt_p95"]))
+    assert (t["hmm_rate_method1"], t["hmm_rate_method2"], t["nn_rate_method1"], t["nn_rate_method2"]) == (
+        89.29, 50.0, 71.28, 10.0)
+    assert set(cal.SCALES) == set(t) and all(v > 0 for v in cal.SCALES.values())
+    bounds = {n: (lo, hi) for n, lo, hi in cal.SPACE}
+    assert bounds["jitter_std"][0] >= 0.02 and bounds["lag_std"][0] >= 0.02  # a novice times no better than A
 
 
 def test_latin_hypercube_fills_every_stratum():
@@ -42,10 +57,35 @@ def test_config_is_checked():
         cal.CalibrationConfig(refine=(4, 4), refine_sigma=(0.1,)).validate()
     with pytest.raises(ValueError, match="train_trials"):
         cal.CalibrationConfig(train_trials=1).validate()
+    with pytest.raises(ValueError, match="final_replicates"):
+        cal.CalibrationConfig(final_replicates=0).validate()
     assert cal.main(["--report-seed", "0"]) == 2  # one line on stderr, no traceback
     with pytest.raises(SystemExit) as exc:
         cal.main(["--help"])
     assert exc.value.code == 0
+
+
+def cal_c(res):
+    from danceestim import sim
+    return sim.Subject(**res["subject_c"]).check()
+
+
+@pytest.mark.slow
+def test_replicates_are_independent_paper_runs():
+    """A candidate's replicates are copies with their own draws (and NN seeds): the row is
+    their mean, the counts their sum, and one replicate is a plain run of that subject."""
+    import jax
+    from danceestim import sim
+
+    c = sim.SUBJECTS["C"]
+    key = jax.random.key(5)
+    two = cal.evaluate_candidates([c], key, train_trials=2, test_trials=1, chunk_size=8, progress=False, replicates=2)
+    assert len(two) == 1 and two[0]["subject"] == "C" and two[0]["replicates"] == 2
+    assert two[0]["hmm_success"] + two[0]["hmm_stop"] + two[0]["hmm_mistake"] == 2 * 12  # 8 + 4 transitions per run
+    assert two[0]["nn_rate_method1_sd"] >= 0.0
+    one = cal.evaluate_candidates([c], key, train_trials=2, test_trials=1, chunk_size=8, progress=False)
+    assert one[0]["hmm_success"] + one[0]["hmm_stop"] + one[0]["hmm_mistake"] == 12
+    assert one[0]["fy_gap_median"] == pytest.approx(one[0]["fy_ccl_median"] - one[0]["fy_rt_median"])
 
 
 @pytest.mark.slow
@@ -64,7 +104,9 @@ def test_calibration_end_to_end_on_a_tiny_budget(tmp_path, capsys):
     best = min(rows, key=lambda r: float(r["score"]))
     for name, _, _ in cal.SPACE:
         assert res["chosen"]["params"][name] == pytest.approx(float(best[name]))
-        assert res["subject_c"][name] == pytest.approx(float(best[name]))
+        # the calibrated C (the literal, the report's C): rounded to the literal's decimals
+        assert res["subject_c"][name] == round(res["chosen"]["params"][name], cal.LITERAL_DIGITS)
+        assert res["subject_c"][name] == pytest.approx(float(best[name]), abs=0.5 * 10 ** -cal.LITERAL_DIGITS)
     assert res["subject_literal"].startswith("Subject('C', ")
     # the residual table: every target, simulated on the report seed
     assert [r["target"] for r in res["residuals"]] == list(cal.PAPER_TARGETS)
@@ -72,8 +114,20 @@ def test_calibration_end_to_end_on_a_tiny_budget(tmp_path, capsys):
     for r in res["residuals"]:
         assert r["simulated"] == c[r["target"]] and r["residual"] == pytest.approx(c[r["target"]] - r["paper"])
     assert set(res["checks"]) == {"A", "B"} and res["features_md5"]
+    # the finalist's expected values: the mean over its final runs (keys x replicates)
+    assert res["chosen"]["runs"] == TINY.final_seeds * TINY.final_replicates
+    for r in res["residuals"]:
+        assert r["expected"] == res["chosen"]["metrics"][r["target"]] and r["expected_sd"] >= 0
     assert json.loads((out / "calibration.json").read_text())["residuals"] == res["residuals"]
     assert "| fy_ccl_p5 |" in (out / "calibration.md").read_text()
+
+    # the report is the paper run's protocol: the same rows as evaluate_candidates of A, B, C
+    import jax
+    from danceestim import sim
+    again_rows = cal.evaluate_candidates([sim.SUBJECTS["A"], sim.SUBJECTS["B"], cal_c(res)], jax.random.key(TINY.report_seed),
+                                         train_trials=TINY.train_trials, test_trials=TINY.test_trials,
+                                         chunk_size=TINY.chunk_size, progress=False)
+    assert [r["nn_success"] for r in again_rows] == [r["nn_success"] for r in res["report"]]
 
     # a rerun with the same settings resumes after the last stage: nothing is simulated again
     again = cal.run_calibration(out, TINY, progress=False)

@@ -150,9 +150,8 @@ def test_leads_differ_and_novice_varies_more():
 def test_lead_forces_have_the_papers_magnitudes():
     """Sec. V-C, Figs. 12/13: the novice's instantaneous Fy at the boundary lies in the paper's
     30-60 N for both CCR transitions, the two overlapping; the experienced A's two are apart.
-    (Measured, seeds 21 and 22, 12 trials: C CCR->CCL median 43-48 N, 5-95 % 30-66 N; CCR->RT
-    48-51 N, 29-63 N: RT sits ~8 N above the paper's 30-50 N, see the calibration's residuals;
-    A CCR->CCL 30-49 N, CCR->RT 12-20 N.)"""
+    (Measured, seeds 21 and 22, 12 trials, the calibrated C: C CCR->CCL median 40-46 N, 5-95 %
+    30-58 N; CCR->RT median 37-39 N, 30-50 N; A CCR->CCL 30-49 N, CCR->RT 12-20 N.)"""
     ds = sim.simulate(["A", "C"], [PAPER_SEQUENCES["sequence1"]], 12, key=jax.random.key(21))
     lf = lead_forces(ds)
     ccl, rt = lf["C"]["CCR->CCL"], lf["C"]["CCR->RT"]
