@@ -331,3 +331,74 @@ def test_padded_mixtures_are_the_same_model(rng):
         assert np.all(np.asarray(got.log_weights)[..., m:] == -np.inf)
         np.testing.assert_allclose(ll, ll_ref, rtol=1e-5)
         np.testing.assert_allclose(hmm.log_likelihood(got, windows), hmm.log_likelihood(ref, windows), rtol=1e-5, atol=1.5e-3)
+
+
+def _chunk_problem(rng, b=10):
+    obs = rng.normal(size=(b, 6, 5, 2)) + np.linspace(0, 3, 5)[:, None] + rng.normal(size=(b, 1, 1, 2))
+    return hmm.init_paper(obs, 2), obs
+
+
+def test_large_batches_run_in_fixed_chunks(rng, monkeypatch):
+    """A batch above FIT_CHUNK runs as equal chunks (the last padded with copies): every
+    model's result is bit for bit its chunk's program run alone, the padding is dropped, and it
+    equals one program over the whole batch to float32 round-off."""
+    p0, obs = _chunk_problem(rng)
+    whole, ll_whole = hmm.baum_welch(p0, obs, n_iter=6)  # 10 <= FIT_CHUNK: one program
+    monkeypatch.setattr(learning, "FIT_CHUNK", 4)  # 10 models -> 3 chunks of 4, 2 of them padding
+    got, ll = hmm.baum_welch(p0, obs, n_iter=6)
+    assert ll.shape == (10, 6) and got.means.shape == whole.means.shape
+    flat_obs = jnp.asarray(obs, jnp.float32)
+    lens = jnp.full((10, 6), 5, jnp.int32)
+    for lo in (0, 4, 8):
+        idx = np.minimum(np.arange(lo, lo + 4), 9)  # the last chunk: models 8, 9, 9, 9
+        part = jax.tree.map(lambda x: x[idx], p0)
+        ref, ll_ref = learning._baum_welch_jit(part, flat_obs[idx], lens[idx], 6, None, hmm.DEFAULT_COV_FLOOR)
+        keep = slice(0, min(4, 10 - lo))
+        np.testing.assert_array_equal(np.asarray(ll[lo:lo + 4]), np.asarray(ll_ref[keep]))
+        np.testing.assert_array_equal(np.asarray(got.chol[lo:lo + 4]), np.asarray(ref.chol[keep]))
+    np.testing.assert_allclose(np.asarray(ll), np.asarray(ll_whole), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(got.means), np.asarray(whole.means), atol=1e-4)
+
+
+@pytest.mark.slow
+def test_chunks_on_two_devices_equal_one_device(tmp_path):
+    """The chunks spread over 2 host devices give the same numbers as on 1, bit for bit (the
+    chunks depend on the batch size only), and the result lands on the first device."""
+    import subprocess
+    import sys
+
+    code = """
+import sys
+from danceestim.runtime import configure_xla
+configure_xla(host_devices=int(sys.argv[1]))
+import jax, numpy as np
+from danceestim import hmm
+from danceestim.hmm import learning
+learning.FIT_CHUNK = 4
+rng = np.random.default_rng(3)
+obs = rng.normal(size=(2, 5, 6, 5, 2)) + np.linspace(0, 3, 5)[:, None]
+new, ll = hmm.baum_welch(hmm.init_paper(obs, 2), obs, n_iter=5)
+assert len(jax.devices()) == int(sys.argv[1])
+assert new.chol.sharding.device_set == {jax.devices()[0]}, new.chol.sharding
+np.savez(sys.argv[2], ll=np.asarray(ll), chol=np.asarray(new.chol), means=np.asarray(new.means))
+"""
+    out = {}
+    for n in (1, 2):
+        path = tmp_path / f"fit{n}.npz"
+        res = subprocess.run([sys.executable, "-c", code, str(n), str(path)], capture_output=True, text=True,
+                             timeout=300)
+        assert res.returncode == 0, res.stderr[-3000:]
+        out[n] = np.load(path)
+    for name in ("ll", "chol", "means"):
+        np.testing.assert_array_equal(out[1][name], out[2][name], err_msg=name)
+
+
+@pytest.mark.usefixtures("user_errors")
+def test_devices_must_be_devices(rng):
+    p0, obs = _chunk_problem(rng, b=2)
+    for bad in ([], ["cpu:0"], [0]):
+        with pytest.raises(TypeError, match="devices must be a non-empty sequence of jax.Device"):
+            hmm.baum_welch(p0, obs, n_iter=2, devices=bad)
+    one, _ = hmm.baum_welch(p0, obs, n_iter=2, devices=jax.devices()[:1])
+    two, _ = hmm.baum_welch(p0, obs, n_iter=2)
+    np.testing.assert_array_equal(np.asarray(one.chol), np.asarray(two.chol))

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
+from danceestim.hmm import _smallla
 from danceestim.hmm.params import HMMParams
 
 __all__ = ["Prepared", "prepare", "component_log_probs", "log_trans_band"]
@@ -47,8 +48,11 @@ def prepare(params: HMMParams) -> Prepared:
     """Precompute the scoring quantities of one (unbatched) model."""
     n, m, d = params.means.shape
     dtype = params.means.dtype
-    eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), params.chol.shape)
-    inv_chol = solve_triangular(params.chol, eye, lower=True)
+    if d <= _smallla.MAX_D:  # unrolled forward substitution over all N M factors at once
+        inv_chol = _smallla.from_minor(_smallla.tril_inverse(_smallla.to_minor(params.chol)), (n, m))
+    else:  # LAPACK, one factor at a time
+        eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), params.chol.shape)
+        inv_chol = solve_triangular(params.chol, eye, lower=True)
     center = jnp.mean(params.means, axis=(0, 1))
     white_means = jnp.einsum("nmij,nmj->nmi", inv_chol, params.means - center[None, None, :])
     log_diag = jnp.log(jnp.diagonal(params.chol, axis1=-2, axis2=-1))

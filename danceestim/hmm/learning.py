@@ -16,6 +16,7 @@ they stay exactly zero.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import partial
 
 import jax
@@ -28,10 +29,10 @@ from danceestim.validation import check_int, check_real
 
 from jaxtyping import Array, Float, Shaped
 
-from danceestim.hmm import _kernels
+from danceestim.hmm import _kernels, _smallla
 from danceestim.shapes import ArrayLike
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, floor_covariance, safe_log
-from danceestim.hmm.params import HMMParams
+from danceestim.hmm.params import EVENT_DIMS, HMMParams
 
 __all__ = ["baum_welch"]
 
@@ -57,8 +58,10 @@ def _weighted_scatter(w, diff):
     return jnp.stack(rows, axis=-2)
 
 
-def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_floor) -> HMMParams:
-    """Exact constrained M-step from the summed sufficient statistics of V sequences."""
+def _m_step_moments(params: HMMParams, obs, mask, gamma, mixture, counts):
+    """The exact M-step from the summed sufficient statistics of V sequences, all but the
+    covariance floor and factorisation: ``(params with the new init, transitions, weights
+    and means, weighted sample covariances [N, M, D, D] around the new means, alive [N, M])``."""
     dtype = params.means.dtype
     eps = jnp.finfo(dtype).eps
     v = obs.shape[0]
@@ -88,44 +91,123 @@ def _m_step(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_flo
     means = jnp.where(alive[..., None], sx / denom, params.means)
     diff = obs[:, :, None, None, :] - means[None, None]  # [V, T, N, M, D]
     diff = jnp.where(mask[:, :, None, None, None], diff, 0.0)
-    sxx = _weighted_scatter(mixture, diff)
-    cov = floor_covariance(sxx / denom[..., None], scale, cov_floor)
-    chol = jnp.linalg.cholesky(cov)
-    # A dead component keeps its factor exactly. Cholesky of a matrix floored at
-    # cov_floor * s^2 cannot fail in exact arithmetic; guard round-off by falling back to the
-    # previous factor rather than emitting NaN.
-    ok = alive & jnp.all(jnp.isfinite(chol), axis=(-1, -2))
-    chol = jnp.where(ok[..., None, None], chol, params.chol)
-    return params.replace(log_init=log_init, log_trans=log_trans, log_weights=log_weights, means=means, chol=chol)
+    cov = _weighted_scatter(mixture, diff) / denom[..., None]
+    new = params.replace(log_init=log_init, log_trans=log_trans, log_weights=log_weights, means=means)
+    return new, cov, alive
 
 
-def _em_one(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
-    """EM on one model with one training set ``obs [V, T, D]``; returns (params, loglik [n_iter])."""
+def _floored_cholesky(cov, scale, cov_floor):
+    """Cholesky factors of the covariances ``[B, N, M, D, D]`` floored at ``cov_floor`` times the
+    per-channel variance ``scale [B, D]`` of each model's data (``_stats.floor_covariance``'s
+    projection: clip the eigenvalues in channel-whitened coordinates).
+
+    For D <= ``_smallla.MAX_D`` the whole batch is one batch-minor ``[D, D, B N M]`` problem
+    (Jacobi eigenvalues, unrolled Cholesky: vectorised over every matrix of every model);
+    above it LAPACK, one matrix at a time. ``chol(S C S) = S chol(C)`` for ``S = diag(scale)``.
+    """
+    d = cov.shape[-1]
+    outer = scale[:, None, None, :, None] * scale[:, None, None, None, :]  # [B, 1, 1, D, D]
+    white = cov / outer
+    if d > _smallla.MAX_D:
+        floored = floor_covariance(white, jnp.ones((d,), cov.dtype), cov_floor)
+        return jnp.linalg.cholesky(floored) * scale[:, None, None, :, None]
+    c = _smallla.to_minor(white)
+    c = 0.5 * (c + jnp.swapaxes(c, 0, 1))
+    low = _smallla.cholesky(_smallla.floor_eigenvalues(c, cov_floor))
+    return _smallla.from_minor(low, cov.shape[:-2]) * scale[:, None, None, :, None]
+
+
+def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
+    """EM on a flat batch: ``params`` batch ``[B]``, training sets ``obs [B, V, T, D]``,
+    ``lengths [B, V]``; returns (params, loglik ``[B, n_iter]``).
+
+    The E-step and the moments are per model (vmapped over B); the covariance floor and the
+    factorisation run once over the whole batch (see :func:`_floored_cholesky`).
+    """
     dtype = params.means.dtype
-    obs, lengths, mask, scale = _kernels.training_frames(obs.astype(dtype), lengths)
-    estep = jax.vmap(_kernels.estep, in_axes=(None, 0, 0))
+    obs, lengths, mask, scale = jax.vmap(_kernels.training_frames)(obs.astype(dtype), lengths)
+    estep = jax.vmap(jax.vmap(_kernels.estep, in_axes=(None, 0, 0)))
+    moments = jax.vmap(_m_step_moments)
     cov_floor = jnp.asarray(cov_floor, dtype)
     tol = jnp.asarray(-jnp.inf if tol is None else tol, dtype)
 
     def body(carry, _):
         p, prev_ll, done = carry
         ll, gamma, mixture, counts = estep(p, obs, lengths)
-        total = jnp.sum(ll)
-        new = _m_step(p, obs, mask, gamma, mixture, counts, scale, cov_floor)
+        total = jnp.sum(ll, axis=-1)  # [B]
+        new, cov, alive = moments(p, obs, mask, gamma, mixture, counts)
+        chol = _floored_cholesky(cov, scale, cov_floor)
+        # A dead component keeps its factor exactly. Cholesky of a matrix floored at
+        # cov_floor * s^2 cannot fail in exact arithmetic; guard round-off by falling back to
+        # the previous factor rather than emitting NaN.
+        ok = alive & jnp.all(jnp.isfinite(chol), axis=(-1, -2))
+        new = new.replace(chol=jnp.where(ok[..., None, None], chol, p.chol))
         converged = done | (total - prev_ll < tol)
-        keep = lambda a, b: jnp.where(converged, a, b)  # noqa: E731
+        keep = lambda a, b: jnp.where(converged.reshape(converged.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
         p_next = jax.tree.map(keep, p, new)
         total = jnp.where(done, prev_ll, total)
         return (p_next, total, converged), total
 
-    init = (params, jnp.asarray(-jnp.inf, dtype), jnp.asarray(False))
+    b = obs.shape[0]
+    init = (params, jnp.full((b,), -jnp.inf, dtype), jnp.zeros((b,), bool))
     (params, _, _), trace = lax.scan(body, init, None, length=n_iter)
-    return params, trace
+    return params, jnp.moveaxis(trace, 0, -1)
+
+
+FIT_CHUNK = 48
+"""Models per compiled EM program: a larger batch is split into equal chunks of at most this
+many models (the last padded with copies), dispatched in turn to the local devices (the
+host's cores under ``--xla_force_host_platform_device_count``, as the CLI sets; a GPU).
+Measured on 2 cores, one device, per 12 models: 34, 25, 23, 21, 23, 22 ms at 12, 24, 48, 96,
+192, 384 models, so from ~24 models on the cost is the models', and 48 keeps 2-8 devices busy
+from 8-32 subjects up. The chunks depend on the batch size only, never on the number of
+devices: every machine runs the same programs and gets the same numbers."""
 
 
 @partial(jax.jit, static_argnames=("n_iter",))
 def _baum_welch_jit(params, obs, lengths, n_iter, tol, cov_floor):
-    return _kernels.apply(lambda p, o, l: _em_one(p, o, l, n_iter, tol, cov_floor), params, obs, lengths, seq_rank=3)
+    """:func:`_em_batch` on one flat chunk (``params`` batch ``[B]``, ``obs [B, V, T, D]``,
+    ``lengths [B, V]``)."""
+    return _em_batch(params, obs, lengths, n_iter, tol, cov_floor)
+
+
+@partial(jax.jit, static_argnames=("full",))
+def _flatten(params, obs, lengths, full):
+    """Broadcast the batch axes of params, obs and lengths to ``full`` and flatten them."""
+    v, t, d = obs.shape[-3:]
+    flat = int(np.prod(full, dtype=np.int64))
+    p = jax.tree.map(lambda x, r: jnp.broadcast_to(x, full + x.shape[x.ndim - r:]).reshape((flat,) + x.shape[x.ndim - r:]),
+                     params, params.replace(**EVENT_DIMS))
+    o = jnp.broadcast_to(obs, full + (v, t, d)).reshape((flat, v, t, d))
+    if lengths is None:
+        lens = jnp.full((flat, v), t, jnp.int32)
+    else:
+        lens = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), full + (v,)).reshape((flat, v))
+    return p, o, lens
+
+
+def _fit_chunks(p, o, lens, n_iter: int, tol, cov_floor, devices):
+    """EM on a flat batch in :data:`FIT_CHUNK`-sized programs spread over the local devices
+    (JAX dispatches asynchronously, so the devices run their chunks at the same time); the
+    results are gathered on the first device. Inside a trace (``baum_welch`` under ``jit``) or
+    for a small batch: one program."""
+    flat = o.shape[0]
+    if flat <= FIT_CHUNK or isinstance(o, jax.core.Tracer):
+        return _baum_welch_jit(p, o, lens, n_iter, tol, cov_floor)
+    n = -(-flat // FIT_CHUNK)
+    size = -(-flat // n)
+    pad = n * size - flat
+    batch = (p, o, lens)
+    if pad:  # copies of the last model: a valid problem whose result is dropped
+        batch = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), batch)
+    # Every chunk is cut and sent before any EM is queued: a cut queued behind an EM program on
+    # the first device would hold back the device it is meant for.
+    chunks = [jax.tree.map(lambda x: x[i * size:(i + 1) * size], batch) for i in range(n)]
+    chunks = [c if i % len(devices) == 0 else jax.device_put(c, devices[i % len(devices)])
+              for i, c in enumerate(chunks)]
+    outs = [_baum_welch_jit(*c, n_iter, tol, cov_floor) for c in chunks]
+    outs = [out if i % len(devices) == 0 else jax.device_put(out, devices[0]) for i, out in enumerate(outs)]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:flat], *outs)
 
 
 def baum_welch(
@@ -136,6 +218,7 @@ def baum_welch(
     n_iter: int,
     tol: float | None = None,
     cov_floor: float = DEFAULT_COV_FLOOR,
+    devices: Sequence[jax.Device] | None = None,
 ) -> tuple[HMMParams, Float[Array, "... n_iter"]]:
     """Re-estimate all parameters by Baum-Welch from V training sequences.
 
@@ -148,6 +231,10 @@ def baum_welch(
             ``tol`` (absolute, like hmmlearn); its parameters and log-likelihood then stay put.
         cov_floor: eigenvalue floor of each covariance, relative to the per-channel variance of
             that model's training data.
+        devices: where a batch of more than :data:`FIT_CHUNK` models runs, chunk by chunk in
+            turn (default: every local device, e.g. the host's cores as the CLI configures
+            them). The results are the same on any devices (of one platform) and land on the
+            first. Under an outer ``jit`` the batch is one program on the tracing device.
 
     Returns:
         ``(params, loglik)``: the re-estimated parameters (batch ``broadcast(P, S)``) and
@@ -161,7 +248,14 @@ def baum_welch(
     _kernels.validate(params, obs, lengths, seq_rank=3)
     if np.shape(obs)[-3] < 1:
         raise ValueError("obs has no training sequences (V=0): Baum-Welch needs at least one per model")
+    devices = jax.local_devices() if devices is None else list(devices)
+    if not devices or not all(isinstance(d, jax.Device) for d in devices):
+        raise TypeError(f"devices must be a non-empty sequence of jax.Device, got {devices!r}")
     obs = jnp.asarray(obs)
-    new, trace = _baum_welch_jit(params, obs, lengths, int(n_iter), tol, cov_floor)
+    shapes = [params.batch_shape, obs.shape[:-3]] + ([] if lengths is None else [np.shape(lengths)[:-1]])
+    full = tuple(int(x) for x in np.broadcast_shapes(*shapes))
+    new, trace = _fit_chunks(*_flatten(params, obs, lengths, full), int(n_iter), tol, cov_floor, devices)
+    new = jax.tree.map(lambda x: x.reshape(full + x.shape[1:]), new)
+    trace = trace.reshape(full + (int(n_iter),))
     _checks.check_scores_finite(trace)
     return new, trace

@@ -1,0 +1,213 @@
+"""Dense linear algebra of many tiny matrices, laid out batch-minor (``[D, D, K]``).
+
+Baum-Welch re-estimates one ``D x D`` covariance (D = 6) per component, state and model: at
+population scale thousands per EM iteration. XLA:CPU hands ``eigh``, ``cholesky`` and
+``triangular_solve`` to LAPACK one matrix at a time (~2.5 us each for ``syevd`` at D = 6,
+measured: a third of a 16-subject fit); here the batch is the minor axis and every matrix entry
+is a ``[K]`` vector, so each step of the algorithm is one vectorised elementwise op over all K
+matrices at once.
+
+* :func:`cholesky` / :func:`tril_inverse`: the textbook recurrences unrolled over the D (D + 1)
+  / 2 entries (static D, no pivoting: the matrices are symmetric positive definite by
+  construction; a non-positive pivot gives NaN, as LAPACK's factor does).
+* :func:`eigh`: cyclic Jacobi in the parallel (round-robin) order: each of the D - 1 rounds of
+  a sweep rotates D / 2 disjoint index pairs at once, sweeps repeat until every
+  matrix's off-diagonal mass is below round-off (or a fixed cap). Jacobi is accurate to
+  ulps of the matrix norm for every eigenvalue (Demmel & Veselic 1992), which is what the
+  covariance floor needs.
+* :func:`floor_eigenvalues`: the exact projection onto ``{C >= f I}`` (clip the eigenvalues),
+  written as ``C + V diag(max(f - lambda, 0)) V^T``: a matrix whose eigenvalues all clear
+  the floor is returned bit for bit.
+
+All functions work for any static D >= 1 and float32 or float64; D is meant to be small (the
+unrolled code grows as D^3): the callers use them for D <= :data:`MAX_D`.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+__all__ = ["MAX_D", "cholesky", "tril_inverse", "eigh", "floor_eigenvalues", "to_minor", "from_minor"]
+
+MAX_D = 8
+"""Largest D the engine routes through these kernels (above it: LAPACK, one matrix at a time)."""
+
+MAX_SWEEPS = 12
+"""Cap on Jacobi sweeps. Convergence is quadratic: D = 6 in float32 takes 4-6 sweeps."""
+
+
+def to_minor(a):
+    """``[..., D, D]`` -> ``[D, D, K]`` (K = prod of the batch axes)."""
+    d = a.shape[-1]
+    return jnp.moveaxis(a.reshape((-1, d, d)), 0, -1)
+
+
+def from_minor(a, batch_shape):
+    """Inverse of :func:`to_minor`."""
+    d = a.shape[0]
+    return jnp.moveaxis(a, -1, 0).reshape(tuple(batch_shape) + (d, d))
+
+
+def _stack(rows):
+    return jnp.stack([jnp.stack(r) for r in rows])
+
+
+def cholesky(a):
+    """Lower Cholesky factor of each ``a[:, :, k]`` (symmetric positive definite), ``[D, D, K]``."""
+    d = a.shape[0]
+    zero = jnp.zeros_like(a[0, 0])
+    low = [[zero] * d for _ in range(d)]
+    for j in range(d):
+        s = a[j, j]
+        for k in range(j):
+            s = s - low[j][k] * low[j][k]
+        ljj = jnp.sqrt(s)  # NaN for a non-positive pivot, like LAPACK's failed factor
+        low[j][j] = ljj
+        inv = 1.0 / ljj
+        for i in range(j + 1, d):
+            s = a[i, j]
+            for k in range(j):
+                s = s - low[i][k] * low[j][k]
+            low[i][j] = s * inv
+    return _stack(low)
+
+
+def tril_inverse(low):
+    """Inverse of each lower-triangular ``low[:, :, k]`` (forward substitution), ``[D, D, K]``."""
+    d = low.shape[0]
+    zero = jnp.zeros_like(low[0, 0])
+    inv = [[zero] * d for _ in range(d)]
+    diag = [1.0 / low[i, i] for i in range(d)]
+    for j in range(d):
+        inv[j][j] = diag[j]
+        for i in range(j + 1, d):
+            s = low[i, j] * inv[j][j]
+            for k in range(j + 1, i):
+                s = s + low[i, k] * inv[k][j]
+            inv[i][j] = -s * diag[i]
+    return _stack(inv)
+
+
+def _next_round(n: int) -> np.ndarray:
+    """The relabelling between two rounds of the round-robin ("circle") ordering, arranged so
+    that every round rotates the pairs (0, 1), (2, 3), ...: entry ``i`` of the result is the
+    current index that becomes index ``i``. n - 1 relabelled rounds meet every pair once."""
+    h = n // 2
+    slot = {}  # circle position -> index: position i pairs with n - 1 - i
+    for i in range(h):
+        slot[i], slot[n - 1 - i] = 2 * i, 2 * i + 1
+    perm = np.empty(n, int)
+    for c in range(n):  # circle position 0 stays; the others move one along (1 .. n-1)
+        dest = 0 if c == 0 else 1 + (c % (n - 1))
+        perm[slot[dest]] = slot[c]
+    return perm
+
+
+def _rotate_pairs(a, v):
+    """One parallel Jacobi round on entry lists (``a[i][j]``, ``v[i][j]`` are ``[K]``):
+    annihilate ``a[2k][2k+1]`` for every k at once (disjoint pairs commute). Elementwise code,
+    which XLA fuses across the round."""
+    n = len(a)
+    rows = [list(r) for r in a]
+    cs = []
+    for i in range(0, n, 2):
+        j = i + 1
+        app, aqq, apq = a[i][i], a[j][j], a[i][j]
+        zero = apq == 0
+        tau = (aqq - app) / (2.0 * jnp.where(zero, 1.0, apq))
+        t = jnp.where(tau >= 0, 1.0, -1.0) / (jnp.abs(tau) + jnp.hypot(1.0, tau))
+        t = jnp.where(zero, 0.0, t)  # also t -> 0 for tau -> inf (apq below round-off)
+        c = lax.rsqrt(1.0 + t * t)
+        s = t * c
+        cs.append((i, j, c, s))
+        for k in range(n):  # rows: R = J^T A
+            rows[i][k] = c * a[i][k] - s * a[j][k]
+            rows[j][k] = s * a[i][k] + c * a[j][k]
+    out = [list(r) for r in rows]
+    vec = [list(r) for r in v]
+    for i, j, c, s in cs:  # columns: A' = R J, V' = V J
+        for k in range(n):
+            out[k][i] = c * rows[k][i] - s * rows[k][j]
+            out[k][j] = s * rows[k][i] + c * rows[k][j]
+            vec[k][i] = c * v[k][i] - s * v[k][j]
+            vec[k][j] = s * v[k][i] + c * v[k][j]
+        out[i][j] = out[j][i] = jnp.zeros_like(c)  # annihilated (exactly, by construction)
+    return out, vec
+
+
+def _entries(x):
+    return [[x[i, j] for j in range(x.shape[1])] for i in range(x.shape[0])]
+
+
+def _jacobi(a, max_sweeps: int):
+    """Jacobi on ``[D, D, K]`` padded to an even ``n``: eigenvalues ``[n, K]``, the first D rows
+    of the eigenvectors ``[D, n, K]`` and which columns are real (``None`` when D is even)."""
+    d = a.shape[0]
+    dtype = a.dtype
+    a = 0.5 * (a + jnp.swapaxes(a, 0, 1))
+    n = d + (d % 2)
+    if n != d:  # an odd D gets one dummy index with a zero row and column: never rotated
+        a = jnp.pad(a, ((0, 1), (0, 1), (0, 0)))
+    v = jnp.broadcast_to(jnp.eye(n, dtype=dtype)[:, :, None], a.shape)
+    tol = n * jnp.finfo(dtype).eps
+    perm = _next_round(n) if n > 1 else None
+
+    def unconverged(x):  # x: entry lists
+        sq = [[e * e for e in row] for row in x]
+        off = sum(sq[i][j] for i in range(n) for j in range(n) if i != j)
+        tot = off + sum(sq[i][i] for i in range(n))
+        return jnp.any(off > (tol * tol) * tot)
+
+    def cond(carry):
+        k, x, _ = carry
+        return (k < max_sweeps * (n - 1)) & unconverged(x)
+
+    def one_round(carry):  # the carry holds entry lists: no stacking inside the loop
+        k, x, vec = carry
+        x, vec = _rotate_pairs(x, vec)
+        x = [[x[int(i)][int(j)] for j in perm] for i in perm]  # relabel rows and columns
+        vec = [[row[int(j)] for j in perm] for row in vec]  # relabel the columns only
+        return k + 1, x, vec
+
+    x, vec = _entries(a), _entries(v)
+    if n > 1:
+        _, x, vec = lax.while_loop(cond, one_round, (jnp.asarray(0), x, vec))
+    a, v = _stack(x), _stack(vec)
+    evals = jnp.stack([a[i, i] for i in range(n)])
+    real = None if n == d else v[d] != 1  # [n, K]: the dummy's column stays e_n exactly
+    return evals, v[:d], real
+
+
+def eigh(a, max_sweeps: int = MAX_SWEEPS):
+    """Eigenvalues ``[D, K]`` and eigenvectors ``[D, D, K]`` (columns) of symmetric ``[D, D, K]``.
+
+    Unsorted (Jacobi order). Rounds run until every matrix's off-diagonal Frobenius norm is at
+    most ``D eps`` times its Frobenius norm (the round-off level Jacobi settles at), at most
+    ``max_sweeps`` sweeps. The loop body is one round (D / 2 rotations, then a static
+    relabelling of the indices), which keeps the compiled program small.
+    """
+    evals, vecs, real = _jacobi(a, max_sweeps)
+    if real is None:
+        return evals, vecs
+    order = jnp.argsort(~real, axis=0, stable=True)[:-1]  # [D, K]: every column but the dummy's
+    return jnp.take_along_axis(evals, order, axis=0), jnp.take_along_axis(vecs, order[None], axis=1)
+
+
+def floor_eigenvalues(c, floor):
+    """The nearest (Frobenius, and the Gaussian likelihood's constrained maximiser) symmetric
+    matrix with every eigenvalue >= ``floor``: ``c + V diag(max(floor - lambda, 0)) V^T``.
+
+    ``c [D, D, K]`` symmetric; a matrix whose eigenvalues all clear the floor is returned as
+    it came in (bit for bit), the others exactly symmetric.
+    """
+    evals, vecs, real = _jacobi(c, MAX_SWEEPS)
+    lift = jnp.maximum(floor - evals, 0.0)  # [n, K]
+    if real is not None:
+        lift = jnp.where(real, lift, 0.0)
+    w = vecs * lift[None]  # column j scaled by lift_j
+    corr = sum(w[:, j][:, None] * vecs[:, j][None, :] for j in range(vecs.shape[1]))  # [D, D, K]
+    out = c + corr
+    out = 0.5 * (out + jnp.swapaxes(out, 0, 1))
+    return jnp.where(jnp.any(lift > 0, axis=0)[None, None], out, c)
