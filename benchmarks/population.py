@@ -2,7 +2,8 @@
 and thousands of dances planned and simulated.
 
 * fit: ``hmm.baum_welch`` on ``[S, 12]`` models (N = T = 8, M = 2, D = 6, V = 15, 20 EM
-  iterations: the estimator's defaults) for S in ``--subjects``; dynamax
+  iterations: the estimator's defaults) for S in ``--subjects``, on every host device (its
+  default) and on one; dynamax
   ``jax.jit(jax.vmap(fit_em))`` on the same S = 16 models in the same process;
 * score: ``calculator.tails_for_windows`` for B windows, each against its own subject's 12
   models (S in ``--subjects``), and 10,000 windows x 12 models with dynamax's
@@ -11,8 +12,9 @@ and thousands of dances planned and simulated.
   second), then ``sim.rollout.run_worlds`` for ``--physics-s`` seconds of every dance (compile timed
   separately), in physics steps per second.
 
-Public functions are timed as a user would call them: ``jax.jit(f).lower(...).compile()`` of
-the public function, then medians over ``--repeats`` runs with ``block_until_ready``.
+Public functions are timed as a user would call them, medians over ``--repeats`` runs with
+``block_until_ready``: the fit as a host-level call (its compile: the first call minus the warm
+median), the peers as ``jax.jit(f).lower(...).compile()`` then calls.
 
 Run: ``python benchmarks/population.py [--subjects 1 16 64 256] [--dances 1000 10000]``;
 writes ``results/bench_population.json``.
@@ -56,16 +58,28 @@ def _compile(fn, *args):
 
 
 def fit_rows(args, rng):
+    """``hmm.baum_welch`` called as a user calls it (host-level: chunks of ``FIT_CHUNK`` models
+    spread over the devices); compile = first call - warm median. Each S on every device and,
+    for the ratio against dynamax's one-device program, on the first device only."""
     rows = {}
-    fit = partial(hmm.baum_welch, n_iter=ITERS)
+    placements = {"all_devices": None, "one_device": [jax.devices()[0]]}
     for s in args.subjects:
         train, _ = _data(rng, s)
         p0 = hmm.init_paper(train, M)
         obs = jnp.asarray(train)
-        c, comp = _compile(fit, p0, obs)
-        run = _common.median_seconds(lambda: c(p0, obs), args.repeats)
-        rows[s] = dict(compile_s=comp, run_s=run, per_subject_ms=1e3 * run / s)
-        print(f"fit    S={s:4d}: compile {comp:6.2f} s  run {run:8.4f} s  ({1e3 * run / s:6.1f} ms a subject)")
+        row = {}
+        for name, devices in placements.items():
+            if name == "one_device" and len(jax.devices()) == 1:
+                continue
+            fit = partial(hmm.baum_welch, n_iter=ITERS, devices=devices)
+            t0 = time.perf_counter()
+            jax.block_until_ready(fit(p0, obs))
+            first = time.perf_counter() - t0
+            run = _common.median_seconds(lambda: fit(p0, obs), args.repeats)
+            row[name] = dict(compile_s=max(0.0, first - run), run_s=run, per_subject_ms=1e3 * run / s)
+            print(f"fit    S={s:4d} {name:11s}: compile {first - run:6.2f} s  run {run:8.4f} s  "
+                  f"({1e3 * run / s:6.1f} ms a subject)")
+        rows[s] = dict(row["all_devices"], devices=len(jax.devices()), **row)
     return rows
 
 
@@ -169,7 +183,12 @@ def main(argv=None):
         if 16 in res["fit"]:
             ratio = res["dynamax_fit_s16"]["run_s"] / res["fit"][16]["run_s"]
             res["fit_ratio_vs_dynamax_s16"] = ratio
-            print(f"fit S=16: {ratio:.2f}x dynamax")
+            msg = f"fit S=16: {ratio:.2f}x dynamax ({len(jax.devices())} devices)"
+            if "one_device" in res["fit"][16]:
+                one = res["dynamax_fit_s16"]["run_s"] / res["fit"][16]["one_device"]["run_s"]
+                res["fit_ratio_vs_dynamax_s16_one_device"] = one
+                msg += f", {one:.2f}x on one device"
+            print(msg)
     res["score"] = score_rows(args, rng, model, dparams)
     if not args.skip_sim:
         res["sim"] = sim_rows(args)
