@@ -361,36 +361,39 @@ def test_large_batches_run_in_fixed_chunks(rng, monkeypatch):
 
 
 @pytest.mark.slow
-def test_chunks_on_two_devices_equal_one_device(tmp_path):
-    """The chunks spread over 2 host devices give the same numbers as on 1, bit for bit (the
-    chunks depend on the batch size only), and the result lands on the first device."""
+def test_chunks_on_two_devices_equal_one_device(tmp_path, monkeypatch):
+    """The chunks spread over 2 host devices (a subprocess) give the numbers of this
+    one-device process bit for bit (the chunks depend on the batch size only), and the result
+    lands on the first device."""
     import subprocess
     import sys
 
     code = """
 import sys
 from danceestim.runtime import configure_xla
-configure_xla(host_devices=int(sys.argv[1]))
+configure_xla(host_devices=2)
 import jax, numpy as np
 from danceestim import hmm
 from danceestim.hmm import learning
 learning.FIT_CHUNK = 4
-rng = np.random.default_rng(3)
-obs = rng.normal(size=(2, 5, 6, 5, 2)) + np.linspace(0, 3, 5)[:, None]
+obs = np.load(sys.argv[1])["obs"]
 new, ll = hmm.baum_welch(hmm.init_paper(obs, 2), obs, n_iter=5)
-assert len(jax.devices()) == int(sys.argv[1])
+assert len(jax.devices()) == 2
 assert new.chol.sharding.device_set == {jax.devices()[0]}, new.chol.sharding
 np.savez(sys.argv[2], ll=np.asarray(ll), chol=np.asarray(new.chol), means=np.asarray(new.means))
 """
-    out = {}
-    for n in (1, 2):
-        path = tmp_path / f"fit{n}.npz"
-        res = subprocess.run([sys.executable, "-c", code, str(n), str(path)], capture_output=True, text=True,
-                             timeout=300)
-        assert res.returncode == 0, res.stderr[-3000:]
-        out[n] = np.load(path)
-    for name in ("ll", "chol", "means"):
-        np.testing.assert_array_equal(out[1][name], out[2][name], err_msg=name)
+    rng = np.random.default_rng(3)
+    obs = rng.normal(size=(2, 5, 6, 5, 2)) + np.linspace(0, 3, 5)[:, None]
+    np.savez(tmp_path / "obs.npz", obs=obs)
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "obs.npz"), str(tmp_path / "two.npz")],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    two = np.load(tmp_path / "two.npz")
+    assert len(jax.devices()) == 1
+    monkeypatch.setattr(learning, "FIT_CHUNK", 4)
+    new, ll = hmm.baum_welch(hmm.init_paper(obs, 2), obs, n_iter=5)
+    for name, one in (("ll", ll), ("chol", new.chol), ("means", new.means)):
+        np.testing.assert_array_equal(np.asarray(one), two[name], err_msg=name)
 
 
 @pytest.mark.usefixtures("user_errors")

@@ -56,8 +56,19 @@ def _run(env, args) -> subprocess.CompletedProcess:
     return subprocess.run(_cmd(args), env=env, cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT)
 
 
+def _as_from_a_shell() -> None:
+    """In the child before exec: SIGINT and SIGTERM as a terminal's shell starts a program
+    (default action, not blocked). A child inherits an ignored SIGINT, and the CLI keeps a
+    signal its parent ignores ignored (as under ``nohup``); whatever an earlier test left in
+    this worker process must not decide what these tests see."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
 def _start(env, args) -> subprocess.Popen:
-    return subprocess.Popen(_cmd(args), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(_cmd(args), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_from_a_shell)
 
 
 def _wait_for(path: pathlib.Path, proc: subprocess.Popen, timeout=TIMEOUT) -> None:
