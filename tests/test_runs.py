@@ -56,19 +56,21 @@ def _run(env, args) -> subprocess.CompletedProcess:
     return subprocess.run(_cmd(args), env=env, cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT)
 
 
-def _as_from_a_shell() -> None:
-    """In the child before exec: SIGINT and SIGTERM as a terminal's shell starts a program
-    (default action, not blocked). A child inherits an ignored SIGINT, and the CLI keeps a
-    signal its parent ignores ignored (as under ``nohup``); whatever an earlier test left in
-    this worker process must not decide what these tests see."""
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-
-
 def _start(env, args) -> subprocess.Popen:
-    return subprocess.Popen(_cmd(args), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_as_from_a_shell)
+    """The CLI started as from a terminal's shell: SIGINT and SIGTERM at their defaults. A child
+    inherits an ignored SIGINT (this process ignores it when pytest itself was started in the
+    background, ``cmd &`` in a script), and the CLI keeps a signal its parent ignored ignored,
+    as under ``nohup``; so the dispositions are reset around the spawn (not in a
+    ``preexec_fn``: that forces ``fork`` in a process running JAX)."""
+    saved = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        return subprocess.Popen(_cmd(args), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+    finally:
+        signal.signal(signal.SIGINT, saved[0] if saved[0] is not None else signal.default_int_handler)
+        signal.signal(signal.SIGTERM, saved[1] if saved[1] is not None else signal.SIG_DFL)
 
 
 def _wait_for(path: pathlib.Path, proc: subprocess.Popen, timeout=TIMEOUT) -> None:
