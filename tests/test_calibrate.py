@@ -73,7 +73,8 @@ def cal_c(res):
 @pytest.mark.slow
 def test_replicates_are_independent_paper_runs():
     """A candidate's replicates are copies with their own draws (and NN seeds): the row is
-    their mean, the counts their sum, and one replicate is a plain run of that subject."""
+    their mean, the counts their sum. (One replicate, the plain run, is the loop's default:
+    the end-to-end test below; one call here keeps this test to one set of programs.)"""
     import jax
     from danceestim import sim
 
@@ -83,9 +84,7 @@ def test_replicates_are_independent_paper_runs():
     assert len(two) == 1 and two[0]["subject"] == "C" and two[0]["replicates"] == 2
     assert two[0]["hmm_success"] + two[0]["hmm_stop"] + two[0]["hmm_mistake"] == 2 * 12  # 8 + 4 transitions per run
     assert two[0]["nn_rate_method1_sd"] >= 0.0
-    one = cal.evaluate_candidates([c], key, train_trials=2, test_trials=1, chunk_size=8, progress=False)
-    assert one[0]["hmm_success"] + one[0]["hmm_stop"] + one[0]["hmm_mistake"] == 12
-    assert one[0]["fy_gap_median"] == pytest.approx(one[0]["fy_ccl_median"] - one[0]["fy_rt_median"])
+    assert two[0]["fy_gap_median"] == pytest.approx(two[0]["fy_ccl_median"] - two[0]["fy_rt_median"])
 
 
 @pytest.mark.slow
