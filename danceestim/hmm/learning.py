@@ -196,18 +196,37 @@ def _fit_chunks(p, o, lens, n_iter: int, tol, cov_floor, devices):
         return _baum_welch_jit(p, o, lens, n_iter, tol, cov_floor)
     n = -(-flat // FIT_CHUNK)
     size = -(-flat // n)
-    pad = n * size - flat
-    batch = (p, o, lens)
-    if pad:  # copies of the last model: a valid problem whose result is dropped
-        batch = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), batch)
-    # Every chunk is cut and sent before any EM is queued: a cut queued behind an EM program on
-    # the first device would hold back the device it is meant for.
-    chunks = [jax.tree.map(lambda x: x[i * size:(i + 1) * size], batch) for i in range(n)]
+    # Every chunk is cut (one program) and sent before any EM is queued: a cut queued behind an
+    # EM program on the first device would hold back the device it is meant for.
+    chunks = _cut((p, o, lens), n, size)
     chunks = [c if i % len(devices) == 0 else jax.device_put(c, devices[i % len(devices)])
               for i, c in enumerate(chunks)]
     outs = [_baum_welch_jit(*c, n_iter, tol, cov_floor) for c in chunks]
     outs = [out if i % len(devices) == 0 else jax.device_put(out, devices[0]) for i, out in enumerate(outs)]
+    return _join(outs, flat)
+
+
+@partial(jax.jit, static_argnames=("n", "size"))
+def _cut(batch, n: int, size: int):
+    """``n`` chunks of ``size`` models (the last padded with copies of the last model: a valid
+    problem whose result is dropped), in one program."""
+    flat = jax.tree.leaves(batch)[0].shape[0]
+    pad = n * size - flat
+    grow = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x  # noqa: E731
+    padded = jax.tree.map(grow, batch)
+    return [jax.tree.map(lambda x, i=i: x[i * size:(i + 1) * size], padded) for i in range(n)]
+
+
+@partial(jax.jit, static_argnames=("flat",))
+def _join(outs, flat: int):
     return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:flat], *outs)
+
+
+@partial(jax.jit, static_argnames=("full",))
+def _unflatten(tree, full: tuple[int, ...]):
+    """The flat batch axis back to the broadcast batch shape ``full`` (one program, not one
+    eager reshape per leaf)."""
+    return jax.tree.map(lambda x: x.reshape(full + x.shape[1:]), tree)
 
 
 def baum_welch(
@@ -255,7 +274,6 @@ def baum_welch(
     shapes = [params.batch_shape, obs.shape[:-3]] + ([] if lengths is None else [np.shape(lengths)[:-1]])
     full = tuple(int(x) for x in np.broadcast_shapes(*shapes))
     new, trace = _fit_chunks(*_flatten(params, obs, lengths, full), int(n_iter), tol, cov_floor, devices)
-    new = jax.tree.map(lambda x: x.reshape(full + x.shape[1:]), new)
-    trace = trace.reshape(full + (int(n_iter),))
+    new, trace = _unflatten((new, trace), full)
     _checks.check_scores_finite(trace)
     return new, trace
