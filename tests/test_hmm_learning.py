@@ -402,6 +402,15 @@ def test_devices_must_be_devices(rng):
     for bad in ([], ["cpu:0"], [0]):
         with pytest.raises(TypeError, match="devices must be a non-empty sequence of jax.Device"):
             hmm.baum_welch(p0, obs, n_iter=2, devices=bad)
-    one, _ = hmm.baum_welch(p0, obs, n_iter=2, devices=jax.devices()[:1])
-    two, _ = hmm.baum_welch(p0, obs, n_iter=2)
-    np.testing.assert_array_equal(np.asarray(one.chol), np.asarray(two.chol))
+
+@pytest.mark.usefixtures("user_errors")
+def test_devices_take_the_chunks_in_turn(rng, monkeypatch):
+    """An explicit device list (here the one device twice) takes the chunks round-robin; the
+    result lands on its first device and equals the default placement's."""
+    p0, obs = _chunk_problem(rng, b=3)
+    monkeypatch.setattr(learning, "FIT_CHUNK", 1)  # 3 chunks of 1 model
+    listed, ll_listed = hmm.baum_welch(p0, obs, n_iter=2, devices=jax.devices()[:1] * 2)
+    default, ll_default = hmm.baum_welch(p0, obs, n_iter=2)
+    assert listed.chol.sharding.device_set == {jax.devices()[0]}
+    np.testing.assert_array_equal(np.asarray(ll_listed), np.asarray(ll_default))
+    np.testing.assert_array_equal(np.asarray(listed.chol), np.asarray(default.chol))

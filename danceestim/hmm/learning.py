@@ -30,6 +30,7 @@ from danceestim.validation import check_int, check_real
 from jaxtyping import Array, Float, Shaped
 
 from danceestim.hmm import _kernels, _smallla
+from danceestim.hmm._batch import broadcast_shape
 from danceestim.shapes import ArrayLike
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, floor_covariance, safe_log
 from danceestim.hmm.params import EVENT_DIMS, HMMParams
@@ -112,7 +113,7 @@ def _floored_cholesky(cov, scale, cov_floor):
         floored = floor_covariance(white, jnp.ones((d,), cov.dtype), cov_floor)
         return jnp.linalg.cholesky(floored) * scale[:, None, None, :, None]
     c = _smallla.to_minor(white)
-    c = 0.5 * (c + jnp.swapaxes(c, 0, 1))
+    c = 0.5 * (c + jnp.swapaxes(c, 0, 1))  # as compiled, cov / outer is not bitwise symmetric (measured)
     low = _smallla.cholesky(_smallla.floor_eigenvalues(c, cov_floor))
     return _smallla.from_minor(low, cov.shape[:-2]) * scale[:, None, None, :, None]
 
@@ -198,11 +199,8 @@ def _fit_chunks(p, o, lens, n_iter: int, tol, cov_floor, devices):
     size = -(-flat // n)
     # Every chunk is cut (one program) and sent before any EM is queued: a cut queued behind an
     # EM program on the first device would hold back the device it is meant for.
-    chunks = _cut((p, o, lens), n, size)
-    chunks = [c if i % len(devices) == 0 else jax.device_put(c, devices[i % len(devices)])
-              for i, c in enumerate(chunks)]
-    outs = [_baum_welch_jit(*c, n_iter, tol, cov_floor) for c in chunks]
-    outs = [out if i % len(devices) == 0 else jax.device_put(out, devices[0]) for i, out in enumerate(outs)]
+    chunks = [jax.device_put(c, devices[i % len(devices)]) for i, c in enumerate(_cut((p, o, lens), n, size))]
+    outs = [jax.device_put(_baum_welch_jit(*c, n_iter, tol, cov_floor), devices[0]) for c in chunks]
     return _join(outs, flat)
 
 
@@ -272,7 +270,7 @@ def baum_welch(
         raise TypeError(f"devices must be a non-empty sequence of jax.Device, got {devices!r}")
     obs = jnp.asarray(obs)
     shapes = [params.batch_shape, obs.shape[:-3]] + ([] if lengths is None else [np.shape(lengths)[:-1]])
-    full = tuple(int(x) for x in np.broadcast_shapes(*shapes))
+    full = tuple(int(x) for x in broadcast_shape(*shapes))
     new, trace = _fit_chunks(*_flatten(params, obs, lengths, full), int(n_iter), tol, cov_floor, devices)
     new, trace = _unflatten((new, trace), full)
     _checks.check_scores_finite(trace)
