@@ -756,8 +756,7 @@ def _draw_worlds(
     return lax.map(one, (subject, sequence, trial))
 
 
-def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray,
-                shared_draws: bool = False) -> WorldPlan:
+def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray) -> WorldPlan:
     """Trial parameters of every world (subject-major, then sequence, then trial).
 
     The random draws are jitted calls of :data:`PLAN_CHUNK` worlds each (compiled once per
@@ -769,12 +768,7 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
         subjects, sequences, n_trials: as for :func:`simulate`.
         key: PRNG key; world ``(i, j, trial)`` draws from ``fold_in`` of subject ``i``,
             sequence ``j`` and the trial, split into its trial and sensor-noise keys.
-        shared_draws: every subject draws subject 0's normals and noise (world ``(i, j,
-            trial)`` folds in 0 for ``i``): common random numbers, so that subjects differ only
-            by their parameters (``experiments.calibrate`` compares candidate leaders so).
     """
-    if not isinstance(shared_draws, bool):
-        raise TypeError(f"shared_draws must be True or False, got {shared_draws!r}")
     subs = _resolve_subjects(subjects)
     seqs = _resolve_sequences(sequences)
     n_trials = check_int("n_trials", n_trials, lo=1)
@@ -782,8 +776,7 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
     i, j, tr = (x.ravel().astype(np.int32) for x in np.indices((len(subs), len(seqs), n_trials)))
     w = i.shape[0]
     pad = lambda x: np.pad(x, (0, -w % PLAN_CHUNK))  # noqa: E731  (a world's draws do not depend on the others)
-    i_draw = np.zeros_like(i) if shared_draws else i
-    chunks = [_draw_worlds(key, *(x[a : a + PLAN_CHUNK] for x in (pad(i_draw), pad(j), pad(tr))), k_max)
+    chunks = [_draw_worlds(key, *(x[a : a + PLAN_CHUNK] for x in (pad(i), pad(j), pad(tr))), k_max)
               for a in range(0, w, PLAN_CHUNK)]  # dispatched asynchronously, fetched once
     z = jax.tree.map(lambda *x: np.concatenate(x)[:w], *jax.device_get([c[0] for c in chunks]))
     noise_keys = jnp.concatenate([c[1] for c in chunks])[:w] if len(chunks) > 1 else chunks[0][1][:w]
@@ -796,7 +789,7 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
 
 def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PRNGKeyArray, backend: str = "mjx",
              decimate: int = 10, chunk_size: int = 256, progress: bool | None = None, estimator=None,
-             on_error: str = "halt", shared_draws: bool = False) -> Dataset:
+             on_error: str = "halt") -> Dataset:
     """Simulate dances of ``subjects`` x ``sequences`` x ``n_trials`` and record the F/T sensor.
 
     Args:
@@ -818,8 +811,6 @@ def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PR
             STOP or mistake) or ``"recover"`` (the robot detects a wrong step from the
             interaction force and switches to its second guess in phase; after a STOP it
             rejoins at the next boundary).
-        shared_draws: every subject dances subject 0's trial draws and sensor noise (common
-            random numbers, see :func:`plan_worlds`); the default gives each its own.
 
     Returns:
         A :class:`danceestim.data.Dataset`, one rollout per world in :func:`plan_worlds`' order.
@@ -840,7 +831,7 @@ def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PR
         raise ValueError("the closed loop (estimator=) runs in MJX only: use backend='mjx'")
     if on_error not in ON_ERROR:
         raise ValueError(f"on_error must be 'halt' or 'recover', got {on_error!r}")
-    plan = plan_worlds(subjects, sequences, n_trials, key=key, shared_draws=shared_draws)
+    plan = plan_worlds(subjects, sequences, n_trials, key=key)
     rate = 1.0 / (float(mj_model().opt.timestep) * decimate)
     n_blocks = _recorded_length(plan, rate)
     if estimator is None:
