@@ -208,13 +208,12 @@ def evaluate_candidates(subjects, key, *, train_trials: int, test_trials: int, c
         instantaneous Fy at CCR->CCL and CCR->RT over the test dances) and ``fy_gap_median``
         (CCL's median minus RT's).
     """
-    import jax
     from tqdm.auto import tqdm
 
     from danceestim import PAPER_SEQUENCES, sim
     from danceestim.estimator import StepEstimator
     from danceestim.experiments.configs import PaperConfig
-    from danceestim.experiments.paper import fit_subject_nn
+    from danceestim.experiments.paper import fit_subject_nn, split_keys
     from danceestim.metrics import lead_forces, summarize
 
     from danceestim.validation import check_int
@@ -223,7 +222,7 @@ def evaluate_candidates(subjects, key, *, train_trials: int, test_trials: int, c
     cfg = paper_config or PaperConfig()
     copies = [dataclasses.replace(s, name=_replicate_name(s.name, r, replicates))
               for s in subjects for r in range(replicates)]
-    k_train, k_test = jax.random.split(key)
+    k_train, k_test = split_keys(key)
     kw = dict(key=None, decimate=cfg.sim.decimate, chunk_size=chunk_size, progress=progress)
     train = sim.simulate(copies, PAPER_SEQUENCES, train_trials, **{**kw, "key": k_train})
     test = sim.simulate(copies, PAPER_SEQUENCES, test_trials, **{**kw, "key": k_test})

@@ -93,9 +93,16 @@ def _verifiers():
     return {"train.npz": runs.carries_fingerprint, "test.npz": runs.carries_fingerprint, "results": _results_fingerprint}
 
 
+def split_keys(key) -> tuple:
+    """The training and test keys of a paper run from its seed's key (the test dances are
+    other dances than the training ones); ``experiments.calibrate`` splits its keys so too."""
+    k_train, k_test = jax.random.split(key)
+    return k_train, k_test
+
+
 def simulate_split(cfg: PaperConfig, out: pathlib.Path, arts: dict, *, progress: bool):
     """Training and test dances (other keys), cached in ``out`` with their fingerprints."""
-    k_train, k_test = jax.random.split(jax.random.key(cfg.seed))
+    k_train, k_test = split_keys(jax.random.key(cfg.seed))
     train = runs.cached_dances(out, arts["train.npz"], cfg.sim, cfg.sim.train_trials, key=k_train, progress=progress)
     test = runs.cached_dances(out, arts["test.npz"], cfg.sim, cfg.sim.test_trials, key=k_test, progress=progress)
     seeds = {"seed": cfg.seed, "train_key": train.meta["key"], "test_key": test.meta["key"]}
