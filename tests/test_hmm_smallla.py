@@ -113,6 +113,49 @@ def test_floor_eigenvalues_is_the_clipped_projection(rng, d, dtype):
     np.testing.assert_array_equal(got[clear], a[clear])
 
 
+@pytest.mark.parametrize("d", DIMS)
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_floor_eigenvalues_warm_start(rng, d, dtype):
+    """Warm-started from the basis of a nearby matrix, of an unrelated one, of the identity or
+    of NaN (which restarts cold), the floor is the same projection as from cold, and the basis
+    it returns diagonalises the input. Chained over many calls (as EM chains its iterations),
+    the basis stays orthonormal to round-off: no drift accumulates."""
+    a = np.concatenate([_spd(rng, 300, d, frames=d + 1, dtype=dtype), _hard_cases(d, dtype)])
+    floor = 0.05
+    k, n = a.shape[0], d + d % 2
+    tol = 3e-6 if dtype == np.float32 else 1e-13
+    ref = _floor_reference(a, floor)
+    norm = np.maximum(np.linalg.norm(ref, axis=(1, 2)), 1.0)[:, None, None]
+    warm = jax.jit(la.floor_eigenvalues)
+    with jax.enable_x64(dtype == np.float64):
+        cold = np.asarray(jax.jit(la.floor_eigenvalues)(_minor(a), jnp.asarray(floor, dtype)))
+        near = a + (1e-3 * _spd(rng, k, d, dtype=dtype)).astype(dtype)
+        _, basis_near = warm(_minor(near), jnp.asarray(floor, dtype), la.start_basis(d, k, dtype))
+        other = _spd(rng, k, d, dtype=dtype)
+        _, basis_other = warm(_minor(other), jnp.asarray(floor, dtype), la.start_basis(d, k, dtype))
+        nan = jnp.full((n, n, k), jnp.nan, dtype)
+        for v0 in (la.start_basis(d, k, dtype), basis_near, basis_other, nan):
+            got, basis = warm(_minor(a), jnp.asarray(floor, dtype), v0)
+            got = _major(got)
+            np.testing.assert_allclose(got / norm, ref / norm, atol=tol)
+            assert np.all(got == np.swapaxes(got, 1, 2))
+            clear = np.linalg.eigvalsh(a.astype(np.float64)).min(-1) > 1.01 * floor
+            np.testing.assert_array_equal(got[clear], a[clear])  # pass-through bit for bit
+            np.testing.assert_array_equal(got[clear], _major(cold)[clear])
+            v = _major(basis)[:, :d].astype(np.float64)  # [K, D, n]: the first D rows
+            lam = np.einsum("kij,kil,klm->kjm", v, a.astype(np.float64), v)
+            off = lam - np.einsum("kjj->kj", lam)[..., None] * np.eye(n)
+            anorm = np.maximum(np.linalg.norm(a.astype(np.float64), axis=(1, 2)), 1e-30)[:, None, None]
+            assert np.abs(off / anorm).max() < 10 * tol
+        basis = la.start_basis(d, k, dtype)
+        x = a
+        for _ in range(60):
+            x = (x + 1e-3 * _spd(rng, k, d, dtype=dtype)).astype(dtype)
+            _, basis = warm(_minor(x), jnp.asarray(floor, dtype), basis)
+    b = _major(basis).astype(np.float64)
+    np.testing.assert_allclose(np.swapaxes(b, 1, 2) @ b, np.broadcast_to(np.eye(n), b.shape), atol=10 * tol)
+
+
 def test_m_step_floor_above_max_d_uses_lapack(rng):
     """D > MAX_D takes the LAPACK branch of the M-step: same projection."""
     from danceestim.hmm import learning
@@ -120,7 +163,9 @@ def test_m_step_floor_above_max_d_uses_lapack(rng):
     d = la.MAX_D + 1
     cov = _spd(rng, 6, d, frames=d - 2).reshape(1, 2, 3, d, d)
     scale = rng.uniform(0.5, 2.0, size=(1, d)).astype(np.float32)
-    low = np.asarray(learning._floored_cholesky(jnp.asarray(cov), jnp.asarray(scale), 0.05))
+    low, basis = learning._floored_cholesky(jnp.asarray(cov), jnp.asarray(scale), 0.05)
+    assert basis is None
+    low = np.asarray(low)
     s = scale[0]
     ref = _floor_reference((cov / np.outer(s, s)).reshape(-1, d, d), 0.05) * np.outer(s, s)
     np.testing.assert_allclose(low.reshape(-1, d, d) @ np.swapaxes(low.reshape(-1, d, d), 1, 2), ref,

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["MAX_D", "cholesky", "tril_inverse", "eigh", "floor_eigenvalues", "to_minor", "from_minor"]
+__all__ = ["MAX_D", "cholesky", "tril_inverse", "eigh", "floor_eigenvalues", "start_basis", "to_minor", "from_minor"]
 
 MAX_D = 8
 """Largest D the engine routes through these kernels (above it: LAPACK, one matrix at a time)."""
@@ -141,16 +141,45 @@ def _entries(x):
     return [[x[i, j] for j in range(x.shape[1])] for i in range(x.shape[0])]
 
 
-def _jacobi(a, max_sweeps: int):
-    """Jacobi on ``[D, D, K]`` padded to an even ``n``: eigenvalues ``[n, K]``, the first D rows
-    of the eigenvectors ``[D, n, K]`` and which columns are real (``None`` when D is even)."""
+def _basis(a, v0):
+    """``v0^T a v0`` for ``[n, n, K]`` entry lists: ``a`` in the orthonormal basis ``v0``."""
+    n = len(a)
+    av = [[sum(a[i][k] * v0[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+    return [[sum(v0[k][i] * av[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+
+
+def _reorthonormalise(v):
+    """One Newton-Schulz step towards the nearest orthogonal matrix, ``v (3 I - v^T v) / 2``
+    on entry lists: a basis ``eps``-close to orthonormal comes back ``eps^2``-close, so the
+    round-off of warm-started sweeps never accumulates over EM iterations."""
+    n = len(v)
+    g = [[sum(v[k][i] * v[k][j] for k in range(n)) for j in range(n)] for i in range(n)]  # v^T v
+    h = [[(3.0 if i == j else 0.0) - g[i][j] for j in range(n)] for i in range(n)]
+    return [[0.5 * sum(v[i][k] * h[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+
+
+def _jacobi(a, max_sweeps: int, v0=None):
+    """Jacobi on ``[D, D, K]`` padded to an even ``n``: eigenvalues ``[n, K]``, the eigenvectors
+    ``[n, n, K]`` (columns; the first D rows are ``a``'s) and which columns are real (``None``
+    when D is even).
+
+    ``v0 [n, n, K]`` (orthonormal columns, as this function returned them for a nearby matrix)
+    warm-starts the sweeps: they diagonalise ``v0^T a v0``, which is nearly diagonal when ``a``
+    is close to the matrix ``v0`` came from, and the eigenvectors come back as ``v0 W``."""
     d = a.shape[0]
     dtype = a.dtype
     a = 0.5 * (a + jnp.swapaxes(a, 0, 1))
     n = d + (d % 2)
     if n != d:  # an odd D gets one dummy index with a zero row and column: never rotated
         a = jnp.pad(a, ((0, 1), (0, 1), (0, 0)))
-    v = jnp.broadcast_to(jnp.eye(n, dtype=dtype)[:, :, None], a.shape)
+    if v0 is None:
+        v = jnp.broadcast_to(jnp.eye(n, dtype=dtype)[:, :, None], a.shape)
+    else:
+        if v0.shape != a.shape:
+            raise ValueError(f"v0 must have shape {a.shape} (the padded matrices'), got {v0.shape}")
+        eye = jnp.eye(n, dtype=dtype)[:, :, None]
+        # A basis gone non-finite (from a NaN matrix) restarts cold, not poisoning later calls.
+        v = jnp.where(jnp.all(jnp.isfinite(v0), axis=(0, 1)), v0.astype(dtype), eye)
     tol = n * jnp.finfo(dtype).eps
     perm = _next_round(n) if n > 1 else None
 
@@ -172,12 +201,16 @@ def _jacobi(a, max_sweeps: int):
         return k + 1, x, vec
 
     x, vec = _entries(a), _entries(v)
+    if v0 is not None:
+        vec = _reorthonormalise(vec)
+        x = _basis(x, vec)
+        x = [[0.5 * (x[i][j] + x[j][i]) for j in range(n)] for i in range(n)]
     if n > 1:
         _, x, vec = lax.while_loop(cond, one_round, (jnp.asarray(0), x, vec))
     a, v = _stack(x), _stack(vec)
     evals = jnp.stack([a[i, i] for i in range(n)])
-    real = None if n == d else v[d] != 1  # [n, K]: the dummy's column stays e_n exactly
-    return evals, v[:d], real
+    real = None if n == d else jnp.abs(v[d]) != 1  # [n, K]: the dummy's column stays +-e_n exactly
+    return evals, v, real
 
 
 def eigh(a, max_sweeps: int = MAX_SWEEPS):
@@ -189,20 +222,25 @@ def eigh(a, max_sweeps: int = MAX_SWEEPS):
     relabelling of the indices), which keeps the compiled program small.
     """
     evals, vecs, real = _jacobi(a, max_sweeps)
+    vecs = vecs[: a.shape[0]]
     if real is None:
         return evals, vecs
     order = jnp.argsort(~real, axis=0, stable=True)[:-1]  # [D, K]: every column but the dummy's
     return jnp.take_along_axis(evals, order, axis=0), jnp.take_along_axis(vecs, order[None], axis=1)
 
 
-def floor_eigenvalues(c, floor):
+def floor_eigenvalues(c, floor, v0=None):
     """The nearest (Frobenius, and the Gaussian likelihood's constrained maximiser) symmetric
     matrix with every eigenvalue >= ``floor``: ``c + V diag(max(floor - lambda, 0)) V^T``.
 
     ``c [D, D, K]`` symmetric; a matrix whose eigenvalues all clear the floor is returned as
-    it came in (bit for bit), the others exactly symmetric.
+    it came in (bit for bit), the others exactly symmetric. With ``v0`` (the eigenvectors this
+    function returned for nearby matrices, ``[n, n, K]``, n = D rounded up to even) the Jacobi
+    sweeps start from that basis and the result is ``(floored, eigenvectors)``; without it, the
+    floored matrices.
     """
-    evals, vecs, real = _jacobi(c, MAX_SWEEPS)
+    evals, vecs_n, real = _jacobi(c, MAX_SWEEPS, v0)
+    vecs = vecs_n[: c.shape[0]]
     lift = jnp.maximum(floor - evals, 0.0)  # [n, K]
     if real is not None:
         lift = jnp.where(real, lift, 0.0)
@@ -210,4 +248,11 @@ def floor_eigenvalues(c, floor):
     corr = sum(w[:, j][:, None] * vecs[:, j][None, :] for j in range(vecs.shape[1]))  # [D, D, K]
     out = c + corr
     out = 0.5 * (out + jnp.swapaxes(out, 0, 1))
-    return jnp.where(jnp.any(lift > 0, axis=0)[None, None], out, c)
+    out = jnp.where(jnp.any(lift > 0, axis=0)[None, None], out, c)
+    return out if v0 is None else (out, vecs_n)
+
+
+def start_basis(d: int, k: int, dtype) -> "jnp.ndarray":
+    """The cold start for :func:`floor_eigenvalues`'s ``v0``: identities ``[n, n, K]``."""
+    n = d + (d % 2)
+    return jnp.broadcast_to(jnp.eye(n, dtype=dtype)[:, :, None], (n, n, k))

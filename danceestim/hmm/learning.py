@@ -97,7 +97,7 @@ def _m_step_moments(params: HMMParams, obs, mask, gamma, mixture, counts):
     return new, cov, alive
 
 
-def _floored_cholesky(cov, scale, cov_floor):
+def _floored_cholesky(cov, scale, cov_floor, basis=None):
     """Cholesky factors of the covariances ``[B, N, M, D, D]`` floored at ``cov_floor`` times the
     per-channel variance ``scale [B, D]`` of each model's data (``_stats.floor_covariance``'s
     projection: clip the eigenvalues in channel-whitened coordinates).
@@ -105,17 +105,25 @@ def _floored_cholesky(cov, scale, cov_floor):
     For D <= ``_smallla.MAX_D`` the whole batch is one batch-minor ``[D, D, B N M]`` problem
     (Jacobi eigenvalues, unrolled Cholesky: vectorised over every matrix of every model);
     above it LAPACK, one matrix at a time. ``chol(S C S) = S chol(C)`` for ``S = diag(scale)``.
+
+    ``basis``: the whitened covariances' eigenvectors from the previous EM iteration
+    (``_smallla.floor_eigenvalues``'s ``v0``, or None above ``MAX_D``). EM's covariances move
+    little from one iteration to the next, so the Jacobi sweeps start close to diagonal.
+    Returns ``(factors, the new basis)``.
     """
     d = cov.shape[-1]
     outer = scale[:, None, None, :, None] * scale[:, None, None, None, :]  # [B, 1, 1, D, D]
     white = cov / outer
     if d > _smallla.MAX_D:
         floored = floor_covariance(white, jnp.ones((d,), cov.dtype), cov_floor)
-        return jnp.linalg.cholesky(floored) * scale[:, None, None, :, None]
+        return jnp.linalg.cholesky(floored) * scale[:, None, None, :, None], None
     c = _smallla.to_minor(white)
     c = 0.5 * (c + jnp.swapaxes(c, 0, 1))  # as compiled, cov / outer is not bitwise symmetric (measured)
-    low = _smallla.cholesky(_smallla.floor_eigenvalues(c, cov_floor))
-    return _smallla.from_minor(low, cov.shape[:-2]) * scale[:, None, None, :, None]
+    if basis is None:
+        basis = _smallla.start_basis(d, c.shape[-1], c.dtype)
+    floored, basis = _smallla.floor_eigenvalues(c, cov_floor, basis)
+    low = _smallla.cholesky(floored)
+    return _smallla.from_minor(low, cov.shape[:-2]) * scale[:, None, None, :, None], basis
 
 
 def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
@@ -133,11 +141,11 @@ def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
     tol = jnp.asarray(-jnp.inf if tol is None else tol, dtype)
 
     def body(carry, _):
-        p, prev_ll, done = carry
+        p, prev_ll, done, basis = carry
         ll, gamma, mixture, counts = estep(p, obs, lengths)
         total = jnp.sum(ll, axis=-1)  # [B]
         new, cov, alive = moments(p, obs, mask, gamma, mixture, counts)
-        chol = _floored_cholesky(cov, scale, cov_floor)
+        chol, basis = _floored_cholesky(cov, scale, cov_floor, basis)
         # A dead component keeps its factor exactly. Cholesky of a matrix floored at
         # cov_floor * s^2 cannot fail in exact arithmetic; guard round-off by falling back to
         # the previous factor rather than emitting NaN.
@@ -147,11 +155,13 @@ def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
         keep = lambda a, b: jnp.where(converged.reshape(converged.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
         p_next = jax.tree.map(keep, p, new)
         total = jnp.where(done, prev_ll, total)
-        return (p_next, total, converged), total
+        return (p_next, total, converged, basis), total
 
     b = obs.shape[0]
-    init = (params, jnp.full((b,), -jnp.inf, dtype), jnp.zeros((b,), bool))
-    (params, _, _), trace = lax.scan(body, init, None, length=n_iter)
+    n, m, d = params.means.shape[-3:]
+    basis = None if d > _smallla.MAX_D else _smallla.start_basis(d, b * n * m, dtype)
+    init = (params, jnp.full((b,), -jnp.inf, dtype), jnp.zeros((b,), bool), basis)
+    (params, _, _, _), trace = lax.scan(body, init, None, length=n_iter)
     return params, jnp.moveaxis(trace, 0, -1)
 
 
