@@ -8,9 +8,18 @@
   STOP when no rule fires or several fire.
 * :class:`NeuralNetwork` (after Hirata et al., ROBIO 2005): an MLP (optax, Adam) from the
   standardised instantaneous F/T vector plus the previous step (one-hot) to the next step,
-  softmax masked to the candidates; validation split, early stopping (best validation epoch),
-  a small search over width and learning rate on the training split only; the kappa STOP rule
-  on the output probabilities, its kappa chosen on the same validation split (unless given).
+  softmax masked to the candidates. A K-fold committee (``NNConfig.folds``, default 4): the
+  training samples are cut into K equal parts; for each width x learning rate of a small
+  search one network per part is trained on the other parts and early-stopped on its own
+  (best validation epoch); the setting with the lowest pooled out-of-fold loss is kept, and
+  the committee's output is the mean of its K networks' probabilities. The kappa STOP rule on
+  those probabilities, its kappa chosen on the out-of-fold decisions (unless given).
+  ``folds=1``: one network on a ``val_fraction`` hold-out.
+
+  Why a committee: with one 25 % hold-out, the NN's test success on the paper run's novice C
+  ranged over 56-76 % across 8 seeds of the NN alone (the same seed-0 dances); the 4-fold
+  committee over 71-78 %, so the baseline's result reflects the leads more than its own
+  random split.
 
 Both share :class:`~danceestim.estimator.StepEstimator`'s ``fit(dataset)`` / ``predict(dataset)``.
 """
@@ -113,8 +122,9 @@ class NNConfig:
     widths: tuple[int, ...] = (16, 64)
     learning_rates: tuple[float, ...] = (3e-3, 1e-2)
     epochs: int = 1500  # full-batch steps; the best validation epoch is kept (early stopping)
-    val_fraction: float = 0.25
-    kappa: float | None = None  # None: chosen on the validation split from kappa_grid
+    folds: int = 4  # committee size: K-fold cross-validation; 1: one network on a val_fraction hold-out
+    val_fraction: float = 0.25  # folds = 1 only
+    kappa: float | None = None  # None: chosen on the out-of-fold decisions from kappa_grid
     kappa_grid: tuple[float, ...] = (1.0, 1.2, 1.5, 2.0, 3.0)
     t_instant: float = 0.02
     seed: int = 0
@@ -124,6 +134,7 @@ class NNConfig:
         _sequence("widths", self.widths, lambda n, v: check_int(n, v, lo=1))
         _sequence("learning_rates", self.learning_rates, lambda n, v: check_real(n, v, lo=0.0, lo_open=True))
         check_int("epochs", self.epochs, lo=1)
+        check_int("folds", self.folds, lo=1)
         check_real("val_fraction", self.val_fraction, lo=0.0, lo_open=True)
         if not self.val_fraction < 1:
             raise ValueError(f"val_fraction must be < 1, got {self.val_fraction}")
@@ -155,20 +166,22 @@ def _masked_logp(p, x, mask):
     return jax.nn.log_softmax(jnp.where(mask, _mlp(p, x), -1e9), axis=-1)
 
 
-@partial(jax.jit, static_argnames=("epochs", "width"))
-def _train(key, x, y, mask, xv, yv, maskv, lr, epochs, width):
+def _train_one(key, x, y, mask, w, xv, yv, maskv, wv, lr, epochs, width):
+    """One network: full-batch Adam on the samples weighted ``w`` (0: padding), the epoch with
+    the lowest weighted validation loss kept; returns (params, that loss)."""
     p = _mlp_init(key, x.shape[1], width, mask.shape[1])
     opt = optax.adam(lr)
 
-    def loss(p, x, y, m):
-        return -jnp.mean(jnp.take_along_axis(_masked_logp(p, x, m), y[:, None], 1))
+    def loss(p, x, y, m, w):
+        nll = -jnp.take_along_axis(_masked_logp(p, x, m), y[:, None], 1)[:, 0]
+        return jnp.sum(w * nll) / jnp.sum(w)
 
     def step(carry, _):
         p, s, best, best_loss = carry
-        g = jax.grad(loss)(p, x, y, mask)
+        g = jax.grad(loss)(p, x, y, mask, w)
         u, s = opt.update(g, s, p)
         p = optax.apply_updates(p, u)
-        vl = loss(p, xv, yv, maskv)
+        vl = loss(p, xv, yv, maskv, wv)
         better = vl < best_loss
         best = jax.tree.map(lambda a, b: jnp.where(better, a, b), p, best)
         return (p, s, best, jnp.minimum(vl, best_loss)), vl
@@ -177,17 +190,45 @@ def _train(key, x, y, mask, xv, yv, maskv, lr, epochs, width):
     return best, best_loss
 
 
+@partial(jax.jit, static_argnames=("epochs", "width"))
+def _train(keys, x, y, mask, w, xv, yv, maskv, wv, lr, epochs, width):
+    """:func:`_train_one` for every learning rate and fold at once: ``lr [G]``, ``keys [G, F]``,
+    the data ``[F, ...]``; returns params and losses with leading axes ``[G, F]``."""
+    fn = partial(_train_one, epochs=epochs, width=width)
+    per_fold = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
+    return jax.vmap(per_fold, in_axes=(0,) + (None,) * 8 + (0,))(keys, x, y, mask, w, xv, yv, maskv, wv, lr)
+
+
+def _folds(n: int, folds: int, val_fraction: float, seed: int) -> list[np.ndarray]:
+    """The validation rows of each committee member (a permutation by ``seed``): ``folds``
+    equal parts, or for ``folds = 1`` one hold-out of ``val_fraction`` of the rows."""
+    perm = np.random.default_rng(seed).permutation(n)
+    if folds == 1:
+        return [perm[: max(1, int(round(val_fraction * n)))]]
+    return np.array_split(perm, folds)
+
+
+def _padded(rows: list[np.ndarray], *arrays):
+    """Stack each array's ``rows[f]`` over f, padded to the longest with row 0 at weight 0:
+    ``(weights [F, R], then each array [F, R, ...])``."""
+    size = max(len(r) for r in rows)
+    idx = np.stack([np.pad(r, (0, size - len(r))) for r in rows])
+    w = np.stack([np.arange(size) < len(r) for r in rows]).astype(np.float32)
+    return (w,) + tuple(a[idx] for a in arrays)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class NNState:
     """A fitted network, as a pytree: MLP weights, input standardisation, the STOP threshold.
 
     Attributes:
-        params: MLP weights (``w1 b1 w2 b2 w3 b3``).
+        params: MLP weights (``w1 b1 w2 b2 w3 b3``), one set per committee member (leading
+            axis F, ``NNConfig.folds``).
         mean, std: ``[F]`` standardisation of the inputs (F/T channels, then the one-hot
             previous step, which stays as is: mean 0, std 1).
-        kappa: the Evaluator's threshold on the network's probabilities (scalar).
-        val_loss: the chosen network's validation loss (scalar).
+        kappa: the Evaluator's threshold on the committee's probabilities (scalar).
+        val_loss: the chosen setting's validation loss, pooled over the folds (scalar).
         width, learning_rate: the chosen hyperparameters (static metadata).
     """
 
@@ -208,14 +249,18 @@ def nn_inputs(instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batc
 
 
 def nn_log_probs(state: NNState, instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batch"]) -> Float[Array, "*batch K"]:
-    """Log-probabilities of ``prev``'s candidates (``-inf`` padding); pure and traceable."""
+    """Log-probabilities of ``prev``'s candidates (``-inf`` padding): the log of the mean of
+    the committee's probabilities; pure and traceable."""
     _, next_step, valid = candidate_table()
     prev = jnp.asarray(prev)
     x = nn_inputs(instant, prev)
     xs = (x - jnp.broadcast_to(state.mean, x.shape)) / jnp.broadcast_to(state.std, x.shape)
-    logits = _mlp(state.params, xs.reshape(-1, xs.shape[-1])).reshape(xs.shape[:-1] + (len(Step),))
-    cand = jnp.take_along_axis(logits, jnp.asarray(next_step)[prev], -1)
-    return jax.nn.log_softmax(jnp.where(jnp.asarray(valid)[prev], cand, -jnp.inf), axis=-1)
+    flat = xs.reshape(-1, xs.shape[-1])
+    logits = jax.vmap(_mlp, in_axes=(0, None))(state.params, flat)  # [F, B, 5]
+    logits = logits.reshape(logits.shape[:1] + xs.shape[:-1] + (len(Step),))
+    cand = jnp.take_along_axis(logits, jnp.asarray(next_step)[prev][None], -1)
+    member = jax.nn.log_softmax(jnp.where(jnp.asarray(valid)[prev][None], cand, -jnp.inf), axis=-1)
+    return jax.scipy.special.logsumexp(member, axis=0) - jnp.log(member.shape[0])
 
 
 def nn_decide(state: NNState, instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batch"],
@@ -254,44 +299,57 @@ class NeuralNetwork:
     def fit(self, dataset: Dataset) -> "NeuralNetwork":
         c = self.config
         table = _table("NeuralNetwork.fit", dataset, None)
-        n_val = max(1, int(round(c.val_fraction * len(table))))
-        if len(table) - n_val < 1:
+        n = len(table)
+        folds = _folds(n, c.folds, c.val_fraction, c.seed)
+        if c.folds > 1 and n < c.folds:
+            raise ValueError(f"NeuralNetwork.fit: {n} transition(s) are too few for folds={c.folds} "
+                             f"(need at least one sample in every fold)")
+        if c.folds == 1 and n - len(folds[0]) < 1:
             raise ValueError(
-                f"NeuralNetwork.fit: {len(table)} transition(s) are too few to split with "
+                f"NeuralNetwork.fit: {n} transition(s) are too few to split with "
                 f"val_fraction={c.val_fraction} (need at least one training and one validation sample)"
             )
-        x = np.asarray(nn_inputs(self._instant(dataset, table), table.prev))
+        instant = self._instant(dataset, table)
+        x = np.asarray(nn_inputs(instant, table.prev))
         mean, std = x.mean(0), x.std(0) + 1e-6
         mean[-len(Step):], std[-len(Step):] = 0.0, 1.0  # one-hot stays as is
         xs = (x - mean) / std
         _, next_step, valid = candidate_table()
-        mask = np.zeros((len(table), len(Step)), bool)
-        rows = np.arange(len(table))
+        mask = np.zeros((n, len(Step)), bool)
+        rows = np.arange(n)
         for k in range(next_step.shape[1]):  # allowed successors only (padding columns skipped)
             mask[rows, next_step[table.prev, k]] |= valid[table.prev, k]
-        rng = np.random.default_rng(c.seed)
-        perm = rng.permutation(len(table))
-        va, tr = perm[:n_val], perm[n_val:]
+        y = np.asarray(table.next)
+        train_rows = [np.setdiff1d(rows, va) for va in folds]
+        tr = _padded(train_rows, xs, y, mask)
+        va = _padded(folds, xs, y, mask)
+        pooled = np.array([len(f) for f in folds], np.float32) / sum(len(f) for f in folds)
         best = None
         key = jax.random.key(c.seed)
-        for width in c.widths:
-            for lr in c.learning_rates:
-                key, sub = jax.random.split(key)
-                p, vl = _train(sub, xs[tr], table.next[tr], mask[tr], xs[va], table.next[va], mask[va], lr, c.epochs, width)
-                if best is None or float(vl) < best[0]:
-                    best = (float(vl), p, width, lr)
+        lrs = np.asarray(c.learning_rates, np.float32)
+        for width in c.widths:  # every learning rate and fold of a width in one call
+            key, sub = jax.random.split(key)
+            keys = jax.random.split(sub, (len(lrs), len(folds)))
+            p, vl = _train(keys, tr[1], tr[2], tr[3], tr[0], va[1], va[2], va[3], va[0], lrs, c.epochs, width)
+            scores = np.asarray(vl) @ pooled  # [G]: the out-of-fold loss per sample
+            for g, lr in enumerate(c.learning_rates):
+                if best is None or float(scores[g]) < best[0]:
+                    best = (float(scores[g]), jax.tree.map(lambda a, g=g: a[g], p), width, lr)
         val_loss, params, width, lr = best
         state = NNState(params=params, mean=jnp.asarray(mean), std=jnp.asarray(std),
                         kappa=jnp.float32(1.0 if c.kappa is None else c.kappa), val_loss=jnp.float32(val_loss),
                         width=int(width), learning_rate=float(lr))
         if c.kappa is None:
-            # The STOP threshold on this network's own probabilities, chosen like its width and
-            # learning rate: best validation success (ties: the larger, safer kappa).
-            inst_va = self._instant(dataset, table)[va]
+            # The STOP threshold on this committee's probabilities, chosen like its width and
+            # learning rate: best out-of-fold success (each validation sample decided by the
+            # member that did not train on it; ties: the larger, safer kappa).
+            members = [dataclasses.replace(state, params=jax.tree.map(lambda a, f=f: a[f:f + 1], params))
+                       for f in range(len(folds))]
             best_k, best_rate = None, -1.0
             for k in sorted(c.kappa_grid):
-                dec = np.asarray(nn_decide(state, inst_va, table.prev[va], k))
-                rate = float(np.mean(dec == table.next[va]))
+                hits = sum(int(np.sum(np.asarray(nn_decide(m, instant[f], table.prev[f], k)) == y[f]))
+                           for m, f in zip(members, folds))
+                rate = hits / sum(len(f) for f in folds)
                 if rate >= best_rate:
                     best_k, best_rate = k, rate
             state = dataclasses.replace(state, kappa=jnp.float32(best_k))

@@ -150,7 +150,7 @@ class CalibrationConfig:
             check_real("refine_sigma", s, lo=0.0, lo_open=True)
         check_int("parents", self.parents, lo=1)
         for name in ("loop_train_trials", "train_trials"):
-            check_int(name, getattr(self, name), lo=2)  # V >= M = 2 and the NN's validation split
+            check_int(name, getattr(self, name), lo=2)  # V >= M = 2 and the NN's validation folds
         check_int("loop_test_trials", self.loop_test_trials, lo=1)
         check_int("test_trials", self.test_trials, lo=1)
         check_int("final", self.final, lo=1)

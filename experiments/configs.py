@@ -28,9 +28,10 @@ __all__ = ["SimConfig", "RulesConfig", "PaperConfig", "SweepConfig", "default_co
 
 MIN_TRAIN_TRIALS = 2
 """Fewest training trials (V, windows per transition and subject): with one, the NN baseline's
-validation split (``nn.val_fraction`` of the samples) takes the only sample of some transitions
-out of its training split, so it never learns them; two is the smallest V at which every
-transition can be in both splits. The HMMs need V >= M on top (one window per component)."""
+validation parts (its folds, or the ``nn.val_fraction`` hold-out) take the only sample of some
+transitions out of a network's training samples, so it never learns them; two is the smallest
+V at which every transition can be in both. The HMMs need V >= M on top (one window per
+component)."""
 
 
 def sample_rate_hz(decimate: int) -> float:
@@ -176,7 +177,7 @@ def _check_training(sim_cfg: SimConfig, n_mix: int, what: str) -> None:
                          f"needs V >= M training windows per transition")
     if v < MIN_TRAIN_TRIALS:
         raise ValueError(f"sim.train_trials = {v}: the NN baseline needs at least {MIN_TRAIN_TRIALS} "
-                         f"(its validation split would take the only sample of some transitions)")
+                         f"(its validation folds would take the only sample of some transitions)")
 
 
 @dataclasses.dataclass(frozen=True)

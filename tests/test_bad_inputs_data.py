@@ -546,6 +546,7 @@ NN_BAD = {
     "widths": [(), (0,), (2.5,), ("16",), 16, "16", (True,), (-4,)],
     "learning_rates": [(), (float("nan"),), (0.0,), (-1e-3,), (float("inf"),), 1e-3, ("0.1",)],
     "epochs": [0, -1, 1.5, True, "10", None],
+    "folds": [0, -1, 2.5, True, "4", None],
     "val_fraction": [0.0, 1.0, -0.1, 1.5, float("nan"), "0.2", True],
     "kappa": [0.5, 0.0, float("nan"), float("inf"), "2", True],
     "kappa_grid": [(), (0.5,), (float("nan"),), 2.0, ("1",), (1.0, float("inf"))],
@@ -590,7 +591,9 @@ def test_nn_predict_kappa(fitted_nn, kappa):
 
 
 def test_baselines_fit_and_predict_preconditions():
-    _raises_naming(lambda: NeuralNetwork(val_fraction=0.99).fit(BASE.select([0])), "too few", ValueError)
+    _raises_naming(lambda: NeuralNetwork(folds=1, val_fraction=0.99).fit(BASE.select([0])), "too few", ValueError)
+    n = len(BASE.select([0]).transitions())
+    _raises_naming(lambda: NeuralNetwork(folds=n + 1).fit(BASE.select([0])), "folds", ValueError)
     _raises_naming(lambda: NeuralNetwork().fit("data"), "dataset", TypeError)
     _raises_naming(lambda: NeuralNetwork().predict(BASE), "not fitted", ValueError)
     _raises_naming(lambda: ThresholdRules().predict(BASE), "not fitted", ValueError)

@@ -1,6 +1,8 @@
 """Step Estimator, baselines and metrics on synthetic windows (no mujoco)."""
 
 import numpy as np
+import jax
+import jax.numpy as jnp
 import pytest
 
 from danceestim import PAPER_SEQUENCES, STOP, WALTZ, Step, hmm, transition_index
@@ -126,6 +128,45 @@ def test_end_to_end_all_methods_succeed(trained):
             np.testing.assert_array_equal(grid[i, j], est.estimate(table.prev, w, kappa=k, n_last=l_))
     stops = (grid == int(STOP)).sum(-1)
     assert np.all(np.diff(stops, axis=1) >= 0)  # a larger kappa never stops less
+
+
+def test_nn_committee_is_the_mean_of_its_members(trained):
+    """The NN's K-fold committee: K networks, each early-stopped on its own fold; its
+    log-probabilities are the log of the mean of the members' probabilities (each member's a
+    softmax over the candidates), and one member is the plain network (folds=1)."""
+    from danceestim.baselines import _mlp, nn_log_probs
+    from danceestim.features import extract_instant
+    from danceestim.knowledge import candidate_table
+
+    _, train, test = trained
+    table = test.transitions()
+    nn = NeuralNetwork(epochs=60, folds=3).fit(train)
+    assert jax.tree.leaves(nn.params)[0].shape[0] == 3
+    inst = np.asarray(extract_instant(test, table, t_instant=nn.config.t_instant))
+    x = np.concatenate([inst, np.eye(5, dtype=np.float32)[table.prev]], -1)
+    xs = (x - np.asarray(nn.state.mean)) / np.asarray(nn.state.std)
+    _, next_step, valid = candidate_table()
+    probs = []
+    for f in range(3):
+        logits = np.asarray(_mlp(jax.tree.map(lambda a: a[f], nn.params), jnp.asarray(xs)), np.float64)
+        cand = np.take_along_axis(logits, next_step[table.prev], -1)
+        cand = np.where(valid[table.prev], cand, -np.inf)
+        e = np.exp(cand - cand.max(-1, keepdims=True))
+        probs.append(e / e.sum(-1, keepdims=True))
+    with np.errstate(divide="ignore"):  # the padding columns: probability 0, log -inf
+        want = np.log(np.mean(probs, axis=0))
+    got = nn.log_probs(test, table)
+    fin = np.isfinite(want)
+    assert np.array_equal(fin, np.isfinite(got))
+    np.testing.assert_allclose(got[fin], want[fin], rtol=1e-5, atol=1e-5)
+    # the members differ (each saw other samples), so the committee is not one network thrice
+    assert not np.allclose(probs[0], probs[1])
+    # folds=1: one member, and nn_log_probs is that network's log-softmax
+    one = NeuralNetwork(epochs=60, folds=1).fit(train)
+    assert jax.tree.leaves(one.params)[0].shape[0] == 1
+    lp = np.asarray(nn_log_probs(one.state, inst, table.prev))
+    np.testing.assert_array_equal(lp, one.log_probs(test, table))
+    assert np.all(np.abs(np.exp(lp).sum(-1) - 1) < 1e-5)
 
 
 @pytest.mark.slow
