@@ -360,6 +360,27 @@ def test_large_batches_run_in_fixed_chunks(rng, monkeypatch):
     np.testing.assert_allclose(np.asarray(got.means), np.asarray(whole.means), atol=1e-4)
 
 
+def test_batches_from_fit_split_run_as_two_chunks(rng, monkeypatch):
+    """A batch of at least FIT_SPLIT models (and at most FIT_CHUNK) runs as two equal chunks,
+    each model bit for bit its chunk's program; below FIT_SPLIT, one program."""
+    p0, obs = _chunk_problem(rng, b=5)
+    monkeypatch.setattr(learning, "FIT_SPLIT", 5)  # 5 models -> 2 chunks of 3 (one padding copy)
+    got, ll = hmm.baum_welch(p0, obs, n_iter=4)
+    flat_obs = jnp.asarray(obs, jnp.float32)
+    lens = jnp.full((5, 6), 5, jnp.int32)
+    for lo, idx in ((0, [0, 1, 2]), (3, [3, 4, 4])):
+        part = jax.tree.map(lambda x: x[np.asarray(idx)], p0)
+        ref, ll_ref = learning._baum_welch_jit(part, flat_obs[np.asarray(idx)], lens[np.asarray(idx)], 4, None,
+                                               hmm.DEFAULT_COV_FLOOR)
+        keep = slice(0, min(3, 5 - lo))
+        np.testing.assert_array_equal(np.asarray(ll[lo:lo + 3]), np.asarray(ll_ref[keep]))
+        np.testing.assert_array_equal(np.asarray(got.chol[lo:lo + 3]), np.asarray(ref.chol[keep]))
+    monkeypatch.setattr(learning, "FIT_SPLIT", 6)  # below it: the whole batch is one program
+    one, ll_one = hmm.baum_welch(p0, obs, n_iter=4)
+    ref, ll_ref = learning._baum_welch_jit(p0, flat_obs, lens, 4, None, hmm.DEFAULT_COV_FLOOR)
+    np.testing.assert_array_equal(np.asarray(ll_one), np.asarray(ll_ref))
+
+
 @pytest.mark.slow
 def test_chunks_on_two_devices_equal_one_device(tmp_path, monkeypatch):
     """The chunks spread over 2 host devices (a subprocess) give the numbers of this

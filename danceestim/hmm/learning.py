@@ -16,6 +16,7 @@ they stay exactly zero.
 
 from __future__ import annotations
 
+import concurrent.futures
 from collections.abc import Sequence
 from functools import partial
 
@@ -174,6 +175,13 @@ Measured on 2 cores, one device, per 12 models: 34, 25, 23, 21, 23, 22 ms at 12,
 from 8-32 subjects up. The chunks depend on the batch size only, never on the number of
 devices: every machine runs the same programs and gets the same numbers."""
 
+FIT_SPLIT = 12
+"""A batch of at least this many models (one subject's 12 transition models) runs as at least
+two chunks, so a 2-device host fits even one subject on both cores. Measured at the paper's
+scale (12 models, N = 10, M = 3, 20 iterations, the cores shared with other work): one
+12-model program 66-73 ms, two 6-model programs on one device 72-78 ms, on two devices
+37-38 ms."""
+
 
 @partial(jax.jit, static_argnames=("n_iter",))
 def _baum_welch_jit(params, obs, lengths, n_iter, tol, cov_floor):
@@ -201,17 +209,23 @@ def _fit_chunks(p, o, lens, n_iter: int, tol, cov_floor, devices):
     """EM on a flat batch in :data:`FIT_CHUNK`-sized programs spread over the local devices
     (JAX dispatches asynchronously, so the devices run their chunks at the same time); the
     results are gathered on the first device. Inside a trace (``baum_welch`` under ``jit``) or
-    for a small batch: one program."""
+    for a batch below :data:`FIT_SPLIT`: one program."""
     flat = o.shape[0]
-    if flat <= FIT_CHUNK or isinstance(o, jax.core.Tracer):
+    n = max(-(-flat // FIT_CHUNK), 2 if flat >= FIT_SPLIT else 1)
+    if n == 1 or isinstance(o, jax.core.Tracer):
         return _baum_welch_jit(p, o, lens, n_iter, tol, cov_floor)
-    n = -(-flat // FIT_CHUNK)
     size = -(-flat // n)
     # Every chunk is cut (one program) and sent before any EM is queued: a cut queued behind an
     # EM program on the first device would hold back the device it is meant for.
     chunks = [jax.device_put(c, devices[i % len(devices)]) for i, c in enumerate(_cut((p, o, lens), n, size))]
-    outs = [jax.device_put(_baum_welch_jit(*c, n_iter, tol, cov_floor), devices[0]) for c in chunks]
-    return _join(outs, flat)
+    run = lambda c: _baum_welch_jit(*c, n_iter, tol, cov_floor)  # noqa: E731
+    # The first chunk of each device from its own thread: a program not yet compiled for that
+    # device compiles there, so the devices' compiles run side by side, not one after another.
+    first = len(set(devices[i % len(devices)] for i in range(n)))
+    with concurrent.futures.ThreadPoolExecutor(first) as pool:
+        outs = list(pool.map(run, chunks[:first]))
+    outs += [run(c) for c in chunks[first:]]
+    return _join([jax.device_put(x, devices[0]) for x in outs], flat)
 
 
 @partial(jax.jit, static_argnames=("n", "size"))
@@ -258,10 +272,11 @@ def baum_welch(
             ``tol`` (absolute, like hmmlearn); its parameters and log-likelihood then stay put.
         cov_floor: eigenvalue floor of each covariance, relative to the per-channel variance of
             that model's training data.
-        devices: where a batch of more than :data:`FIT_CHUNK` models runs, chunk by chunk in
-            turn (default: every local device, e.g. the host's cores as the CLI configures
-            them). The results are the same on any devices (of one platform) and land on the
-            first. Under an outer ``jit`` the batch is one program on the tracing device.
+        devices: where a batch of more than :data:`FIT_CHUNK` models (or of at least
+            :data:`FIT_SPLIT`) runs, chunk by chunk in turn (default: every local device,
+            e.g. the host's cores as the CLI configures them). The results are the same on
+            any devices (of one platform) and land on the first. Under an outer ``jit`` the
+            batch is one program on the tracing device.
 
     Returns:
         ``(params, loglik)``: the re-estimated parameters (batch ``broadcast(P, S)``) and
