@@ -20,7 +20,10 @@ matrices at once.
   the floor is returned bit for bit. Given the eigenvectors of nearby matrices (``v0``, as
   Baum-Welch has them from its previous iteration) the sweeps start in that basis: 9-16
   rounds instead of 22-23 for the fit's covariances (measured), the basis re-orthonormalised
-  by one Newton-Schulz step per call so round-off never accumulates.
+  by one Newton-Schulz step per call so round-off never accumulates. The basis change is
+  written entry by entry like the rounds: a fit program of 48 models ran ~10 % faster than
+  with whole-stack broadcast products (81.5 vs 88.2 ms, medians of 3 alternating runs in one
+  process), for ~1 s more compile (5.4 vs 4.4 s; 3.9 s without the warm start, 90.0 ms).
 
 All functions work for any static D >= 1 and float32 or float64; D is meant to be small (the
 unrolled code grows as D^3): the callers use them for D <= :data:`MAX_D`.
@@ -144,24 +147,21 @@ def _entries(x):
     return [[x[i, j] for j in range(x.shape[1])] for i in range(x.shape[0])]
 
 
-def _matmul(a, b):
-    """``a @ b`` for every k of ``[n, n, K]`` stacks: n broadcast multiply-adds of whole
-    ``[n, n, K]`` arrays (2n ops to compile, not one per entry; a reduction over a middle axis
-    of an ``[n, n, n, K]`` product ran 3x slower on XLA:CPU, measured)."""
-    return sum(a[:, j, None, :] * b[None, j, :, :] for j in range(a.shape[1]))
-
-
-def _tmatmul(a, b):
-    """``a^T @ b`` for every k of ``[n, n, K]`` stacks."""
-    return sum(a[j, :, None, :] * b[None, j, :, :] for j in range(a.shape[0]))
+def _basis(a, v0):
+    """``v0^T a v0`` for ``[n, n, K]`` entry lists: ``a`` in the orthonormal basis ``v0``."""
+    n = len(a)
+    av = [[sum(a[i][k] * v0[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+    return [[sum(v0[k][i] * av[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
 
 
 def _reorthonormalise(v):
     """One Newton-Schulz step towards the nearest orthogonal matrix, ``v (3 I - v^T v) / 2``
-    (``[n, n, K]``): a basis ``eps``-close to orthonormal comes back ``eps^2``-close, so the
+    on entry lists: a basis ``eps``-close to orthonormal comes back ``eps^2``-close, so the
     round-off of warm-started sweeps never accumulates over EM iterations."""
-    eye = jnp.eye(v.shape[0], dtype=v.dtype)[:, :, None]
-    return 0.5 * _matmul(v, 3.0 * eye - _tmatmul(v, v))
+    n = len(v)
+    g = [[sum(v[k][i] * v[k][j] for k in range(n)) for j in range(n)] for i in range(n)]  # v^T v
+    h = [[(3.0 if i == j else 0.0) - g[i][j] for j in range(n)] for i in range(n)]
+    return [[0.5 * sum(v[i][k] * h[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
 
 
 def _jacobi(a, max_sweeps: int, v0=None):
@@ -206,11 +206,11 @@ def _jacobi(a, max_sweeps: int, v0=None):
         vec = [[row[int(j)] for j in perm] for row in vec]  # relabel the columns only
         return k + 1, x, vec
 
-    if v0 is not None:
-        v = _reorthonormalise(v)
-        a = _tmatmul(v, _matmul(a, v))  # a in the basis v
-        a = 0.5 * (a + jnp.swapaxes(a, 0, 1))
     x, vec = _entries(a), _entries(v)
+    if v0 is not None:
+        vec = _reorthonormalise(vec)
+        x = _basis(x, vec)
+        x = [[0.5 * (x[i][j] + x[j][i]) for j in range(n)] for i in range(n)]
     if n > 1:
         _, x, vec = lax.while_loop(cond, one_round, (jnp.asarray(0), x, vec))
     a, v = _stack(x), _stack(vec)
