@@ -28,7 +28,9 @@ The search (cheap on a 2-core host: one compiled simulation per round for every 
    evaluated neighbours': a candidate's own rates are noisy, see :func:`_smoothed_scores`);
 3. finalists: half the points a quadratic response surface of every metric over the
    refinement rounds predicts best (:func:`_surrogate_points`: it averages the loop's noise),
-   half the best candidates (smoothed); each re-run ``final_replicates`` times on each of
+   half the best candidates (smoothed), and the incumbent (``base``, by default today's
+   ``sim.SUBJECTS["C"]``: a new search never adopts a leader that fits worse than the one it
+   started from, judged on the same runs); each re-run ``final_replicates`` times on each of
    ``final_seeds`` fresh calibration keys; the lowest score of the mean metrics (the expected
    paper run) wins;
 4. the report: on *another* seed (``report_seed``), A, B and the calibrated C exactly as
@@ -459,8 +461,9 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
         sur, sur_scores = _surrogate_points(local, n_sur, np.random.default_rng([cfg.seed, 999])) if n_sur else ([], [])
         top = _ranked(state["rows"])[: cfg.final - len(sur)]
         params = _to_params(np.asarray(sur).reshape(-1, len(SPACE))) + [{n: row[n] for n, _, _ in SPACE} for row in top]
+        params.append({n: float(getattr(base, n)) for n, _, _ in SPACE})  # the incumbent (see the module docstring)
         state["surrogate_predicted"] = [float(x) for x in sur_scores]
-        _say(progress, f"calibrate: final: the best {len(params)}, {cfg.final_replicates} paper run(s) each on "
+        _say(progress, f"calibrate: final: the best {len(params) - 1} and the incumbent, {cfg.final_replicates} paper run(s) each on "
                        f"{cfg.final_seeds} fresh key(s)")
         per_seed = []
         for j in range(cfg.final_seeds):
@@ -475,14 +478,16 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
             # the spread of one run: within keys (replicates) and between them
             sd = {k: float(np.sqrt(np.mean([runs[i].get(f"{k}_sd", 0.0) ** 2 + (runs[i][k] - mean[k]) ** 2
                                             for runs in per_seed]))) for k in PAPER_TARGETS}
-            finals.append({"params": p, "metrics": mean, "metrics_sd": sd, "runs": runs_per, "score": score(mean),
+            finals.append({"params": p, "incumbent": i == len(params) - 1, "metrics": mean, "metrics_sd": sd,
+                           "runs": runs_per, "score": score(mean),
                            "mean_key_score": float(np.mean([score(runs[i]) for runs in per_seed])),
                            "per_seed": [{k: runs[i][k] for k in PAPER_TARGETS} for runs in per_seed]})
         state["final"] = sorted(finals, key=lambda x: x["score"])
         state["done"].append("final")
         state.setdefault("timings_s", {})["final"] = time.perf_counter() - t0
         _save(out, state)
-        _say(progress, f"calibrate: final done; chosen score {state['final'][0]['score']:.2f}")
+        _say(progress, f"calibrate: final done; chosen score {state['final'][0]['score']:.2f}"
+                       + (" (the incumbent)" if state["final"][0]["incumbent"] else ""))
 
     # the report's C is the literal sim/human.py gets (LITERAL_DIGITS decimals): pasted, it dances the report's dances
     chosen = {k: round(v, LITERAL_DIGITS) for k, v in state["final"][0]["params"].items()}
@@ -544,8 +549,9 @@ def _markdown(res: dict) -> str:
 
     lines = ["# Calibration of subject C (issue 13)", "",
              f"{res['candidates']} candidates in the loop (calibration seed {res['config']['seed']}, each one paper "
-             f"run per replicate: {res['config']['loop_replicates']}), the best {len(res['finalists'])} re-run "
-             f"{res['chosen']['runs']} times each on fresh calibration keys; report on seed {res['report_seed']} "
+             f"run per replicate: {res['config']['loop_replicates']}), the best {len(res['finalists']) - 1} re-run "
+             f"{res['chosen']['runs']} times each on fresh calibration keys (with them the incumbent C, the one the "
+             f"search started from{': it won' if res['chosen'].get('incumbent') else ''}); report on seed {res['report_seed']} "
              f"(exactly `danceestim paper --seed {res['report_seed']}`'s dances). features.py md5 "
              f"{res['features_md5']}.", "",
              "## Subject C: paper vs simulated", "",

@@ -99,13 +99,22 @@ def test_calibration_end_to_end_on_a_tiny_budget(tmp_path, capsys):
     assert {int(r["round"]) for r in rows} == {0, 1}
     scores = [float(r["score"]) for r in rows]
     assert all(np.isfinite(scores))
-    # the finalist is the best candidate of the loop; the chosen C is a valid subject
+    # the finalists: the best candidate of the loop and the incumbent (today's C), judged on
+    # the same runs; the chosen C is the better of them and a valid subject
+    from danceestim import sim
+
+    finals = res["finalists"]
+    assert len(finals) == TINY.final + 1 and [f["incumbent"] for f in finals].count(True) == 1
+    incumbent = next(f for f in finals if f["incumbent"])
+    assert finals[0]["score"] <= incumbent["score"]
     best = min(rows, key=lambda r: float(r["score"]))
     for name, _, _ in cal.SPACE:
-        assert res["chosen"]["params"][name] == pytest.approx(float(best[name]))
+        assert incumbent["params"][name] == getattr(sim.SUBJECTS["C"], name)
+        want = getattr(sim.SUBJECTS["C"], name) if res["chosen"]["incumbent"] else float(best[name])
+        assert res["chosen"]["params"][name] == pytest.approx(want)
         # the calibrated C (the literal, the report's C): rounded to the literal's decimals
         assert res["subject_c"][name] == round(res["chosen"]["params"][name], cal.LITERAL_DIGITS)
-        assert res["subject_c"][name] == pytest.approx(float(best[name]), abs=0.5 * 10 ** -cal.LITERAL_DIGITS)
+        assert res["subject_c"][name] == pytest.approx(want, abs=0.5 * 10 ** -cal.LITERAL_DIGITS)
     assert res["subject_literal"].startswith("Subject('C', ")
     # the residual table: every target, simulated on the report seed
     assert [r["target"] for r in res["residuals"]] == list(cal.PAPER_TARGETS)
@@ -122,7 +131,6 @@ def test_calibration_end_to_end_on_a_tiny_budget(tmp_path, capsys):
 
     # the report is the paper run's protocol: the same rows as evaluate_candidates of A, B, C
     import jax
-    from danceestim import sim
     again_rows = cal.evaluate_candidates([sim.SUBJECTS["A"], sim.SUBJECTS["B"], cal_c(res)], jax.random.key(TINY.report_seed),
                                          train_trials=TINY.train_trials, test_trials=TINY.test_trials,
                                          chunk_size=TINY.chunk_size, progress=False)
