@@ -8,7 +8,10 @@ times (medians over ``--repeats``), ratios to each peer, and GFLOP/s against a m
 float32 matmul peak. danceestim is timed through its public functions as a user calls them:
 ``jax.jit(partial(hmm.baum_welch, n_iter=...))`` and ``jax.jit(hmm.final_state_log_posterior)``
 (compiled with ``.lower(...).compile()``, so compile and run are timed apart), and the
-estimator's host-level scoring ``calculator.tails_for_windows`` (eq. 13 tails of every window). Each peer gets its strongest honest setup: dynamax as
+estimator's host-level scoring ``calculator.tails_for_windows`` (eq. 13 tails of every window),
+and the host-level ``hmm.baum_welch`` call the estimator makes (the process has one host device
+per core, as the CLI sets up; ``FIT_SPLIT`` runs the 12 models as two chunks, one a device; the
+jitted programs run on the first device). Each peer gets its strongest honest setup: dynamax as
 ``jax.jit(jax.vmap(fit_em))`` over the 12 models; hmmlearn fitted with ``lengths``; hmmlearn's
 scoring is timed on a subset of windows (one ``score`` call per window and model) and scaled.
 
@@ -20,13 +23,14 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import platform
 import time
 import warnings
 
 from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
 
-configure_xla()  # the deadlock precaution; one host device (nothing here is sharded)
+configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # as the CLI; the jitted programs run on the first
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -89,6 +93,11 @@ def main(argv=None):
     fit_c, fit_compile = _compile(jax.jit(functools.partial(hmm.baum_welch, n_iter=ITERS)), p0, trj)
     fit_run = median_seconds(lambda: fit_c(p0, trj), args.repeats)
     fitted, _ = fit_c(p0, trj)
+    # host-level, as the estimator calls it: FIT_SPLIT cuts the 12 models into two chunks, one a device
+    t0 = time.perf_counter()
+    jax.block_until_ready(hmm.baum_welch(p0, trj, n_iter=ITERS))
+    host_first = time.perf_counter() - t0
+    host_run = median_seconds(lambda: hmm.baum_welch(p0, trj, n_iter=ITERS), args.repeats)
     wj = jnp.asarray(windows)[:, None]  # [W, 1, T, D] against the 12 models
     sc_c, sc_compile = _compile(jax.jit(hmm.final_state_log_posterior), fitted, wj)
     sc_run = median_seconds(lambda: sc_c(fitted, wj), args.repeats)
@@ -97,8 +106,11 @@ def main(argv=None):
     tails_first = time.perf_counter() - t0
     tails_run = median_seconds(lambda: tails_for_windows(fitted, windows), args.repeats)
     res["danceestim"] = dict(fit_compile_s=fit_compile, fit_run_s=fit_run, score_compile_s=sc_compile, score_run_s=sc_run,
-                             tails_for_windows_first_call_s=tails_first, tails_for_windows_run_s=tails_run)
+                             tails_for_windows_first_call_s=tails_first, tails_for_windows_run_s=tails_run,
+                             fit_host_level_first_call_s=host_first, fit_host_level_run_s=host_run,
+                             devices=len(jax.devices()))
     rows.append(("danceestim", fit_compile, fit_run, sc_compile, sc_run))
+    rows.append((f"  baum_welch, {len(jax.devices())} devices", max(host_first - host_run, 0.0), host_run, 0.0, 0.0))
     rows.append(("  tails_for_windows", 0.0, 0.0, max(tails_first - tails_run, 0.0), tails_run))
 
     # ---------------------------------------------------------------- dynamax
