@@ -223,8 +223,8 @@ class NNState:
     """A fitted network, as a pytree: MLP weights, input standardisation, the STOP threshold.
 
     Attributes:
-        params: MLP weights (``w1 b1 w2 b2 w3 b3``), one set per committee member (leading
-            axis F, ``NNConfig.folds``).
+        params: MLP weights (``w1 b1 w2 b2 w3 b3``), one set per committee member (a leading
+            axis of ``NNConfig.folds`` members).
         mean, std: ``[F]`` standardisation of the inputs (F/T channels, then the one-hot
             previous step, which stays as is: mean 0, std 1).
         kappa: the Evaluator's threshold on the committee's probabilities (scalar).
@@ -342,7 +342,8 @@ class NeuralNetwork:
         if c.kappa is None:
             # The STOP threshold on this committee's probabilities, chosen like its width and
             # learning rate: best out-of-fold success (each validation sample decided by the
-            # member that did not train on it; ties: the larger, safer kappa).
+            # member that did not train on it; ties: the larger, safer kappa). The committee's
+            # mean is flatter than one member's, so it may STOP a little more than this saw.
             members = [dataclasses.replace(state, params=jax.tree.map(lambda a, f=f: a[f:f + 1], params))
                        for f in range(len(folds))]
             best_k, best_rate = None, -1.0

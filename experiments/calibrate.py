@@ -30,7 +30,7 @@ The search (cheap on a 2-core host: one compiled simulation per round for every 
    refinement rounds predicts best (:func:`_surrogate_points`: it averages the loop's noise),
    half the best candidates (smoothed), and the incumbent (``base``, by default today's
    ``sim.SUBJECTS["C"]``: a new search never adopts a leader that fits worse than the one it
-   started from, judged on the same runs); each re-run ``final_replicates`` times on each of
+   started from, judged on the same keys and replicate counts); each re-run ``final_replicates`` times on each of
    ``final_seeds`` fresh calibration keys; the lowest score of the mean metrics (the expected
    paper run) wins;
 4. the report: on *another* seed (``report_seed``), A, B and the calibrated C exactly as
@@ -105,7 +105,8 @@ the previous, wider search (issue 13, first calibration) and its checks found th
 novice's timing (``jitter_std``, ``lag_std``) no better than the experienced A's (0.02 s),
 where the first search, unbounded, had settled on almost none."""
 
-STATE_VERSION = 2  # 2: the paper run's protocol with replicates, the median gap target, SPACE with tempo_std
+STATE_VERSION = 3  # 2: the paper run's protocol with replicates, the median gap target, SPACE with tempo_std;
+# 3: the NN committee (NNConfig.folds) in every evaluation, the incumbent among the finalists
 SMOOTH_K = 5  # candidates whose metrics are averaged to rank one (itself and its nearest neighbours)
 SMOOTH_RADIUS = 0.15  # ... within this distance in the unit cube (the coarse round's points are farther apart)
 LITERAL_DIGITS = 4  # decimals of the calibrated parameters (the sim.Subject literal and the report's C)

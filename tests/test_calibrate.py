@@ -106,7 +106,7 @@ def test_calibration_end_to_end_on_a_tiny_budget(tmp_path, capsys):
     finals = res["finalists"]
     assert len(finals) == TINY.final + 1 and [f["incumbent"] for f in finals].count(True) == 1
     incumbent = next(f for f in finals if f["incumbent"])
-    assert finals[0]["score"] <= incumbent["score"]
+    assert res["chosen"] == finals[0] and [f["score"] for f in finals] == sorted(f["score"] for f in finals)
     best = min(rows, key=lambda r: float(r["score"]))
     for name, _, _ in cal.SPACE:
         assert incumbent["params"][name] == getattr(sim.SUBJECTS["C"], name)

@@ -365,7 +365,12 @@ def test_batches_from_fit_split_run_as_two_chunks(rng, monkeypatch):
     each model bit for bit its chunk's program; below FIT_SPLIT, one program."""
     p0, obs = _chunk_problem(rng, b=5)
     monkeypatch.setattr(learning, "FIT_SPLIT", 5)  # 5 models -> 2 chunks of 3 (one padding copy)
+    sizes = []
+    jitted = learning._baum_welch_jit
+    monkeypatch.setattr(learning, "_baum_welch_jit", lambda p, *a: sizes.append(p.means.shape[0]) or jitted(p, *a))
     got, ll = hmm.baum_welch(p0, obs, n_iter=4)
+    assert sizes == [3, 3]
+    monkeypatch.setattr(learning, "_baum_welch_jit", jitted)
     flat_obs = jnp.asarray(obs, jnp.float32)
     lens = jnp.full((5, 6), 5, jnp.int32)
     for lo, idx in ((0, [0, 1, 2]), (3, [3, 4, 4])):
@@ -379,6 +384,19 @@ def test_batches_from_fit_split_run_as_two_chunks(rng, monkeypatch):
     one, ll_one = hmm.baum_welch(p0, obs, n_iter=4)
     ref, ll_ref = learning._baum_welch_jit(p0, flat_obs, lens, 4, None, hmm.DEFAULT_COV_FLOOR)
     np.testing.assert_array_equal(np.asarray(ll_one), np.asarray(ll_ref))
+
+
+def test_split_batches_keep_float64(rng):
+    """The chunks' worker threads run under the caller's JAX settings: a float64 fit of a
+    split batch stays float64 and equals the one-program float64 fit to round-off."""
+    p0, obs = _chunk_problem(rng, b=learning.FIT_SPLIT)
+    with jax.enable_x64(True):
+        p64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), p0)
+        got, ll = hmm.baum_welch(p64, np.asarray(obs, np.float64), n_iter=3)
+        assert ll.dtype == jnp.float64 and got.means.dtype == jnp.float64 and got.chol.dtype == jnp.float64
+        lens = jnp.full(obs.shape[:2], obs.shape[2], jnp.int32)
+        ref, ll_ref = learning._baum_welch_jit(p64, jnp.asarray(obs, jnp.float64), lens, 3, None, hmm.DEFAULT_COV_FLOOR)
+        np.testing.assert_allclose(np.asarray(ll), np.asarray(ll_ref), rtol=1e-12)
 
 
 @pytest.mark.slow

@@ -17,6 +17,7 @@ they stay exactly zero.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 from collections.abc import Sequence
 from functools import partial
 
@@ -221,11 +222,34 @@ def _fit_chunks(p, o, lens, n_iter: int, tol, cov_floor, devices):
     run = lambda c: _baum_welch_jit(*c, n_iter, tol, cov_floor)  # noqa: E731
     # The first chunk of each device from its own thread: a program not yet compiled for that
     # device compiles there, so the devices' compiles run side by side, not one after another.
+    # JAX's configuration contexts are per thread: the workers re-enter the caller's.
     first = len(set(devices[i % len(devices)] for i in range(n)))
+    in_callers_config = _callers_config()
     with concurrent.futures.ThreadPoolExecutor(first) as pool:
-        outs = list(pool.map(run, chunks[:first]))
+        outs = list(pool.map(lambda c: in_callers_config(run, c), chunks[:first]))
     outs += [run(c) for c in chunks[first:]]
     return _join([jax.device_put(x, devices[0]) for x in outs], flat)
+
+
+def _callers_config():
+    """``f(fn, *args)`` that calls ``fn(*args)`` under this thread's JAX settings (x64, the
+    default matmul precision, dtype promotion, disable_jit), which a worker thread would
+    otherwise not see: a float64 fit would come back float32."""
+    x64 = jax.config.jax_enable_x64
+    precision = jax.config.jax_default_matmul_precision
+    promotion = jax.config.jax_numpy_dtype_promotion
+    no_jit = jax.config.jax_disable_jit
+
+    def call(fn, *args):
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(jax.enable_x64(x64))
+            stack.enter_context(jax.numpy_dtype_promotion(promotion))
+            stack.enter_context(jax.disable_jit(no_jit))
+            if precision is not None:
+                stack.enter_context(jax.default_matmul_precision(precision))
+            return fn(*args)
+
+    return call
 
 
 @partial(jax.jit, static_argnames=("n", "size"))
