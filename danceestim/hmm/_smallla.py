@@ -21,7 +21,7 @@ matrices at once.
   Baum-Welch has them from its previous iteration) the sweeps start in that basis: 9-16
   rounds instead of 22-23 for the fit's covariances (measured), the basis re-orthonormalised
   by one Newton-Schulz step per call so round-off never accumulates. The basis change is
-  written entry by entry like the rounds: a fit program of 48 models ran ~10 % faster than
+  written entry by entry like the rounds: a fit program of 48 models ran ~8 % faster than
   with whole-stack broadcast products (81.5 vs 88.2 ms, medians of 3 alternating runs in one
   process), for ~1 s more compile (5.4 vs 4.4 s; 3.9 s without the warm start, 90.0 ms).
 
