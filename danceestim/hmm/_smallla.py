@@ -178,14 +178,12 @@ def _jacobi(a, max_sweeps: int, v0=None):
     n = d + (d % 2)
     if n != d:  # an odd D gets one dummy index with a zero row and column: never rotated
         a = jnp.pad(a, ((0, 1), (0, 1), (0, 0)))
-    if v0 is None:
-        v = jnp.broadcast_to(jnp.eye(n, dtype=dtype)[:, :, None], a.shape)
-    else:
+    v = start_basis(d, a.shape[-1], dtype)
+    if v0 is not None:
         if v0.shape != a.shape:
             raise ValueError(f"v0 must have shape {a.shape} (the padded matrices'), got {v0.shape}")
-        eye = jnp.eye(n, dtype=dtype)[:, :, None]
         # A basis gone non-finite (from a NaN matrix) restarts cold, not poisoning later calls.
-        v = jnp.where(jnp.all(jnp.isfinite(v0), axis=(0, 1)), v0.astype(dtype), eye)
+        v = jnp.where(jnp.all(jnp.isfinite(v0), axis=(0, 1)), v0.astype(dtype), v)
     tol = n * jnp.finfo(dtype).eps
     perm = _next_round(n) if n > 1 else None
 

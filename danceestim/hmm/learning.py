@@ -218,16 +218,17 @@ def _fit_chunks(p, o, lens, n_iter: int, tol, cov_floor, devices):
     size = -(-flat // n)
     # Every chunk is cut (one program) and sent before any EM is queued: a cut queued behind an
     # EM program on the first device would hold back the device it is meant for.
-    chunks = [jax.device_put(c, devices[i % len(devices)]) for i, c in enumerate(_cut((p, o, lens), n, size))]
+    placed = [devices[i % len(devices)] for i in range(n)]
+    chunks = [jax.device_put(c, d) for c, d in zip(_cut((p, o, lens), n, size), placed)]
     run = lambda c: _baum_welch_jit(*c, n_iter, tol, cov_floor)  # noqa: E731
     # The first chunk of each device from its own thread: a program not yet compiled for that
     # device compiles there, so the devices' compiles run side by side, not one after another.
     # JAX's configuration contexts are per thread: the workers re-enter the caller's.
-    first = len(set(devices[i % len(devices)] for i in range(n)))
+    lead = sorted({d: i for i, d in reversed(list(enumerate(placed)))}.values())
     in_callers_config = _callers_config()
-    with concurrent.futures.ThreadPoolExecutor(first) as pool:
-        outs = list(pool.map(lambda c: in_callers_config(run, c), chunks[:first]))
-    outs += [run(c) for c in chunks[first:]]
+    with concurrent.futures.ThreadPoolExecutor(len(lead)) as pool:
+        led = dict(zip(lead, pool.map(lambda i: in_callers_config(run, chunks[i]), lead)))
+    outs = [led[i] if i in led else run(c) for i, c in enumerate(chunks)]
     return _join([jax.device_put(x, devices[0]) for x in outs], flat)
 
 
