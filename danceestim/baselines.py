@@ -323,7 +323,8 @@ class NeuralNetwork:
         train_rows = [np.setdiff1d(rows, va) for va in folds]
         tr = _padded(train_rows, xs, y, mask)
         va = _padded(folds, xs, y, mask)
-        pooled = np.array([len(f) for f in folds], np.float32) / sum(len(f) for f in folds)
+        n_val = sum(len(f) for f in folds)  # n, or the hold-out's size for folds = 1
+        pooled = np.array([len(f) for f in folds], np.float32) / n_val
         best = None
         key = jax.random.key(c.seed)
         lrs = np.asarray(c.learning_rates, np.float32)
@@ -344,13 +345,12 @@ class NeuralNetwork:
             # learning rate: best out-of-fold success (each validation sample decided by the
             # member that did not train on it; ties: the larger, safer kappa). The committee's
             # mean is flatter than one member's, so it may STOP a little more than this saw.
-            members = [dataclasses.replace(state, params=jax.tree.map(lambda a, f=f: a[f:f + 1], params))
-                       for f in range(len(folds))]
+            members = [(dataclasses.replace(state, params=jax.tree.map(lambda a, i=i: a[i:i + 1], params)),
+                        instant[f], table.prev[f], y[f]) for i, f in enumerate(folds)]
             best_k, best_rate = None, -1.0
             for k in sorted(c.kappa_grid):
-                hits = sum(int(np.sum(np.asarray(nn_decide(m, instant[f], table.prev[f], k)) == y[f]))
-                           for m, f in zip(members, folds))
-                rate = hits / sum(len(f) for f in folds)
+                hits = sum(int(np.sum(np.asarray(nn_decide(m, inst, prev, k)) == nxt)) for m, inst, prev, nxt in members)
+                rate = hits / n_val
                 if rate >= best_rate:
                     best_k, best_rate = k, rate
             state = dataclasses.replace(state, kappa=jnp.float32(best_k))
