@@ -30,9 +30,9 @@ The search (cheap on a 2-core host: one compiled simulation per round for every 
    refinement rounds predicts best (:func:`_surrogate_points`: it averages the loop's noise),
    half the best candidates (smoothed), and the incumbent (``base``, by default today's
    ``sim.SUBJECTS["C"]``: a new search never adopts a leader that fits worse than the one it
-   started from, judged on the same keys and replicate counts); each re-run ``final_replicates`` times on each of
-   ``final_seeds`` fresh calibration keys; the lowest score of the mean metrics (the expected
-   paper run) wins;
+   started from, judged on the same keys and replicate counts); each re-run
+   ``final_replicates`` times on each of ``final_seeds`` fresh calibration keys; the lowest
+   score of the mean metrics (the expected paper run) wins;
 4. the report: on *another* seed (``report_seed``), A, B and the calibrated C exactly as
    ``danceestim paper --seed report_seed`` runs them (the same dances, bit for bit): the
    residual table, target against expected (finals) and simulated (report), and A's and B's

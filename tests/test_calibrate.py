@@ -106,7 +106,9 @@ def test_calibration_end_to_end_on_a_tiny_budget(tmp_path, capsys):
     finals = res["finalists"]
     assert len(finals) == TINY.final + 1 and [f["incumbent"] for f in finals].count(True) == 1
     incumbent = next(f for f in finals if f["incumbent"])
-    assert res["chosen"] == finals[0] and [f["score"] for f in finals] == sorted(f["score"] for f in finals)
+    # the winner has the lowest score of its mean metrics, recomputed here from those metrics
+    assert all(f["score"] == pytest.approx(cal.score(f["metrics"])) for f in finals)
+    assert res["chosen"]["score"] == pytest.approx(min(cal.score(f["metrics"]) for f in finals))
     best = min(rows, key=lambda r: float(r["score"]))
     for name, _, _ in cal.SPACE:
         assert incumbent["params"][name] == getattr(sim.SUBJECTS["C"], name)
