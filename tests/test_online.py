@@ -16,6 +16,10 @@ from danceestim.errors import FormatError
 from danceestim.estimator import EstimatorConfig, StepEstimator
 from test_estimator import synthetic_dataset
 
+# every test shares the module fixture: one pytest-xdist worker runs them all and the fixture once
+# (``--dist loadgroup``, pyproject)
+pytestmark = pytest.mark.xdist_group("test_online")
+
 
 @pytest.fixture(scope="module")
 def fitted():

@@ -32,6 +32,9 @@ MINI = ["--set", "sim.subjects=A", "--set", "sim.train_trials=2", "--set", "sim.
         "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--set", "nn.epochs=40", "--set", "nn.widths=8",
         "--set", "nn.learning_rates=0.01", "--no-progress"]
 TIMEOUT = 600
+# The tests of the module-scoped reference run go to one pytest-xdist worker (``--dist
+# loadgroup``, pyproject), which then runs it once, not once per worker (~70 s each).
+SHARES_REFERENCE = pytest.mark.xdist_group("test_runs_reference")
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +129,7 @@ def _n_cells(out: pathlib.Path) -> int:
         return 0
 
 
+@SHARES_REFERENCE
 @pytest.mark.slow
 def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(env, reference, tmp_path):
     """Three SIGKILLs (no cleanup at all: a power cut for the files), each a seeded random delay
@@ -148,6 +152,7 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(env, referen
     _assert_same_results(out, reference)
 
 
+@SHARES_REFERENCE
 @pytest.mark.slow
 def test_ctrl_c_one_line_exit_130_and_resume(env, reference, tmp_path, capsys):
     out = tmp_path / "sweep"
@@ -190,6 +195,7 @@ def test_interrupt_while_starting_is_one_line_too(env, tmp_path):
     assert not (out / "train.npz").exists()
 
 
+@SHARES_REFERENCE
 @pytest.mark.slow
 def test_stale_run_refused_then_fresh(env, reference, tmp_path, capsys):
     # the reported case: a run that died half-way (seed 7, 3 trials) left a dance cache behind
@@ -221,6 +227,7 @@ def test_stale_run_refused_then_fresh(env, reference, tmp_path, capsys):
     _assert_same_results(out, reference)
 
 
+@SHARES_REFERENCE
 @pytest.mark.slow
 def test_changed_grid_keeps_shared_cells(env, reference, tmp_path):
     out = tmp_path / "sweep"
