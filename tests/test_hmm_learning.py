@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from danceestim import hmm
 from danceestim.hmm import init as hinit
 from danceestim.hmm import learning
+from danceestim.hmm import _kernels
 from helpers import PARAM_ATOL, X64_ATOL, emission_probs, random_model
 
 TINY_FLOOR = 1e-7  # a floor that never binds on the well-conditioned data below
@@ -312,6 +313,47 @@ def test_floored_m_step_matches_float64_reference(rng):
         np.testing.assert_allclose(g, r, atol=PARAM_ATOL, err_msg=name)
     white_new = np.linalg.eigvalsh(np.asarray(got[4], np.float64) / np.sqrt(s2[:, None] * s2[None, :]))
     assert white_new.min() >= cov_floor * (1 - 1e-4)
+
+
+def test_far_apart_components_take_the_exact_two_pass_covariances(rng):
+    """The M-step's one-pass moments (one contraction over the frames) lose ~log2(E[y^2] /
+    var) bits to cancellation; a batch where that exceeds CANCELLATION_BITS takes the exact
+    two-pass covariances. Here the two components of every state sit at -+3000 in channel 0
+    with unit spread (E[y^2] / var ~ 1e7, 23 bits): the one-pass covariances are off by ~1,
+    one Baum-Welch step still equals the float64 reference."""
+    n, m, d = 3, 2, 2
+    pi, a, w, mu, cov = random_model(rng, n, m, d, spread=1.0)
+    xs = _data(rng)
+    side = np.where(np.arange(len(xs)) % 2 == 0, 3000.0, -3000.0)
+    xs[..., 0] += side[:, None]
+    mu = mu.copy()
+    mu[:, 0, 0] += 3000.0
+    mu[:, 1, 0] -= 3000.0
+    ref = _reference_em_step(pi, a, w, mu, cov, xs)
+    # The floor is relative to each channel's variance, here (3000)^2 in channel 0: 1e-9 of it
+    # stays below every covariance (TINY_FLOOR would bind).
+    floor = 1e-9
+    new, _ = hmm.baum_welch(hmm.from_probs(pi, a, w, mu, cov), xs, n_iter=1, cov_floor=floor)
+    got = hmm.to_probs(new)
+    for name, r, g in zip(["pi", "A", "weights"], ref[:3], got[:3]):
+        np.testing.assert_allclose(g, r, atol=PARAM_ATOL, err_msg=name)
+    # Frames at |x| = 3000 whiten to ~3000-sized numbers, so the E-step's float32 emissions (and
+    # with them the responsibilities) carry ~1e-4 relative error: means and covariances agree
+    # to ~1e-3 (measured 1.1e-3 and 5e-4), not 2e-4.
+    cov_atol = 2e-3
+    np.testing.assert_allclose(got[3], ref[3], atol=cov_atol, err_msg="means")
+    np.testing.assert_allclose(got[4], ref[4], atol=cov_atol, err_msg="covs")
+    # the one-pass form alone is far off here, and says so (risk): the fallback is what the step took
+    params = hmm.from_probs(pi, a, w, mu, cov)
+    obs = jnp.asarray(xs, jnp.float32)
+    lengths = jnp.full((len(xs),), xs.shape[1], jnp.int32)
+    obs, lengths, mask, scale = _kernels.training_frames(obs, lengths)
+    _, gamma, mixture, counts = jax.vmap(_kernels.estep, in_axes=(None, 0, 0))(params, obs, lengths)
+    moved, one_pass, alive, risk = learning._m_step_moments(params, obs, mask, gamma, mixture, counts, scale,
+                                                            jnp.float32(floor))
+    assert bool(risk) and np.abs(np.asarray(one_pass) - ref[4]).max() > 100 * cov_atol
+    two_pass = learning._two_pass_cov(obs, mask, mixture, moved.means, alive)
+    np.testing.assert_allclose(np.asarray(two_pass), ref[4], atol=cov_atol)
 
 
 @pytest.mark.slow
