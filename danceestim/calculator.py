@@ -24,6 +24,9 @@ does not recompile).
 
 from __future__ import annotations
 
+import concurrent.futures
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,7 +37,7 @@ from danceestim.hmm import HMMParams, _kernels, score_final_states
 from danceestim.knowledge import N_TRANSITIONS, candidate_table
 from danceestim.shapes import ArrayLike
 
-__all__ = ["tail_log_probs", "candidate_log_probs", "reference_log_probs", "tails_for_windows", "bucket_size"]
+__all__ = ["tail_log_probs", "candidate_log_probs", "reference_log_probs", "tails_for_windows", "bucket_size", "SCORE_SPLIT"]
 
 
 def tail_log_probs(params: HMMParams, window: Float[Array, "T D"]) -> Float[Array, "*P N"]:
@@ -123,8 +126,45 @@ def _pick(tails: jax.Array, group: jax.Array, slot: jax.Array) -> jax.Array:
     return tails[group, ..., slot]
 
 
+SCORE_SPLIT = 1024
+"""Padded windows a subject from which :func:`tails_for_windows` splits the windows over the
+local devices (the host's cores under the CLI's ``--xla_force_host_platform_device_count``, as
+the fit's chunks do): the windows are the minor axis of every op, so each device scores a
+slice with the same arithmetic. Measured on 2 cores: 10,000 windows x 12 models 0.074 s on one
+device; below ~1,000 windows one program's few milliseconds are not worth a second dispatch."""
+
+
+def _scored_on(devices, params, grouped):
+    """:func:`_tails_grouped` with the windows axis (``grouped [S, W, T, D]``) cut into one
+    equal slice per device, each dispatched to its device (asynchronously: the devices run
+    side by side; the first slice of each device from its own thread, so their compiles
+    overlap too), gathered on the first device along the windows axis."""
+    n = len(devices)
+    width = grouped.shape[1]
+    if n == 1 or width < SCORE_SPLIT or width % n:
+        return _tails_grouped(params, jnp.asarray(grouped))
+    size = width // n
+    parts = [(jax.device_put(params, d), jax.device_put(grouped[:, i * size:(i + 1) * size], d))
+             for i, d in enumerate(devices)]
+    from danceestim.hmm.learning import _callers_config  # the fit's thread helper (x64 and co.)
+
+    in_callers_config = _callers_config()
+    with concurrent.futures.ThreadPoolExecutor(n) as pool:
+        outs = list(pool.map(lambda part: in_callers_config(_tails_grouped, *part), parts))
+    return _join_windows([jax.device_put(o, devices[0]) for o in outs])
+
+
+@jax.jit
+def _join_windows(outs):
+    return jnp.concatenate(outs, axis=-1)
+
+
 def tails_for_windows(
-    params: HMMParams, windows: Float[ArrayLike, "B T D"], subject_pos: Int[ArrayLike, " B"] | None = None
+    params: HMMParams,
+    windows: Float[ArrayLike, "B T D"],
+    subject_pos: Int[ArrayLike, " B"] | None = None,
+    *,
+    devices: Sequence[jax.Device] | None = None,
 ) -> Float[Array, "B *Q 12 N"]:
     """Eq. 13 tails of many windows, each against its own subject's models: ``[B, *Q, 12, N]``.
 
@@ -134,6 +174,9 @@ def tails_for_windows(
             (e.g. the sweep's grid of M), scored together.
         windows: ``[B, T, D]`` observation sequences.
         subject_pos: ``[B]`` position of each window's subject on the ``S`` axis.
+        devices: where the windows are scored, an equal slice each, from
+            :data:`SCORE_SPLIT` padded windows a subject on (default: every local device).
+            The same numbers on any devices of one platform; the result lands on the first.
 
     Inputs are not validated here (the estimator validates them once per call).
     """
@@ -160,5 +203,8 @@ def tails_for_windows(
     grid[:] = order[0] if b else 0
     grid[subject_pos, slot] = np.arange(b)
     grouped = windows[grid] if b else np.zeros((n_groups, width) + windows.shape[1:], windows.dtype)
-    out = _tails_grouped(params, jnp.asarray(grouped))  # [S, *Q, 12, N, width]
+    devices = jax.local_devices() if devices is None else list(devices)
+    if not devices or not all(isinstance(d, jax.Device) for d in devices):
+        raise TypeError(f"devices must be a non-empty sequence of jax.Device, got {devices!r}")
+    out = _scored_on(devices, params, grouped)  # [S, *Q, 12, N, width]
     return _pick(out, jnp.asarray(subject_pos), jnp.asarray(slot))

@@ -56,6 +56,28 @@ def test_groups_and_model_axes_equal_the_per_window_kernel(rng):
         np.testing.assert_allclose(got[b], ref, rtol=1e-6, atol=1e-4)
 
 
+def test_windows_split_over_devices_equal_one_program(rng, monkeypatch):
+    """From SCORE_SPLIT padded windows a subject the windows are scored in one slice per
+    device: the same numbers bit for bit (a device named twice runs both slices), and a
+    device list must hold devices."""
+    from danceestim import calculator
+
+    monkeypatch.setattr(calculator, "SCORE_SPLIT", 16)  # small shapes, the same code path
+    params, _ = _models(rng, 12, 4, 2, 3, 2)
+    x = rng.normal(scale=2.0, size=(30, 5, 3)).astype(np.float32)  # 30 windows: a bucket of 32
+    calls = []
+    real = calculator._tails_grouped
+    monkeypatch.setattr(calculator, "_tails_grouped", lambda p, w: calls.append(w.shape) or real(p, w))
+    one = np.asarray(tails_for_windows(params, x, devices=jax.devices()[:1]))
+    assert calls == [(1, 32, 5, 3)]
+    cpu = jax.devices()[0]
+    two = np.asarray(tails_for_windows(params, x, devices=[cpu, cpu]))
+    assert calls[1:] == [(1, 16, 5, 3)] * 2  # one slice each
+    np.testing.assert_array_equal(two, one)
+    with pytest.raises(TypeError, match="devices must be"):
+        tails_for_windows(params, x, devices=[])
+
+
 @pytest.mark.slow
 def test_many_windows_equal_the_vmapped_kernel(rng):
     """A full bucket beyond 1,024 windows (the batch-minor layout at scale) against the vmapped

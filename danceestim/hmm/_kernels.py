@@ -159,10 +159,11 @@ def estep(params: HMMParams, obs: jax.Array, length):
     logsumexp per band entry); scoring keeps the log-space forward (:func:`filter_one`), where
     tiny final-state posteriors matter to eq. 13.
     """
-    prep = prepare(params)
-    obs = valid_frames(obs.astype(params.means.dtype), length)
-    log_cb = component_log_probs(prep, obs)  # [M, T, N]
-    log_b = lse_leading(log_cb)  # [T, N]
+    with jax.named_scope("emissions"):
+        prep = prepare(params)
+        obs = valid_frames(obs.astype(params.means.dtype), length)
+        log_cb = component_log_probs(prep, obs)  # [M, T, N]
+        log_b = lse_leading(log_cb)  # [T, N]
     t_max, n = log_b.shape
     valid = jnp.arange(t_max) < length
     trans = jnp.exp(params.log_trans)  # [N, N], exactly 0 outside the band
@@ -185,7 +186,8 @@ def estep(params: HMMParams, obs: jax.Array, length):
         return jnp.where(ok, new, a), (jnp.where(ok, new, a), jnp.where(ok, b, one), jnp.where(ok, c, one),
                                         jnp.where(ok, m, zero))
 
-    _, (alphas, bs, cs, ms) = lax.scan(fstep, a0, (log_b[1:], valid[1:]))
+    with jax.named_scope("forward"):
+        _, (alphas, bs, cs, ms) = lax.scan(fstep, a0, (log_b[1:], valid[1:]))
     alpha = jnp.concatenate([a0[None], alphas])
     b = jnp.concatenate([b0[None], bs])
     c = jnp.concatenate([c0[None], cs])
@@ -197,7 +199,8 @@ def estep(params: HMMParams, obs: jax.Array, length):
         return jnp.where(ok, new, beta), jnp.where(ok, new, beta)
 
     last = jnp.ones((n,), log_b.dtype)
-    _, betas = lax.scan(bstep, last, (b[1:], c[1:], valid[1:]), reverse=True)
+    with jax.named_scope("backward"):
+        _, betas = lax.scan(bstep, last, (b[1:], c[1:], valid[1:]), reverse=True)
     beta = jnp.concatenate([betas, last[None]])
     gamma = jnp.where(valid[:, None], alpha * beta, zero)
     within = jnp.moveaxis(jax.nn.softmax(jnp.where(jnp.isfinite(log_b)[None], log_cb, 0.0), axis=0), 0, -1)

@@ -198,13 +198,17 @@ def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
 
     def body(carry, _):
         p, prev_ll, done, basis = carry
-        ll, gamma, mixture, counts = estep(p, obs, lengths)
+        with jax.named_scope("estep"):  # named scopes: the profile's phases (benchmarks/hmm.py --profile)
+            ll, gamma, mixture, counts = estep(p, obs, lengths)
         total = jnp.sum(ll, axis=-1)  # [B]
-        new, cov, alive, risk = moments(p, obs, mask, gamma, mixture, counts, scale, cov_floor)
+        with jax.named_scope("moments"):
+            new, cov, alive, risk = moments(p, obs, mask, gamma, mixture, counts, scale, cov_floor)
         # One branch runs (a cond on the whole batch, not a select): the exact two-pass
         # covariances only where cancellation would cost precision.
-        cov = lax.cond(jnp.any(risk), lambda: two_pass(obs, mask, mixture, new.means, alive), lambda: cov)
-        chol, basis = _floored_cholesky(cov, scale, cov_floor, basis)
+        with jax.named_scope("two_pass"):
+            cov = lax.cond(jnp.any(risk), lambda: two_pass(obs, mask, mixture, new.means, alive), lambda: cov)
+        with jax.named_scope("floor"):
+            chol, basis = _floored_cholesky(cov, scale, cov_floor, basis)
         # A dead component keeps its factor exactly. Cholesky of a matrix floored at
         # cov_floor * s^2 cannot fail in exact arithmetic; guard round-off by falling back to
         # the previous factor rather than emitting NaN.
