@@ -16,15 +16,22 @@ Public functions are timed as a user would call them, medians over ``--repeats``
 ``block_until_ready``: the fit as a host-level call (its compile: the first call minus the warm
 median), the peers as ``jax.jit(f).lower(...).compile()`` then calls.
 
-Run: ``python benchmarks/population.py [--subjects 1 16 64 256] [--dances 1000 10000]``;
+``--profile`` adds the share of one 48-model fit program's XLA time per EM phase (the named
+scopes of ``hmm.learning``; ``jax.profiler``).
+
+Run: ``python benchmarks/population.py [--subjects 1 16 64 256] [--dances 1000 10000] [--profile]``;
 writes ``results/bench_population.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import glob
 import os
 import platform
+import re
+import tempfile
 import time
 from functools import partial
 
@@ -127,11 +134,55 @@ def score_rows(args, rng, model=None, dparams=None):
         d_run = _common.median_seconds(lambda: c(windows), args.repeats)
         train, _ = _data(rng, 1)
         ours, _ = hmm.baum_welch(hmm.init_paper(train[0], M), train[0], n_iter=5)
+        one = [jax.devices()[0]]
         tails_for_windows(ours, windows)
+        tails_for_windows(ours, windows, devices=one)
         o_run = _common.median_seconds(lambda: tails_for_windows(ours, windows), args.repeats)
-        out["twelve_models"] = dict(windows=b, danceestim_s=o_run, dynamax_s=d_run, ratio=d_run / o_run)
-        print(f"score  {b} windows x 12 models: danceestim {o_run:.4f} s, dynamax {d_run:.4f} s ({d_run / o_run:.1f}x)")
+        o_one = _common.median_seconds(lambda: tails_for_windows(ours, windows, devices=one), args.repeats)
+        out["twelve_models"] = dict(windows=b, danceestim_s=o_run, danceestim_one_device_s=o_one, dynamax_s=d_run,
+                                    ratio=d_run / o_run, ratio_one_device=d_run / o_one)
+        print(f"score  {b} windows x 12 models: danceestim {o_run:.4f} s ({o_one:.4f} s on one device), "
+              f"dynamax {d_run:.4f} s ({d_run / o_run:.1f}x; {d_run / o_one:.1f}x on one device)")
     return out
+
+
+PHASES = ("emissions", "forward", "backward", "estep", "moments", "two_pass", "floor")
+
+
+def profile_fit(models=48):
+    """Share of one fit program's XLA thunk time (``models`` models, one device, 20 EM
+    iterations) per phase: the named scopes of ``hmm.learning`` (``estep`` is the E-step less
+    its emissions, forward and backward scans: the posteriors and expected counts; ``floor``
+    includes the Cholesky factors). Tracing adds a cost per thunk, most where the thunks are
+    many and small (the floor's Jacobi loop): read the shares, not the times."""
+    from danceestim.hmm import learning
+
+    rng = np.random.default_rng(0)
+    train, _ = _data(rng, 1)
+    train = np.concatenate([train[0]] * (-(-models // K)))[:models]
+    p0 = hmm.init_paper(train, M)
+    obs = jnp.asarray(train)
+    lens = jnp.full((models, V), T, jnp.int32)
+    compiled = learning._baum_welch_jit.lower(p0, obs, lens, ITERS, None, 1e-2).compile()
+    jax.block_until_ready(compiled(p0, obs, lens, None, 1e-2))
+    phase = {}
+    for line in compiled.as_text().splitlines():
+        hit = re.match(r'\s*(?:ROOT )?%?([\w.\-]+) = (?:\([^)]*\)|\S+) ([\w\-]+)\(.*?op_name="([^"]+)"', line)
+        if hit and hit.group(2) not in ("while", "conditional", "call"):  # leaf thunks only
+            found = [x for x in PHASES if f"{x}" in hit.group(3)]
+            phase[hit.group(1)] = found[0] if found else "rest (loop carries, convergence)"
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp):
+            jax.block_until_ready(compiled(p0, obs, lens, None, 1e-2))
+        data = jax.profiler.ProfileData.from_file(glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)[0])
+    ns = collections.Counter()
+    for plane in data.planes:
+        for line in plane.lines:
+            for ev in line.events:
+                if ev.name in phase:
+                    ns[phase[ev.name]] += ev.duration_ns
+    total = sum(ns.values())
+    return {k: v / total for k, v in ns.most_common()}
 
 
 def sim_rows(args):
@@ -170,6 +221,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-dynamax", action="store_true")
     ap.add_argument("--skip-sim", action="store_true")
+    ap.add_argument("--profile", action="store_true", help="trace one 48-model fit program: time share per EM phase")
     ap.add_argument("--out", default="results/bench_population.json")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
@@ -189,6 +241,11 @@ def main(argv=None):
                 res["fit_ratio_vs_dynamax_s16_one_device"] = one
                 msg += f", {one:.2f}x on one device"
             print(msg)
+    if args.profile:
+        res["fit_profile_48_models"] = profile_fit()
+        print("fit, one 48-model program, one device: share of XLA time per phase")
+        for k, v in res["fit_profile_48_models"].items():
+            print(f"  {k:34s} {100 * v:5.1f} %")
     res["score"] = score_rows(args, rng, model, dparams)
     if not args.skip_sim:
         res["sim"] = sim_rows(args)

@@ -198,7 +198,7 @@ def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
 
     def body(carry, _):
         p, prev_ll, done, basis = carry
-        with jax.named_scope("estep"):  # named scopes: the profile's phases (benchmarks/hmm.py --profile)
+        with jax.named_scope("estep"):  # named scopes: the profile's phases (benchmarks/population.py --profile)
             ll, gamma, mixture, counts = estep(p, obs, lengths)
         total = jnp.sum(ll, axis=-1)  # [B]
         with jax.named_scope("moments"):
