@@ -83,7 +83,7 @@ def _m_step_moments(params: HMMParams, obs, mask, gamma, mixture, counts, scale,
     risk)``.
 
     The moments of every component are one contraction of the responsibilities ``[V T, N M]``
-    with the frames' features ``[1, y, vech(y y^T)]``, ``y`` the frame minus the model's
+    with the frames' features ``[y, vech(y y^T)]``, ``y`` the frame minus the model's
     mean valid frame ``c`` (so an offset of the data cancels exactly); the covariance is then
     ``E[y y^T] - (mu - c)(mu - c)^T``, which loses ``log2(E[y_i^2] / var_i)`` bits to
     cancellation. ``risk`` is True where some live component would lose more than
