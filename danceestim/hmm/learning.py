@@ -145,11 +145,15 @@ def _from_tril(tri, d: int):
 
 def _two_pass_cov(obs, mask, mixture, means, alive):
     """Weighted sample covariances ``[N, M, D, D]`` around ``means``, accumulated two-pass
-    (around the means themselves, never ``E[x x^T] - mu mu^T``): exact for any spread."""
+    (around the means themselves, never ``E[x x^T] - mu mu^T``): exact for any spread.
+
+    One einsum, not :func:`_weighted_scatter`'s unrolled entries: the fallback rarely runs, and
+    it is compiled into every fit program (a 48-model program compiled in 4.4-4.6 s with the
+    einsum, 4.6-4.8 s with the unrolled entries; 3 alternating compiles each)."""
     denom = jnp.where(alive, jnp.sum(mixture, axis=(0, 1)), 1.0)
     diff = obs[:, :, None, None, :] - means[None, None]  # [V, T, N, M, D]
     diff = jnp.where(mask[:, :, None, None, None], diff, 0.0)
-    return _weighted_scatter(mixture, diff) / denom[..., None, None]
+    return jnp.einsum("vtnm,vtnmi,vtnmj->nmij", mixture, diff, diff, precision=lax.Precision.HIGHEST) / denom[..., None, None]
 
 
 def _floored_cholesky(cov, scale, cov_floor, basis=None):
