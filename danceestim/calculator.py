@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import concurrent.futures
 from collections.abc import Sequence
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -154,6 +155,15 @@ def _scored_on(devices, params, grouped):
     return _join_windows([jax.device_put(o, devices[0]) for o in outs])
 
 
+@partial(jax.jit, static_argnames=("axis",))
+def _groups_first(params: HMMParams, axis: int | None) -> HMMParams:
+    """The subjects' batch axis ``axis`` moved first (``None``: a new group axis of 1), in one
+    program (not one eager op per leaf)."""
+    if axis is None:
+        return jax.tree.map(lambda x: x[None], params)
+    return jax.tree.map(lambda x: jnp.moveaxis(x, axis, 0), params)
+
+
 @jax.jit
 def _join_windows(outs):
     return jnp.concatenate(outs, axis=-1)
@@ -186,11 +196,10 @@ def tails_for_windows(
     if batch[-1:] != (N_TRANSITIONS,):
         raise ValueError(f"params must end with the {N_TRANSITIONS} transition models, got batch shape {batch}")
     if subject_pos is None:
-        params = jax.tree.map(lambda x: x[None], params)  # one group: S = 1
+        params = _groups_first(params, None)  # one group: S = 1
         subject_pos = np.zeros(b, np.int64)
     else:
-        q = len(batch) - 2
-        params = jax.tree.map(lambda x: jnp.moveaxis(x, q, 0), params)  # [S, *Q, 12]
+        params = _groups_first(params, len(batch) - 2)  # [S, *Q, 12]
         subject_pos = np.asarray(subject_pos, np.int64)
     n_groups = params.batch_shape[0]
     counts = np.bincount(subject_pos, minlength=n_groups)

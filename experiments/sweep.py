@@ -328,10 +328,16 @@ def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, *, n_states: 
             p = hmm.init_left_to_right(data, None, n_states, m, key=jax.random.fold_in(jax.random.key(cfg.hmm.seed), m),
                                        cov_floor=cfg.hmm.cov_floor)
         inits.append(hmm.pad_mixtures(p, m_max))
-    p0 = jax.tree.map(lambda *x: jnp.stack(x, axis=1), *inits)  # [n_teff, n_M, S, 12]
+    p0 = _stack_mixtures(inits)  # [n_teff, n_M, S, 12]
     obs = np.broadcast_to(data[:, None], (data.shape[0], len(cfg.n_mix)) + data.shape[1:])
     params, _ = hmm.baum_welch(p0, obs, n_iter=cfg.hmm.n_iter, cov_floor=cfg.hmm.cov_floor)
     return params, subs
+
+
+@jax.jit
+def _stack_mixtures(inits):
+    """The models of every M (padded to the largest) on a new axis 1, in one program."""
+    return jax.tree.map(lambda *x: jnp.stack(x, axis=1), *inits)
 
 
 @jax.jit

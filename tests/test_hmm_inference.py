@@ -99,6 +99,24 @@ def test_from_probs_round_trip(rng):
     assert np.all(np.asarray(back[1])[~hmm.band_mask(4, 2)] == 0)
 
 
+def test_indexing_the_batch(rng):
+    """params[i] is one program for every leaf (the index as data): the same arrays as indexing
+    each leaf, negative positions too, no new compile for another position, IndexError past the
+    end; slices and tuples index each leaf."""
+    from danceestim.hmm import params as hparams
+
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *[hmm.from_probs(*random_model(rng, 3, 2, 2)) for _ in range(4)])
+    for i in (0, 3, -1, np.int64(2)):
+        got, want = stacked[i], jax.tree.map(lambda x: x[i], stacked)
+        assert got.batch_shape == () and all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)))
+    before = hparams._first_axis._cache_size()
+    stacked[1]
+    assert hparams._first_axis._cache_size() == before
+    with pytest.raises(IndexError, match="out of bounds"):
+        stacked[4]
+    assert stacked[1:3].batch_shape == (2,) and stacked[None, 0].batch_shape == (1,)
+
+
 def test_no_recompile_on_new_values(rng):
     model = random_model(rng, 3, 2, 2)
     params = hmm.from_probs(*model)

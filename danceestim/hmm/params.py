@@ -15,11 +15,13 @@ part of the model class and the shapes the inference kernels compile for.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from jaxtyping import Array, Float, Shaped
 
@@ -76,8 +78,22 @@ class HMMParams:
         return dataclasses.replace(self, **kw)
 
     def __getitem__(self, idx) -> "HMMParams":
-        """Index the batch axes (``params[3]``, ``params[:, 0]``)."""
+        """Index the batch axes (``params[3]``, ``params[:, 0]``).
+
+        An integer on the first batch axis is one compiled program for every leaf (index as
+        data: any position, no recompile), not one eager op per leaf; other indices index
+        each leaf."""
+        batch = self.batch_shape
+        if isinstance(idx, (int, np.integer)) and not isinstance(idx, bool) and batch:
+            if not -batch[0] <= idx < batch[0]:
+                raise IndexError(f"index {idx} is out of bounds for the first batch axis of size {batch[0]}")
+            return _first_axis(self, jnp.asarray(idx % batch[0], jnp.int32))
         return jax.tree.map(lambda x: x[idx], self)
+
+
+@jax.jit
+def _first_axis(params: HMMParams, i) -> HMMParams:
+    return jax.tree.map(lambda x: lax.dynamic_index_in_dim(x, i, keepdims=False), params)
 
 
 # Event rank of each leaf, used to find and broadcast the batch axes.
@@ -153,6 +169,12 @@ def pad_mixtures(params: HMMParams, n_mix: int) -> HMMParams:
     extra = check_int("n_mix", n_mix, lo=params.n_mix) - params.n_mix
     if extra == 0:
         return params
+    return _pad_mixtures(params, extra)
+
+
+@partial(jax.jit, static_argnames=("extra",))
+def _pad_mixtures(params: HMMParams, extra: int) -> HMMParams:
+    """:func:`pad_mixtures`' padding, one program (not one eager op per leaf and step)."""
 
     def rep(x, axis):
         return jnp.concatenate([x] + [jnp.take(x, jnp.array([0]), axis=axis)] * extra, axis=axis)
