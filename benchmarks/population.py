@@ -26,12 +26,8 @@ writes ``results/bench_population.json``.
 from __future__ import annotations
 
 import argparse
-import collections
-import glob
 import os
 import platform
-import re
-import tempfile
 import time
 from functools import partial
 
@@ -165,24 +161,12 @@ def profile_fit(models=48):
     lens = jnp.full((models, V), T, jnp.int32)
     compiled = learning._baum_welch_jit.lower(p0, obs, lens, ITERS, None, 1e-2).compile()
     jax.block_until_ready(compiled(p0, obs, lens, None, 1e-2))
-    phase = {}
-    for line in compiled.as_text().splitlines():
-        hit = re.match(r'\s*(?:ROOT )?%?([\w.\-]+) = (?:\([^)]*\)|\S+) ([\w\-]+)\(.*?op_name="([^"]+)"', line)
-        if hit and hit.group(2) not in ("while", "conditional", "call"):  # leaf thunks only
-            found = [x for x in PHASES if f"{x}" in hit.group(3)]
-            phase[hit.group(1)] = found[0] if found else "rest (loop carries, convergence)"
-    with tempfile.TemporaryDirectory() as tmp:
-        with jax.profiler.trace(tmp):
-            jax.block_until_ready(compiled(p0, obs, lens, None, 1e-2))
-        data = jax.profiler.ProfileData.from_file(glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)[0])
-    ns = collections.Counter()
-    for plane in data.planes:
-        for line in plane.lines:
-            for ev in line.events:
-                if ev.name in phase:
-                    ns[phase[ev.name]] += ev.duration_ns
-    total = sum(ns.values())
-    return {k: v / total for k, v in ns.most_common()}
+
+    def phase(op_name):
+        found = [x for x in PHASES if x in op_name]
+        return found[0] if found else "rest (loop carries, convergence)"
+
+    return _common.thunk_shares(compiled, lambda: compiled(p0, obs, lens, None, 1e-2), phase)
 
 
 def sim_rows(args):

@@ -22,11 +22,8 @@ Run: ``python benchmarks/sim.py [--batches 1 256 1024 4096] [--steps 1000] [--pl
 from __future__ import annotations
 
 import argparse
-import collections
-import glob
 import os
 import re
-import tempfile
 import time
 
 # Two host devices (one per core) so the MJX rollout can shard_map over them; must be set
@@ -91,24 +88,12 @@ def profile_stages(batch, steps, decimate=10):
     compiled = ro._batch_runner().lower(m, tp, ks, n_blocks=steps // decimate, decimate=decimate,
                                         geom=geometry()).compile()
     jax.block_until_ready(compiled(m, tp, ks))
-    scope = {}
-    for line in compiled.as_text().splitlines():
-        hit = re.match(r'\s*(?:ROOT )?%?([\w.\-]+) = (?:\([^)]*\)|\S+) ([\w\-]+)\(.*?op_name="([^"]+)"', line)
-        if hit and hit.group(2) not in ("while", "conditional", "call"):  # leaf thunks only: no double counting
-            found = re.search(r"\b(" + "|".join(STAGES) + r")\b", hit.group(3))
-            scope[hit.group(1)] = found.group(1) if found else "loop, recording"
-    with tempfile.TemporaryDirectory() as tmp:
-        with jax.profiler.trace(tmp):
-            jax.block_until_ready(compiled(m, tp, ks))
-        data = jax.profiler.ProfileData.from_file(glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)[0])
-    ns = collections.Counter()
-    for plane in data.planes:
-        for line in plane.lines:
-            for ev in line.events:
-                if ev.name in scope:
-                    ns[scope[ev.name]] += ev.duration_ns
-    total = sum(ns.values())
-    return {k: v / total for k, v in ns.most_common()}
+
+    def stage(op_name):
+        found = re.search(r"\b(" + "|".join(STAGES) + r")\b", op_name)
+        return found.group(1) if found else "loop, recording"
+
+    return _common.thunk_shares(compiled, lambda: compiled(m, tp, ks), stage)
 
 
 def _interleaved(fns: dict, repeats: int) -> tuple[dict, dict]:
