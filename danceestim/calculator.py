@@ -142,9 +142,10 @@ def _scored_on(devices, params, grouped):
     overlap too), gathered on the first device along the windows axis."""
     n = len(devices)
     width = grouped.shape[1]
-    if n == 1 or width < SCORE_SPLIT or width % n:
-        return _tails_grouped(params, jnp.asarray(grouped))
-    size = width // n
+    if n == 1 or width < SCORE_SPLIT:
+        return _tails_grouped(jax.device_put(params, devices[0]), jax.device_put(grouped, devices[0]))
+    size = -(-width // n)  # equal slices (one program): the last padded with copies of a window
+    grouped = np.concatenate([grouped, np.repeat(grouped[:, -1:], n * size - width, axis=1)], axis=1)
     parts = [(jax.device_put(params, d), jax.device_put(grouped[:, i * size:(i + 1) * size], d))
              for i, d in enumerate(devices)]
     from danceestim.hmm.learning import _callers_config  # the fit's thread helper (x64 and co.)
@@ -152,7 +153,7 @@ def _scored_on(devices, params, grouped):
     in_callers_config = _callers_config()
     with concurrent.futures.ThreadPoolExecutor(n) as pool:
         outs = list(pool.map(lambda part: in_callers_config(_tails_grouped, *part), parts))
-    return _join_windows([jax.device_put(o, devices[0]) for o in outs])
+    return _join_windows([jax.device_put(o, devices[0]) for o in outs], width)
 
 
 @partial(jax.jit, static_argnames=("axis",))
@@ -164,9 +165,9 @@ def _groups_first(params: HMMParams, axis: int | None) -> HMMParams:
     return jax.tree.map(lambda x: jnp.moveaxis(x, axis, 0), params)
 
 
-@jax.jit
-def _join_windows(outs):
-    return jnp.concatenate(outs, axis=-1)
+@partial(jax.jit, static_argnames=("width",))
+def _join_windows(outs, width: int):
+    return jnp.concatenate(outs, axis=-1)[..., :width]
 
 
 def tails_for_windows(

@@ -57,9 +57,9 @@ def test_groups_and_model_axes_equal_the_per_window_kernel(rng):
 
 
 def test_windows_split_over_devices_equal_one_program(rng, monkeypatch):
-    """From SCORE_SPLIT padded windows a subject the windows are scored in one slice per
-    device: the same numbers bit for bit (a device named twice runs both slices), and a
-    device list must hold devices."""
+    """From SCORE_SPLIT padded windows a subject the windows are scored in one equal slice per
+    device (the last padded when the devices do not divide them): the same numbers bit for bit
+    (a device named twice runs both slices), and a device list must hold devices."""
     from danceestim import calculator
 
     monkeypatch.setattr(calculator, "SCORE_SPLIT", 16)  # small shapes, the same code path
@@ -74,6 +74,9 @@ def test_windows_split_over_devices_equal_one_program(rng, monkeypatch):
     two = np.asarray(tails_for_windows(params, x, devices=[cpu, cpu]))
     assert calls[1:] == [(1, 16, 5, 3)] * 2  # one slice each
     np.testing.assert_array_equal(two, one)
+    three = np.asarray(tails_for_windows(params, x, devices=[cpu] * 3))  # 32 = 11 + 11 + 10 (+ 1 padding)
+    assert calls[3:] == [(1, 11, 5, 3)] * 3
+    np.testing.assert_array_equal(three, one)
     with pytest.raises(TypeError, match="devices must be"):
         tails_for_windows(params, x, devices=[])
 

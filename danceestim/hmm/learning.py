@@ -1,6 +1,7 @@
 """Baum-Welch (EM) for left-to-right GMM-HMMs over a training set of V sequences.
 
-The M-step is exact to float32 round-off under one constraint: every
+The M-step is exact (up to the round-off bound of :data:`CANCELLATION_BITS`) under one
+constraint: every
 covariance's eigenvalues are at least ``cov_floor`` times the training data's per-channel
 variance. Clipping the eigenvalues of the weighted sample covariance at that bound is the exact
 maximiser of the Gaussian likelihood under the constraint, so EM stays an EM and the
@@ -47,33 +48,12 @@ from danceestim.hmm.params import EVENT_DIMS, HMMParams
 
 __all__ = ["baum_welch"]
 
-_UNROLL_MAX_D = 8  # up to this D the scatter matrix is D (D + 1) / 2 fused reductions
-
-
-def _weighted_scatter(w, diff):
-    """``sum_{v,t} w[v,t,n,m] diff[v,t,n,m,i] diff[v,t,n,m,j]`` ``[N, M, D, D]``.
-
-    For small D each lower-triangle entry is one fused multiply-reduce over the frames, which
-    XLA vectorises across states and components; a batched matmul of [D, VT] x [VT, D] blocks
-    is far slower for these sizes. Exactly symmetric by construction.
-    """
-    d = diff.shape[-1]
-    if d > _UNROLL_MAX_D:
-        return jnp.einsum("vtnm,vtnmi,vtnmj->nmij", w, diff, diff)
-    entry = {}
-    for i in range(d):
-        wi = w * diff[..., i]
-        for j in range(i + 1):
-            entry[i, j] = jnp.sum(wi * diff[..., j], axis=(0, 1))  # [N, M]
-    rows = [jnp.stack([entry[max(i, j), min(i, j)] for j in range(d)], axis=-1) for i in range(d)]
-    return jnp.stack(rows, axis=-2)
-
-
 CANCELLATION_BITS = 10
 """The M-step's covariances come from one contraction over the frames (centred one-pass, see
 :func:`_m_step_moments`) unless some component of the batch would lose more than this many
-bits to cancellation; then the whole batch takes the exact two-pass form. 10 bits of float32's
-24 keep every covariance entry to ~1e-4 of its scale."""
+bits to cancellation; then the whole batch takes the exact two-pass form. 10 of float32's 23
+mantissa bits keep every covariance entry to ~1e-4 of its (floored) variance; another dtype
+allows the same share of its own mantissa (float64: 23 of 52 bits)."""
 
 
 def _m_step_moments(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_floor):
@@ -130,7 +110,8 @@ def _m_step_moments(params: HMMParams, obs, mask, gamma, mixture, counts, scale,
     cov = _from_tril(tri, d)
     var = jnp.maximum(jnp.diagonal(cov, axis1=-2, axis2=-1), (cov_floor * scale**2)[None, None])  # [N, M, D]
     sq = second[..., np.flatnonzero(il == jl)]  # E[y_i^2], [N, M, D]
-    risk = jnp.any(alive[..., None] & (sq > 2.0**CANCELLATION_BITS * var))
+    allowed = 2.0 ** (CANCELLATION_BITS * jnp.finfo(dtype).nmant / jnp.finfo(jnp.float32).nmant)
+    risk = jnp.any(alive[..., None] & (sq > allowed * var))
     new = params.replace(log_init=log_init, log_trans=log_trans, log_weights=log_weights, means=means)
     return new, cov, alive, risk
 
@@ -147,9 +128,10 @@ def _two_pass_cov(obs, mask, mixture, means, alive):
     """Weighted sample covariances ``[N, M, D, D]`` around ``means``, accumulated two-pass
     (around the means themselves, never ``E[x x^T] - mu mu^T``): exact for any spread.
 
-    One einsum, not :func:`_weighted_scatter`'s unrolled entries: the fallback rarely runs, and
-    it is compiled into every fit program (a 48-model program compiled in 4.4-4.6 s with the
-    einsum, 4.6-4.8 s with the unrolled entries; 3 alternating compiles each)."""
+    One einsum, not the D (D + 1) / 2 unrolled entry reductions this M-step used before its
+    one-pass form: the fallback rarely runs, and it is compiled into every fit program (a
+    48-model program compiled in 4.4-4.6 s with the einsum, 4.6-4.8 s with the unrolled
+    entries; 3 alternating compiles each)."""
     denom = jnp.where(alive, jnp.sum(mixture, axis=(0, 1)), 1.0)
     diff = obs[:, :, None, None, :] - means[None, None]  # [V, T, N, M, D]
     diff = jnp.where(mask[:, :, None, None, None], diff, 0.0)
