@@ -24,7 +24,6 @@ does not recompile).
 
 from __future__ import annotations
 
-import concurrent.futures
 from collections.abc import Sequence
 from functools import partial
 
@@ -34,7 +33,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int
 
-from danceestim.hmm import HMMParams, _kernels, score_final_states
+from danceestim.hmm import HMMParams, _devices, _kernels, score_final_states
 from danceestim.knowledge import N_TRANSITIONS, candidate_table
 from danceestim.shapes import ArrayLike
 
@@ -148,11 +147,7 @@ def _scored_on(devices, params, grouped):
     grouped = np.concatenate([grouped, np.repeat(grouped[:, -1:], n * size - width, axis=1)], axis=1)
     parts = [(jax.device_put(params, d), jax.device_put(grouped[:, i * size:(i + 1) * size], d))
              for i, d in enumerate(devices)]
-    from danceestim.hmm.learning import _callers_config  # the fit's thread helper (x64 and co.)
-
-    in_callers_config = _callers_config()
-    with concurrent.futures.ThreadPoolExecutor(n) as pool:
-        outs = list(pool.map(lambda part: in_callers_config(_tails_grouped, *part), parts))
+    outs = _devices.side_by_side(_tails_grouped, parts)
     return _join_windows([jax.device_put(o, devices[0]) for o in outs], width)
 
 
@@ -213,8 +208,5 @@ def tails_for_windows(
     grid[:] = order[0] if b else 0
     grid[subject_pos, slot] = np.arange(b)
     grouped = windows[grid] if b else np.zeros((n_groups, width) + windows.shape[1:], windows.dtype)
-    devices = jax.local_devices() if devices is None else list(devices)
-    if not devices or not all(isinstance(d, jax.Device) for d in devices):
-        raise TypeError(f"devices must be a non-empty sequence of jax.Device, got {devices!r}")
-    out = _scored_on(devices, params, grouped)  # [S, *Q, 12, N, width]
+    out = _scored_on(_devices.local(devices), params, grouped)  # [S, *Q, 12, N, width]
     return _pick(out, jnp.asarray(subject_pos), jnp.asarray(slot))

@@ -18,7 +18,8 @@ Public API (outside scripts rely on these names):
 Modules: ``params`` (the pytree), ``emissions`` (GMM log-densities), ``inference``,
 ``learning`` (Baum-Welch), ``gradient`` (optax), ``init``; package-private ``_stats`` (the
 leaf: floor, scale, safe log, logsumexp), ``_kernels`` (forward-backward, validation,
-batching), ``_checks``, ``_batch``.
+batching), ``_checks``, ``_batch``, ``_devices`` (host-level dispatch over the local
+devices: the fit's chunks, the Calculator's window slices), ``_smallla``.
 """
 
 from danceestim.hmm._checks import check_obs_values, check_params, check_scores_finite

@@ -25,8 +25,6 @@ they stay exactly zero.
 
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
 from collections.abc import Sequence
 from functools import partial
 
@@ -40,7 +38,7 @@ from danceestim.validation import check_int, check_real
 
 from jaxtyping import Array, Float, Shaped
 
-from danceestim.hmm import _kernels, _smallla
+from danceestim.hmm import _devices, _kernels, _smallla
 from danceestim.hmm._batch import broadcast_shape
 from danceestim.shapes import ArrayLike
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, floor_covariance, safe_log
@@ -268,36 +266,11 @@ def _fit_chunks(p, o, lens, n_iter: int, tol, cov_floor, devices):
     placed = [devices[i % len(devices)] for i in range(n)]
     chunks = [jax.device_put(c, d) for c, d in zip(_cut((p, o, lens), n, size), placed)]
     run = lambda c: _baum_welch_jit(*c, n_iter, tol, cov_floor)  # noqa: E731
-    # The first chunk of each device from its own thread: a program not yet compiled for that
-    # device compiles there, so the devices' compiles run side by side, not one after another.
-    # JAX's configuration contexts are per thread: the workers re-enter the caller's.
+    # The first chunk of each device from its own thread (its compile runs beside the others').
     lead = sorted({d: i for i, d in reversed(list(enumerate(placed)))}.values())
-    in_callers_config = _callers_config()
-    with concurrent.futures.ThreadPoolExecutor(len(lead)) as pool:
-        led = dict(zip(lead, pool.map(lambda i: in_callers_config(run, chunks[i]), lead)))
+    led = dict(zip(lead, _devices.side_by_side(run, [(chunks[i],) for i in lead])))
     outs = [led[i] if i in led else run(c) for i, c in enumerate(chunks)]
     return _join([jax.device_put(x, devices[0]) for x in outs], flat)
-
-
-def _callers_config():
-    """``f(fn, *args)`` that calls ``fn(*args)`` under this thread's JAX settings (x64, the
-    default matmul precision, dtype promotion, disable_jit), which a worker thread would
-    otherwise not see: a float64 fit would come back float32."""
-    x64 = jax.config.jax_enable_x64
-    precision = jax.config.jax_default_matmul_precision
-    promotion = jax.config.jax_numpy_dtype_promotion
-    no_jit = jax.config.jax_disable_jit
-
-    def call(fn, *args):
-        with contextlib.ExitStack() as stack:
-            stack.enter_context(jax.enable_x64(x64))
-            stack.enter_context(jax.numpy_dtype_promotion(promotion))
-            stack.enter_context(jax.disable_jit(no_jit))
-            if precision is not None:
-                stack.enter_context(jax.default_matmul_precision(precision))
-            return fn(*args)
-
-    return call
 
 
 @partial(jax.jit, static_argnames=("n", "size"))
@@ -362,9 +335,7 @@ def baum_welch(
     _kernels.validate(params, obs, lengths, seq_rank=3)
     if np.shape(obs)[-3] < 1:
         raise ValueError("obs has no training sequences (V=0): Baum-Welch needs at least one per model")
-    devices = jax.local_devices() if devices is None else list(devices)
-    if not devices or not all(isinstance(d, jax.Device) for d in devices):
-        raise TypeError(f"devices must be a non-empty sequence of jax.Device, got {devices!r}")
+    devices = _devices.local(devices)
     obs = jnp.asarray(obs)
     shapes = [params.batch_shape, obs.shape[:-3]] + ([] if lengths is None else [np.shape(lengths)[:-1]])
     full = tuple(int(x) for x in broadcast_shape(*shapes))
