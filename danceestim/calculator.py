@@ -136,9 +136,9 @@ device; below ~1,000 windows one program's few milliseconds are not worth a seco
 
 def _scored_on(devices, params, grouped):
     """:func:`_tails_grouped` with the windows axis (``grouped [S, W, T, D]``) cut into one
-    equal slice per device, each dispatched to its device (asynchronously: the devices run
-    side by side; the first slice of each device from its own thread, so their compiles
-    overlap too), gathered on the first device along the windows axis."""
+    equal slice per device, each dispatched to its device from its own thread (the devices run
+    side by side, and so do their compiles: ``hmm._devices.side_by_side``), gathered on the
+    first device along the windows axis."""
     n = len(devices)
     width = grouped.shape[1]
     if n == 1 or width < SCORE_SPLIT:

@@ -349,8 +349,8 @@ def test_far_apart_components_take_the_exact_two_pass_covariances(rng):
     lengths = jnp.full((len(xs),), xs.shape[1], jnp.int32)
     obs, lengths, mask, scale = _kernels.training_frames(obs, lengths)
     _, gamma, mixture, counts = jax.vmap(_kernels.estep, in_axes=(None, 0, 0))(params, obs, lengths)
-    moved, one_pass, alive, risk = learning._m_step_moments(params, obs, mask, gamma, mixture, counts, scale,
-                                                            jnp.float32(floor))
+    moved, one_pass, alive, risk = learning._m_step_moments(params, learning._centred_features(obs, mask), gamma,
+                                                            mixture, counts, scale, jnp.float32(floor))
     assert bool(risk) and np.abs(np.asarray(one_pass) - ref[4]).max() > 100 * cov_atol
     two_pass = learning._two_pass_cov(obs, mask, mixture, moved.means, alive)
     np.testing.assert_allclose(np.asarray(two_pass), ref[4], atol=cov_atol)

@@ -54,22 +54,36 @@ mantissa bits keep every covariance entry to ~1e-4 of its (floored) variance; an
 allows the same share of its own mantissa (float64: 23 of 52 bits)."""
 
 
-def _m_step_moments(params: HMMParams, obs, mask, gamma, mixture, counts, scale, cov_floor):
+def _centred_features(obs, mask):
+    """``(c [D], features [V, T, D + D (D + 1) / 2])`` of a training set ``obs [V, T, D]``:
+    ``c`` the mean valid frame, the features ``[y, vech(y y^T)]`` of ``y = x - c`` (zero on
+    padding frames). They depend on the data only: computed once per fit, not per iteration."""
+    d = obs.shape[-1]
+    w = mask.astype(obs.dtype)[..., None]
+    c = jnp.sum(w * obs, axis=(0, 1)) / jnp.maximum(jnp.sum(w), 1.0)  # [D]
+    y = jnp.where(mask[..., None], obs - c[None, None], 0.0)  # [V, T, D]
+    il, jl = np.tril_indices(d)
+    return c, jnp.concatenate([y, y[..., il] * y[..., jl]], axis=-1)
+
+
+def _m_step_moments(params: HMMParams, centred, gamma, mixture, counts, scale, cov_floor):
     """The exact M-step from the summed sufficient statistics of V sequences, all but the
     covariance floor and factorisation: ``(params with the new init, transitions, weights
     and means, weighted sample covariances [N, M, D, D] around the new means, alive [N, M],
     risk)``.
 
     The moments of every component are one contraction of the responsibilities ``[V T, N M]``
-    with the frames' features ``[y, vech(y y^T)]``, ``y`` the frame minus the model's
-    mean valid frame ``c`` (so an offset of the data cancels exactly); the covariance is then
+    with the frames' features ``[y, vech(y y^T)]`` (``centred``, :func:`_centred_features`),
+    ``y`` the frame minus the model's mean valid frame ``c`` (so an offset of the data cancels
+    exactly); the covariance is then
     ``E[y y^T] - (mu - c)(mu - c)^T``, which loses ``log2(E[y_i^2] / var_i)`` bits to
     cancellation. ``risk`` is True where some live component would lose more than
     :data:`CANCELLATION_BITS` (its variance measured against the floor it will get, ``cov_floor
     * scale^2``); the caller then recomputes the batch two-pass (:func:`_two_pass_cov`)."""
     dtype = params.means.dtype
     eps = jnp.finfo(dtype).eps
-    v, _, d = obs.shape
+    c, feats = centred
+    v, d = feats.shape[0], c.shape[0]
     # Initial distribution: mean posterior of the first frame.
     log_init = safe_log(jnp.sum(gamma[:, 0], axis=0) / v)
     log_init = jnp.where(jnp.isfinite(params.log_init), log_init, -jnp.inf)
@@ -93,11 +107,7 @@ def _m_step_moments(params: HMMParams, obs, mask, gamma, mixture, counts, scale,
     # y and carry no responsibility).
     alive = nk > eps * v  # [N, M]
     denom = jnp.where(alive, nk, 1.0)
-    w = mask.astype(dtype)[..., None]
-    c = jnp.sum(w * obs, axis=(0, 1)) / jnp.maximum(jnp.sum(w), 1.0)  # [D]
-    y = jnp.where(mask[..., None], obs - c[None, None], 0.0)  # [V, T, D]
     il, jl = np.tril_indices(d)
-    feats = jnp.concatenate([y, y[..., il] * y[..., jl]], axis=-1)  # [V, T, D + D (D + 1) / 2]
     n, m = nk.shape
     mom = jnp.einsum("vtk,vtf->kf", mixture.reshape(v, -1, n * m), feats.reshape(v, -1, feats.shape[-1]),
                      precision=lax.Precision.HIGHEST).reshape(n, m, -1) / denom[..., None]
@@ -175,7 +185,8 @@ def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
     dtype = params.means.dtype
     obs, lengths, mask, scale = jax.vmap(_kernels.training_frames)(obs.astype(dtype), lengths)
     estep = jax.vmap(jax.vmap(_kernels.estep, in_axes=(None, 0, 0)))
-    moments = jax.vmap(_m_step_moments, in_axes=(0, 0, 0, 0, 0, 0, 0, None))
+    centred = jax.vmap(_centred_features)(obs, mask)
+    moments = jax.vmap(_m_step_moments, in_axes=(0, 0, 0, 0, 0, 0, None))
     two_pass = jax.vmap(_two_pass_cov)
     cov_floor = jnp.asarray(cov_floor, dtype)
     tol = jnp.asarray(-jnp.inf if tol is None else tol, dtype)
@@ -186,7 +197,7 @@ def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
             ll, gamma, mixture, counts = estep(p, obs, lengths)
         total = jnp.sum(ll, axis=-1)  # [B]
         with jax.named_scope("moments"):
-            new, cov, alive, risk = moments(p, obs, mask, gamma, mixture, counts, scale, cov_floor)
+            new, cov, alive, risk = moments(p, centred, gamma, mixture, counts, scale, cov_floor)
         # One branch runs (a cond on the whole batch, not a select): the exact two-pass
         # covariances only where cancellation would cost precision.
         with jax.named_scope("two_pass"):
