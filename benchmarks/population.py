@@ -157,16 +157,15 @@ def profile_fit(models=48):
     train, _ = _data(rng, 1)
     train = np.concatenate([train[0]] * (-(-models // K)))[:models]
     p0 = hmm.init_paper(train, M)
-    obs = jnp.asarray(train)
-    lens = jnp.full((models, V), T, jnp.int32)
-    compiled = learning._baum_welch_jit.lower(p0, obs, lens, ITERS, None, 1e-2).compile()
-    jax.block_until_ready(compiled(p0, obs, lens, None, 1e-2))
+    p, frames = learning._flatten(p0, jnp.asarray(train), None, (models,))
+    compiled = jax.jit(lambda p, frames: learning._em_frames(p, *frames, ITERS, None, 1e-2)).lower(p, frames).compile()
+    jax.block_until_ready(compiled(p, frames))
 
     def phase(op_name):
         found = [x for x in PHASES if x in op_name]
         return found[0] if found else "rest (loop carries, convergence)"
 
-    return _common.thunk_shares(compiled, lambda: compiled(p0, obs, lens, None, 1e-2), phase)
+    return _common.thunk_shares(compiled, lambda: compiled(p, frames), phase)
 
 
 def sim_rows(args):

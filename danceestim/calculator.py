@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.sharding import NamedSharding, PartitionSpec
 from jaxtyping import Array, Float, Int
 
 from danceestim.hmm import HMMParams, _devices, _kernels, score_final_states
@@ -136,19 +137,32 @@ device; below ~1,000 windows one program's few milliseconds are not worth a seco
 
 def _scored_on(devices, params, grouped):
     """:func:`_tails_grouped` with the windows axis (``grouped [S, W, T, D]``) cut into one
-    equal slice per device, each dispatched to its device from its own thread (the devices run
-    side by side, and so do their compiles: ``hmm._devices.side_by_side``), gathered on the
-    first device along the windows axis."""
-    n = len(devices)
+    equal slice per device (the last padded with copies of a window; one device below
+    :data:`SCORE_SPLIT` padded windows a subject), as one program over the devices
+    (:func:`_tails_on_mesh`), gathered on the first device."""
     width = grouped.shape[1]
-    if n == 1 or width < SCORE_SPLIT:
-        return _tails_grouped(jax.device_put(params, devices[0]), jax.device_put(grouped, devices[0]))
-    size = -(-width // n)  # equal slices (one program): the last padded with copies of a window
-    grouped = np.concatenate([grouped, np.repeat(grouped[:, -1:], n * size - width, axis=1)], axis=1)
-    parts = [(jax.device_put(params, d), jax.device_put(grouped[:, i * size:(i + 1) * size], d))
-             for i, d in enumerate(devices)]
-    outs = _devices.side_by_side(_tails_grouped, parts)
-    return _join_windows([jax.device_put(o, devices[0]) for o in outs], width)
+    use = _devices.distinct(devices)[: 1 if width < SCORE_SPLIT else None]
+    n = len(use)
+    size = -(-width // n)
+    if n * size > width:
+        grouped = np.concatenate([grouped, np.repeat(grouped[:, -1:], n * size - width, axis=1)], axis=1)
+    mesh = _devices.mesh(tuple(use))
+    params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
+    grouped = jax.device_put(grouped, NamedSharding(mesh, PartitionSpec(None, "d")))
+    return _first_windows(jax.device_put(_tails_on_mesh(params, grouped, mesh=mesh), devices[0]), width)
+
+
+@partial(jax.jit, static_argnames=("mesh",))
+def _tails_on_mesh(params: HMMParams, grouped: jax.Array, *, mesh) -> jax.Array:
+    """:func:`_tails_grouped` on a slice of the windows a device (``grouped [S, W, T, D]`` split
+    on ``W`` over ``mesh``), one program compiled once for all the devices. Every host-level
+    call runs this program, one device or several: the windows are the minor axis of every op,
+    so each slice has the same arithmetic, and the numbers are the same bit for bit on any
+    number of devices (tested); an SPMD program does not always round like the same
+    arithmetic compiled as a plain program."""
+    out = PartitionSpec(*([None] * (len(params.batch_shape) + 1)), "d")  # [S, *P, N, W]
+    return jax.shard_map(_tails_grouped, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec(None, "d")), out_specs=out,
+                         check_vma=False)(params, grouped)
 
 
 @partial(jax.jit, static_argnames=("axis",))
@@ -161,8 +175,8 @@ def _groups_first(params: HMMParams, axis: int | None) -> HMMParams:
 
 
 @partial(jax.jit, static_argnames=("width",))
-def _join_windows(outs, width: int):
-    return jnp.concatenate(outs, axis=-1)[..., :width]
+def _first_windows(tails, width: int):
+    return tails[..., :width]
 
 
 def tails_for_windows(

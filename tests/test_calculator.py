@@ -56,27 +56,18 @@ def test_groups_and_model_axes_equal_the_per_window_kernel(rng):
         np.testing.assert_allclose(got[b], ref, rtol=1e-6, atol=1e-4)
 
 
-def test_windows_split_over_devices_equal_one_program(rng, monkeypatch):
-    """From SCORE_SPLIT padded windows a subject the windows are scored in one equal slice per
-    device (the last padded when the devices do not divide them): the same numbers bit for bit
-    (a device named twice runs both slices), and a device list must hold devices."""
+def test_windows_split_over_devices_from_score_split(rng, monkeypatch):
+    """From SCORE_SPLIT padded windows a subject the windows are split over the distinct devices
+    (a device named twice is one device: one slice, the same numbers), below it one device;
+    a device list must hold devices. Several real devices: tests/test_devices.py."""
     from danceestim import calculator
 
     monkeypatch.setattr(calculator, "SCORE_SPLIT", 16)  # small shapes, the same code path
     params, _ = _models(rng, 12, 4, 2, 3, 2)
     x = rng.normal(scale=2.0, size=(30, 5, 3)).astype(np.float32)  # 30 windows: a bucket of 32
-    calls = []
-    real = calculator._tails_grouped
-    monkeypatch.setattr(calculator, "_tails_grouped", lambda p, w: calls.append(w.shape) or real(p, w))
     one = np.asarray(tails_for_windows(params, x, devices=jax.devices()[:1]))
-    assert calls == [(1, 32, 5, 3)]
     cpu = jax.devices()[0]
-    two = np.asarray(tails_for_windows(params, x, devices=[cpu, cpu]))
-    assert calls[1:] == [(1, 16, 5, 3)] * 2  # one slice each
-    np.testing.assert_array_equal(two, one)
-    three = np.asarray(tails_for_windows(params, x, devices=[cpu] * 3))  # 32 = 11 + 11 + 10 (+ 1 padding)
-    assert calls[3:] == [(1, 11, 5, 3)] * 3
-    np.testing.assert_array_equal(three, one)
+    np.testing.assert_array_equal(np.asarray(tails_for_windows(params, x, devices=[cpu, cpu])), one)
     with pytest.raises(TypeError, match="devices must be"):
         tails_for_windows(params, x, devices=[])
 

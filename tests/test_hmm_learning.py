@@ -250,10 +250,10 @@ def test_baum_welch_no_recompile(rng):
     obs = rng.normal(size=(4, 6, 5, 2))
     p0 = hmm.init_paper(obs, 2)
     hmm.baum_welch(p0, obs, n_iter=3)
-    before = learning._baum_welch_jit._cache_size()
+    before = learning._em_on_mesh._cache_size()
     p1 = hmm.init_paper(obs + 1.0, 2)
     hmm.baum_welch(p1, obs + 1.0, n_iter=3, cov_floor=0.01)
-    assert learning._baum_welch_jit._cache_size() == before
+    assert learning._em_on_mesh._cache_size() == before
 
 
 def test_tol_freezes_converged_models(rng):
@@ -375,6 +375,12 @@ def test_padded_mixtures_are_the_same_model(rng):
         np.testing.assert_allclose(hmm.log_likelihood(got, windows), hmm.log_likelihood(ref, windows), rtol=1e-5, atol=1.5e-3)
 
 
+def _alone(part, obs, n_iter):
+    """A batch of at most FIT_CHUNK models fitted alone, as one chunk on one device."""
+    p, frames = learning._flatten(part, obs, None, (obs.shape[0],))
+    return learning._fit_chunks(p, frames, n_iter, None, hmm.DEFAULT_COV_FLOOR, jax.devices()[:1])
+
+
 def _chunk_problem(rng, b=10):
     obs = rng.normal(size=(b, 6, 5, 2)) + np.linspace(0, 3, 5)[:, None] + rng.normal(size=(b, 1, 1, 2))
     return hmm.init_paper(obs, 2), obs
@@ -390,11 +396,10 @@ def test_large_batches_run_in_fixed_chunks(rng, monkeypatch):
     got, ll = hmm.baum_welch(p0, obs, n_iter=6)
     assert ll.shape == (10, 6) and got.means.shape == whole.means.shape
     flat_obs = jnp.asarray(obs, jnp.float32)
-    lens = jnp.full((10, 6), 5, jnp.int32)
     for lo in (0, 4, 8):
         idx = np.minimum(np.arange(lo, lo + 4), 9)  # the last chunk: models 8, 9, 9, 9
         part = jax.tree.map(lambda x: x[idx], p0)
-        ref, ll_ref = learning._baum_welch_jit(part, flat_obs[idx], lens[idx], 6, None, hmm.DEFAULT_COV_FLOOR)
+        ref, ll_ref = _alone(part, flat_obs[idx], 6)
         keep = slice(0, min(4, 10 - lo))
         np.testing.assert_array_equal(np.asarray(ll[lo:lo + 4]), np.asarray(ll_ref[keep]))
         np.testing.assert_array_equal(np.asarray(got.chol[lo:lo + 4]), np.asarray(ref.chol[keep]))
@@ -408,73 +413,34 @@ def test_batches_from_fit_split_run_as_two_chunks(rng, monkeypatch):
     p0, obs = _chunk_problem(rng, b=5)
     monkeypatch.setattr(learning, "FIT_SPLIT", 5)  # 5 models -> 2 chunks of 3 (one padding copy)
     sizes = []
-    jitted = learning._baum_welch_jit
-    monkeypatch.setattr(learning, "_baum_welch_jit", lambda p, *a: sizes.append(p.means.shape[0]) or jitted(p, *a))
+    jitted = learning._em_on_mesh
+    monkeypatch.setattr(learning, "_em_on_mesh", lambda p, *a, **k: sizes.append((p.means.shape[0], k["size"])) or jitted(p, *a, **k))
     got, ll = hmm.baum_welch(p0, obs, n_iter=4)
-    assert sizes == [3, 3]
-    monkeypatch.setattr(learning, "_baum_welch_jit", jitted)
+    assert sizes == [(6, 3)]  # one call: two chunks of 3 (ROUND_CHUNKS a device)
+    monkeypatch.setattr(learning, "_em_on_mesh", jitted)
     flat_obs = jnp.asarray(obs, jnp.float32)
-    lens = jnp.full((5, 6), 5, jnp.int32)
     for lo, idx in ((0, [0, 1, 2]), (3, [3, 4, 4])):
         part = jax.tree.map(lambda x: x[np.asarray(idx)], p0)
-        ref, ll_ref = learning._baum_welch_jit(part, flat_obs[np.asarray(idx)], lens[np.asarray(idx)], 4, None,
-                                               hmm.DEFAULT_COV_FLOOR)
+        ref, ll_ref = _alone(part, flat_obs[np.asarray(idx)], 4)
         keep = slice(0, min(3, 5 - lo))
         np.testing.assert_array_equal(np.asarray(ll[lo:lo + 3]), np.asarray(ll_ref[keep]))
         np.testing.assert_array_equal(np.asarray(got.chol[lo:lo + 3]), np.asarray(ref.chol[keep]))
     monkeypatch.setattr(learning, "FIT_SPLIT", 6)  # below it: the whole batch is one program
     one, ll_one = hmm.baum_welch(p0, obs, n_iter=4)
-    ref, ll_ref = learning._baum_welch_jit(p0, flat_obs, lens, 4, None, hmm.DEFAULT_COV_FLOOR)
+    ref, ll_ref = _alone(p0, flat_obs, 4)
     np.testing.assert_array_equal(np.asarray(ll_one), np.asarray(ll_ref))
 
 
 def test_split_batches_keep_float64(rng):
-    """The chunks' worker threads run under the caller's JAX settings: a float64 fit of a
-    split batch stays float64 and equals the one-program float64 fit to round-off."""
+    """A float64 fit of a split batch stays float64 and equals the one-chunk float64 fit to
+    round-off."""
     p0, obs = _chunk_problem(rng, b=learning.FIT_SPLIT)
     with jax.enable_x64(True):
         p64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), p0)
         got, ll = hmm.baum_welch(p64, np.asarray(obs, np.float64), n_iter=3)
         assert ll.dtype == jnp.float64 and got.means.dtype == jnp.float64 and got.chol.dtype == jnp.float64
-        lens = jnp.full(obs.shape[:2], obs.shape[2], jnp.int32)
-        ref, ll_ref = learning._baum_welch_jit(p64, jnp.asarray(obs, jnp.float64), lens, 3, None, hmm.DEFAULT_COV_FLOOR)
+        ref, ll_ref = _alone(p64, jnp.asarray(obs, jnp.float64), 3)
         np.testing.assert_allclose(np.asarray(ll), np.asarray(ll_ref), rtol=1e-12)
-
-
-@pytest.mark.slow
-def test_chunks_on_two_devices_equal_one_device(tmp_path, monkeypatch):
-    """The chunks spread over 2 host devices (a subprocess) give the numbers of this
-    one-device process bit for bit (the chunks depend on the batch size only), and the result
-    lands on the first device."""
-    import subprocess
-    import sys
-
-    code = """
-import sys
-from danceestim.runtime import configure_xla
-configure_xla(host_devices=2)
-import jax, numpy as np
-from danceestim import hmm
-from danceestim.hmm import learning
-learning.FIT_CHUNK = 4
-obs = np.load(sys.argv[1])["obs"]
-new, ll = hmm.baum_welch(hmm.init_paper(obs, 2), obs, n_iter=5)
-assert len(jax.devices()) == 2
-assert new.chol.sharding.device_set == {jax.devices()[0]}, new.chol.sharding
-np.savez(sys.argv[2], ll=np.asarray(ll), chol=np.asarray(new.chol), means=np.asarray(new.means))
-"""
-    rng = np.random.default_rng(3)
-    obs = rng.normal(size=(2, 5, 6, 5, 2)) + np.linspace(0, 3, 5)[:, None]
-    np.savez(tmp_path / "obs.npz", obs=obs)
-    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "obs.npz"), str(tmp_path / "two.npz")],
-                         capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr[-3000:]
-    two = np.load(tmp_path / "two.npz")
-    assert len(jax.devices()) == 1
-    monkeypatch.setattr(learning, "FIT_CHUNK", 4)
-    new, ll = hmm.baum_welch(hmm.init_paper(obs, 2), obs, n_iter=5)
-    for name, one in (("ll", ll), ("chol", new.chol), ("means", new.means)):
-        np.testing.assert_array_equal(np.asarray(one), two[name], err_msg=name)
 
 
 @pytest.mark.usefixtures("user_errors")
@@ -486,8 +452,8 @@ def test_devices_must_be_devices(rng):
 
 @pytest.mark.usefixtures("user_errors")
 def test_devices_take_the_chunks_in_turn(rng, monkeypatch):
-    """An explicit device list (here the one device twice) takes the chunks round-robin; the
-    result lands on its first device and equals the default placement's."""
+    """An explicit device list lands the result on its first device; a device named twice is
+    one device (the same numbers as the default placement's)."""
     p0, obs = _chunk_problem(rng, b=3)
     monkeypatch.setattr(learning, "FIT_CHUNK", 1)  # 3 chunks of 1 model
     listed, ll_listed = hmm.baum_welch(p0, obs, n_iter=2, devices=jax.devices()[:1] * 2)

@@ -1,15 +1,16 @@
-"""Host-level dispatch over the local devices, shared by the fit's chunks
+"""Host-level placement over the local devices, shared by the fit's chunks
 (:func:`danceestim.hmm.learning.baum_welch`) and the Calculator's window slices
-(:func:`danceestim.calculator.tails_for_windows`): the device list argument, and calls made
-side by side from worker threads under the caller's JAX settings."""
+(:func:`danceestim.calculator.tails_for_windows`): the device list argument, and the mesh
+over which one program (``shard_map``) runs on all of them, compiled once."""
 
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
-from collections.abc import Callable, Sequence
+import functools
+from collections.abc import Sequence
 
 import jax
+import numpy as np
+from jax.sharding import Mesh
 
 
 def local(devices: Sequence[jax.Device] | None) -> list[jax.Device]:
@@ -20,32 +21,14 @@ def local(devices: Sequence[jax.Device] | None) -> list[jax.Device]:
     return devices
 
 
-def _callers_config():
-    """``f(fn, *args)`` that calls ``fn(*args)`` under this thread's JAX settings (x64, the
-    default matmul precision, dtype promotion, disable_jit), which a worker thread would
-    otherwise not see: a float64 fit would come back float32."""
-    x64 = jax.config.jax_enable_x64
-    precision = jax.config.jax_default_matmul_precision
-    promotion = jax.config.jax_numpy_dtype_promotion
-    no_jit = jax.config.jax_disable_jit
-
-    def call(fn, *args):
-        with contextlib.ExitStack() as stack:
-            stack.enter_context(jax.enable_x64(x64))
-            stack.enter_context(jax.numpy_dtype_promotion(promotion))
-            stack.enter_context(jax.disable_jit(no_jit))
-            if precision is not None:
-                stack.enter_context(jax.default_matmul_precision(precision))
-            return fn(*args)
-
-    return call
+def distinct(devices: Sequence[jax.Device]) -> list[jax.Device]:
+    """``devices`` without repeats, in order: a device named twice is one device of a mesh."""
+    return list(dict.fromkeys(devices))
 
 
-def side_by_side(fn: Callable, calls: Sequence[tuple]) -> list:
-    """``[fn(*args) for args in calls]``, each from its own worker thread under the caller's
-    JAX settings. A program not yet compiled for a call's device compiles in that thread, so
-    the devices' compiles run side by side, not one after another (JAX's configuration
-    contexts are per thread: the workers re-enter the caller's)."""
-    in_callers_config = _callers_config()
-    with concurrent.futures.ThreadPoolExecutor(max(len(calls), 1)) as pool:
-        return list(pool.map(lambda args: in_callers_config(fn, *args), calls))
+@functools.lru_cache(maxsize=None)
+def mesh(devices: tuple[jax.Device, ...]) -> Mesh:
+    """A one-axis mesh (axis ``"d"``) over ``devices`` (distinct). One ``shard_map`` program
+    runs on all of them at once and compiles once; one program a device compiles once a device
+    (XLA:CPU keys a compiled program by its device, and so does JAX's persistent cache)."""
+    return Mesh(np.array(devices, dtype=object), ("d",))

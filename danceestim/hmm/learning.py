@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.sharding import NamedSharding, PartitionSpec
 
 from danceestim.hmm import _checks
 from danceestim.validation import check_int, check_real
@@ -175,15 +176,16 @@ def _floored_cholesky(cov, scale, cov_floor, basis=None):
     return _smallla.from_minor(low, cov.shape[:-2]) * scale[:, None, None, :, None], basis
 
 
-def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
-    """EM on a flat batch: ``params`` batch ``[B]``, training sets ``obs [B, V, T, D]``,
-    ``lengths [B, V]``; returns (params, loglik ``[B, n_iter]``).
+def _em_frames(params: HMMParams, obs, lengths, mask, scale, n_iter: int, tol, cov_floor):
+    """EM on a flat batch: ``params`` batch ``[B]`` and each model's training frames
+    (``_kernels.training_frames``, vmapped): ``obs [B, V, T, D]`` with padding zeroed,
+    ``lengths [B, V]``, ``mask [B, V, T]``, the channel scale ``scale [B, D]``; returns
+    (params, loglik ``[B, n_iter]``).
 
     The E-step and the moments are per model (vmapped over B); the covariance floor and the
     factorisation run once over the whole batch (see :func:`_floored_cholesky`).
     """
     dtype = params.means.dtype
-    obs, lengths, mask, scale = jax.vmap(_kernels.training_frames)(obs.astype(dtype), lengths)
     estep = jax.vmap(jax.vmap(_kernels.estep, in_axes=(None, 0, 0)))
     centred = jax.vmap(_centred_features)(obs, mask)
     moments = jax.vmap(_m_step_moments, in_axes=(0, 0, 0, 0, 0, 0, None))
@@ -224,13 +226,14 @@ def _em_batch(params: HMMParams, obs, lengths, n_iter: int, tol, cov_floor):
 
 
 FIT_CHUNK = 48
-"""Models per compiled EM program: a larger batch is split into equal chunks of at most this
-many models (the last padded with copies), dispatched in turn to the local devices (the
-host's cores under ``--xla_force_host_platform_device_count``, as the CLI sets; a GPU).
+"""Models per EM chunk: a larger batch is split into equal chunks of at most this many models
+(the last padded with copies), spread over the local devices (the host's cores under
+``--xla_force_host_platform_device_count``, as the CLI sets; a GPU) by one program for all of
+them (:func:`_em_on_mesh`).
 Measured on 2 cores, one device, per 12 models: 34, 25, 23, 21, 23, 22 ms at 12, 24, 48, 96,
 192, 384 models, so from ~24 models on the cost is the models', and 48 keeps 2-8 devices busy
 from 8-32 subjects up. The chunks depend on the batch size only, never on the number of
-devices: every machine runs the same programs and gets the same numbers."""
+devices: every machine runs the same chunks and gets the same numbers."""
 
 FIT_SPLIT = 12
 """A batch of at least this many models (one subject's 12 transition models) runs as at least
@@ -240,16 +243,13 @@ scale (12 models, N = 10, M = 3, 20 iterations, the cores shared with other work
 37-38 ms."""
 
 
-@partial(jax.jit, static_argnames=("n_iter",))
-def _baum_welch_jit(params, obs, lengths, n_iter, tol, cov_floor):
-    """:func:`_em_batch` on one flat chunk (``params`` batch ``[B]``, ``obs [B, V, T, D]``,
-    ``lengths [B, V]``)."""
-    return _em_batch(params, obs, lengths, n_iter, tol, cov_floor)
-
-
 @partial(jax.jit, static_argnames=("full",))
 def _flatten(params, obs, lengths, full):
-    """Broadcast the batch axes of params, obs and lengths to ``full`` and flatten them."""
+    """Broadcast the batch axes of params, obs and lengths to ``full``, flatten them, and
+    compute the training frames (``_kernels.training_frames``: padding zeroed, mask, channel
+    scale) of every model, in one program. The frames are computed here, not in the EM
+    program: fused into it, XLA rounds the channel scale differently in a one-device program
+    and in an SPMD one (measured), and the fit must give the same numbers on any devices."""
     v, t, d = obs.shape[-3:]
     flat = int(np.prod(full, dtype=np.int64))
     p = jax.tree.map(lambda x, r: jnp.broadcast_to(x, full + x.shape[x.ndim - r:]).reshape((flat,) + x.shape[x.ndim - r:]),
@@ -259,45 +259,92 @@ def _flatten(params, obs, lengths, full):
         lens = jnp.full((flat, v), t, jnp.int32)
     else:
         lens = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), full + (v,)).reshape((flat, v))
-    return p, o, lens
+    return p, jax.vmap(_kernels.training_frames)(o.astype(p.means.dtype), lens)
 
 
-def _fit_chunks(p, o, lens, n_iter: int, tol, cov_floor, devices):
-    """EM on a flat batch in :data:`FIT_CHUNK`-sized programs spread over the local devices
-    (JAX dispatches asynchronously, so the devices run their chunks at the same time); the
-    results are gathered on the first device. Inside a trace (``baum_welch`` under ``jit``) or
-    for a batch below :data:`FIT_SPLIT`: one program."""
-    flat = o.shape[0]
+def _fit_chunks(p, frames, n_iter: int, tol, cov_floor, devices):
+    """EM on a flat batch in :data:`FIT_CHUNK`-sized chunks (a batch below :data:`FIT_SPLIT`:
+    one chunk, on the first device), as one program over the devices (``shard_map``,
+    :func:`_em_on_mesh`): each device runs its share of the chunks one after another, the
+    devices at the same time. The results are gathered on the first device. Inside a trace
+    (``baum_welch`` under ``jit``): one program on the tracing device."""
+    flat = p.means.shape[0]
+    if isinstance(p.means, jax.core.Tracer):
+        return _em_frames(p, *frames, n_iter, tol, cov_floor)
     n = max(-(-flat // FIT_CHUNK), 2 if flat >= FIT_SPLIT else 1)
-    if n == 1 or isinstance(o, jax.core.Tracer):
-        return _baum_welch_jit(p, o, lens, n_iter, tol, cov_floor)
     size = -(-flat // n)
-    # Every chunk is cut (one program) and sent before any EM is queued: a cut queued behind an
-    # EM program on the first device would hold back the device it is meant for.
-    placed = [devices[i % len(devices)] for i in range(n)]
-    chunks = [jax.device_put(c, d) for c, d in zip(_cut((p, o, lens), n, size), placed)]
-    run = lambda c: _baum_welch_jit(*c, n_iter, tol, cov_floor)  # noqa: E731
-    # The first chunk of each device from its own thread (its compile runs beside the others').
-    lead = sorted({d: i for i, d in reversed(list(enumerate(placed)))}.values())
-    led = dict(zip(lead, _devices.side_by_side(run, [(chunks[i],) for i in lead])))
-    outs = [led[i] if i in led else run(c) for i, c in enumerate(chunks)]
-    return _join([jax.device_put(x, devices[0]) for x in outs], flat)
+    use = tuple(_devices.distinct(devices)[:n])  # no device without a real chunk
+    nd = len(use)
+    mesh = _devices.mesh(use)
+    spread, rep = NamedSharding(mesh, PartitionSpec("d")), NamedSharding(mesh, PartitionSpec())
+    dtype = p.means.dtype
+    scalars = jax.device_put((jnp.asarray(-jnp.inf if tol is None else tol, dtype), jnp.asarray(cov_floor, dtype)), rep)
+    # Rounds of up to ROUND_CHUNKS chunks a device, dealt evenly: chunk j of a round to device
+    # j mod nd, slot j // nd of its buffer. Every round is sent before any EM is queued.
+    width = nd * ROUND_CHUNKS * size  # models a round's program takes
+    rounds, back = [], []
+    for first in range(0, n, nd * ROUND_CHUNKS):
+        j = np.arange(min(nd * ROUND_CHUNKS, n - first))
+        home = (j % nd) * ROUND_CHUNKS + j // nd  # the chunk's slot in the round's buffer
+        models = np.full((nd * ROUND_CHUNKS, size), flat - 1)  # free slots: copies, never run
+        models[home] = np.minimum((first + j)[:, None] * size + np.arange(size), flat - 1)
+        back.append(len(rounds) * width + home[:, None] * size + np.arange(size))
+        counts = np.bincount(j % nd, minlength=nd).astype(np.int32)
+        rounds.append(jax.device_put((_take((p, frames), models.reshape(-1)), counts), spread))
+    outs = [_em_on_mesh(*batch, counts, *scalars, mesh=mesh, n_iter=n_iter, size=size) for batch, counts in rounds]
+    return _join([jax.device_put(x, devices[0]) for x in outs], np.concatenate(back).reshape(-1)[:flat])
 
 
-@partial(jax.jit, static_argnames=("n", "size"))
-def _cut(batch, n: int, size: int):
-    """``n`` chunks of ``size`` models (the last padded with copies of the last model: a valid
-    problem whose result is dropped), in one program."""
-    flat = jax.tree.leaves(batch)[0].shape[0]
-    pad = n * size - flat
-    grow = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x  # noqa: E731
-    padded = jax.tree.map(grow, batch)
-    return [jax.tree.map(lambda x, i=i: x[i * size:(i + 1) * size], padded) for i in range(n)]
+ROUND_CHUNKS = 2
+"""Chunks a device per call of the fit's program (:func:`_em_on_mesh`): a batch of more runs
+as several calls of the same program. Two, not one: with a buffer of one chunk XLA folds the
+loop's indexing away and fuses, hence rounds, differently (measured), so a chunk's numbers
+would depend on how many devices share the batch."""
 
 
-@partial(jax.jit, static_argnames=("flat",))
-def _join(outs, flat: int):
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:flat], *outs)
+@partial(jax.jit, static_argnames=("mesh", "n_iter", "size"))
+def _em_on_mesh(p, frames, count, tol, cov_floor, *, mesh, n_iter: int, size: int):
+    """:func:`_em_frames` on chunks of ``size`` models of the flat batch ``p``, ``frames``
+    (split evenly over ``mesh``: a buffer of :data:`ROUND_CHUNKS` chunks a device), one
+    program compiled once for all the devices (one program a device compiled once a device: a
+    default sweep's fits on 2 devices were 6 programs, 46 s of compiling).
+
+    Each device loops over the first ``count`` (``[devices]``, one each) chunks of its buffer.
+    ``count`` is data, so XLA keeps the loop and every chunk runs the same loop body on any
+    number of devices: the same numbers bit for bit on 1, 2 or 3 devices (tested). An SPMD program does not always round
+    like the same arithmetic compiled as a plain program (XLA fuses it a little differently),
+    so every host-level fit runs this program, even a single chunk on one device."""
+
+    def local(p, frames, count, tol, cov_floor):
+        chunks = jax.tree.map(lambda x: x.reshape((-1, size) + x.shape[1:]), (p, frames))
+        k = chunks[0].means.shape[0]
+        shapes = jax.eval_shape(lambda c: _em_frames(c[0], *c[1], n_iter, tol, cov_floor),
+                                jax.tree.map(lambda x: x[0], chunks))
+        out = jax.tree.map(lambda s: jnp.zeros((k,) + s.shape, s.dtype), shapes)
+
+        def run(i, out):
+            p_i, frames_i = jax.tree.map(lambda x: lax.dynamic_index_in_dim(x, i, keepdims=False), chunks)
+            res = _em_frames(p_i, *frames_i, n_iter, tol, cov_floor)
+            return jax.tree.map(lambda buf, x: lax.dynamic_update_index_in_dim(buf, x, i, 0), out, res)
+
+        out = lax.fori_loop(0, count[0], run, out)
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
+
+    spec, rep = PartitionSpec("d"), PartitionSpec()
+    return jax.shard_map(local, mesh=mesh, in_specs=(spec, spec, spec, rep, rep), out_specs=spec,
+                         check_vma=False)(p, frames, count, tol, cov_floor)
+
+
+@jax.jit
+def _take(batch, index):
+    """The models ``index`` of a flat batch (every leaf's first axis), in one program."""
+    return jax.tree.map(lambda x: x[index], batch)
+
+
+@jax.jit
+def _join(outs, index):
+    """The rounds' results, concatenated, at ``index``: the flat batch in order."""
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[index], *outs)
 
 
 @partial(jax.jit, static_argnames=("full",))
@@ -328,11 +375,13 @@ def baum_welch(
             ``tol`` (absolute, like hmmlearn); its parameters and log-likelihood then stay put.
         cov_floor: eigenvalue floor of each covariance, relative to the per-channel variance of
             that model's training data.
-        devices: where a batch of more than :data:`FIT_CHUNK` models (or of at least
-            :data:`FIT_SPLIT`) runs, chunk by chunk in turn (default: every local device,
-            e.g. the host's cores as the CLI configures them). The results are the same on
-            any devices (of one platform) and land on the first. Under an outer ``jit`` the
-            batch is one program on the tracing device.
+        devices: where the batch runs (default: every local device, e.g. the host's cores
+            as the CLI configures them; a device named twice counts once). A batch of more
+            than :data:`FIT_CHUNK` models (or of at least :data:`FIT_SPLIT`) is split into
+            chunks spread evenly over them by one program compiled once for all of them; a
+            smaller batch runs on the first. The results are the same bit for bit on any
+            devices of one platform and land on the first. Under an outer ``jit`` the batch
+            is one program on the tracing device (rounded a little differently).
 
     Returns:
         ``(params, loglik)``: the re-estimated parameters (batch ``broadcast(P, S)``) and
