@@ -60,7 +60,10 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
 
 
-__version__ = "0.1.0"
+# Every saved result carries this version (experiments.runs), so a rerun never mixes results of
+# another engine. Bump it when the numbers change, even by round-off. 0.1.1: the fit runs as
+# one shard_map program (80 of the default sweep's 2,160 cells moved by 1-2 decisions).
+__version__ = "0.1.1"
 
 __all__ = [
     "hmm",
