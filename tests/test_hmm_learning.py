@@ -414,7 +414,8 @@ def test_batches_from_fit_split_run_as_two_chunks(rng, monkeypatch):
     monkeypatch.setattr(learning, "FIT_SPLIT", 5)  # 5 models -> 2 chunks of 3 (one padding copy)
     sizes = []
     jitted = learning._em_on_mesh
-    monkeypatch.setattr(learning, "_em_on_mesh", lambda p, *a, **k: sizes.append((p.means.shape[0], k["size"])) or jitted(p, *a, **k))
+    record = lambda p, *a, **k: sizes.append((p.means.shape[0], k["size"])) or jitted(p, *a, **k)  # noqa: E731
+    monkeypatch.setattr(learning, "_em_on_mesh", record)
     got, ll = hmm.baum_welch(p0, obs, n_iter=4)
     assert sizes == [(6, 3)]  # one call: two chunks of 3 (ROUND_CHUNKS a device)
     monkeypatch.setattr(learning, "_em_on_mesh", jitted)

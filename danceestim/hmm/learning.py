@@ -311,9 +311,10 @@ def _em_on_mesh(p, frames, count, tol, cov_floor, *, mesh, n_iter: int, size: in
 
     Each device loops over the first ``count`` (``[devices]``, one each) chunks of its buffer.
     ``count`` is data, so XLA keeps the loop and every chunk runs the same loop body on any
-    number of devices: the same numbers bit for bit on 1, 2 or 3 devices (tested). An SPMD program does not always round
-    like the same arithmetic compiled as a plain program (XLA fuses it a little differently),
-    so every host-level fit runs this program, even a single chunk on one device."""
+    number of devices: the same numbers bit for bit on 1, 2 or 3 devices (tested). An SPMD
+    program does not always round like the same arithmetic compiled as a plain program (XLA
+    fuses it a little differently), so every host-level fit runs this program, even a single
+    chunk on one device."""
 
     def local(p, frames, count, tol, cov_floor):
         chunks = jax.tree.map(lambda x: x.reshape((-1, size) + x.shape[1:]), (p, frames))
