@@ -176,6 +176,9 @@ def test_empty_batches():
     assert post.state.shape == (0, T, N)
     for entry in ("baum_welch", "fit_gradient"):
         _raises_naming(lambda: ENTRY_POINTS[entry](PARAMS, empty), ["V=0", "obs"])
+    no_models = jax.tree.map(lambda x: x[None][:0], PARAMS)  # a batch of 0 models: empty results
+    new, ll = hmm.baum_welch(no_models, np.zeros((0, 4, T, D)), n_iter=2)
+    assert ll.shape == (0, 2) and new.means.shape == (0,) + PARAMS.means.shape
     _raises_naming(lambda: hmm.init_paper(np.zeros((0, T, D)), 1), ["obs"])
 
 

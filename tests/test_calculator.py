@@ -57,9 +57,9 @@ def test_groups_and_model_axes_equal_the_per_window_kernel(rng):
 
 
 def test_windows_split_over_devices_from_score_split(rng, monkeypatch):
-    """From SCORE_SPLIT padded windows a subject the windows are split over the distinct devices
-    (a device named twice is one device: one slice, the same numbers), below it one device;
-    a device list must hold devices. Several real devices: tests/test_devices.py."""
+    """A device named twice is one device (one slice, the same numbers, also from SCORE_SPLIT
+    padded windows a subject on), and a device list must hold devices. The split over several
+    real devices, and one device below SCORE_SPLIT: tests/test_devices.py."""
     from danceestim import calculator
 
     monkeypatch.setattr(calculator, "SCORE_SPLIT", 16)  # small shapes, the same code path

@@ -36,6 +36,10 @@ for k in (1, 2, 3):
 # One compiled program a device count (the mesh), not one a device.
 out["fit_programs"] = learning._em_on_mesh._cache_size()
 out["score_programs"] = calculator._tails_on_mesh._cache_size()
+# Below SCORE_SPLIT padded windows a subject: one device, whichever devices are given.
+few = [np.asarray(calculator.tails_for_windows(new, windows[:6], devices=devs[:k])) for k in (1, 3)]
+assert calculator._tails_on_mesh._cache_size() == out["score_programs"] + 1
+out["few1"], out["few3"] = few
 np.savez(sys.argv[2], **out)
 """
 
@@ -57,6 +61,9 @@ def test_fit_and_scores_on_three_devices_equal_one_device(tmp_path, monkeypatch)
     new, ll = hmm.baum_welch(hmm.init_paper(obs, 2), obs, n_iter=5)
     here = {"ll": ll, "chol": new.chol, "means": new.means,
             "tails": calculator.tails_for_windows(new, windows)}
+    few = np.asarray(calculator.tails_for_windows(new, windows[:6]))
+    np.testing.assert_array_equal(got["few1"], few)
+    np.testing.assert_array_equal(got["few3"], few)
     for k in (1, 2, 3):
         for name, one in here.items():
             np.testing.assert_array_equal(got[f"{name}{k}"], np.asarray(one), err_msg=f"{name} on {k} devices")

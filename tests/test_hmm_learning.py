@@ -376,7 +376,8 @@ def test_padded_mixtures_are_the_same_model(rng):
 
 
 def _alone(part, obs, n_iter):
-    """A batch of at most FIT_CHUNK models fitted alone, as one chunk on one device."""
+    """A batch fitted alone through the host-level path on one device (one chunk when it is
+    below FIT_SPLIT and at most FIT_CHUNK models, as the tests call it)."""
     p, frames = learning._flatten(part, obs, None, (obs.shape[0],))
     return learning._fit_chunks(p, frames, n_iter, None, hmm.DEFAULT_COV_FLOOR, jax.devices()[:1])
 
@@ -426,22 +427,25 @@ def test_batches_from_fit_split_run_as_two_chunks(rng, monkeypatch):
         keep = slice(0, min(3, 5 - lo))
         np.testing.assert_array_equal(np.asarray(ll[lo:lo + 3]), np.asarray(ll_ref[keep]))
         np.testing.assert_array_equal(np.asarray(got.chol[lo:lo + 3]), np.asarray(ref.chol[keep]))
-    monkeypatch.setattr(learning, "FIT_SPLIT", 6)  # below it: the whole batch is one program
-    one, ll_one = hmm.baum_welch(p0, obs, n_iter=4)
-    ref, ll_ref = _alone(p0, flat_obs, 4)
-    np.testing.assert_array_equal(np.asarray(ll_one), np.asarray(ll_ref))
+    monkeypatch.setattr(learning, "FIT_SPLIT", 6)  # below it: the whole batch is one chunk
+    sizes.clear()
+    monkeypatch.setattr(learning, "_em_on_mesh", record)
+    hmm.baum_welch(p0, obs, n_iter=4)
+    assert sizes == [(10, 5)]  # one chunk of 5 (and a free slot)
 
 
 def test_split_batches_keep_float64(rng):
-    """A float64 fit of a split batch stays float64 and equals the one-chunk float64 fit to
-    round-off."""
+    """A float64 fit of a split batch stays float64 and equals the whole batch as one plain
+    program (baum_welch under jit) to float64 round-off."""
     p0, obs = _chunk_problem(rng, b=learning.FIT_SPLIT)
     with jax.enable_x64(True):
         p64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), p0)
         got, ll = hmm.baum_welch(p64, np.asarray(obs, np.float64), n_iter=3)
         assert ll.dtype == jnp.float64 and got.means.dtype == jnp.float64 and got.chol.dtype == jnp.float64
-        ref, ll_ref = _alone(p64, jnp.asarray(obs, jnp.float64), 3)
+        plain = jax.jit(hmm.baum_welch, static_argnames="n_iter")
+        ref, ll_ref = plain(p64, jnp.asarray(obs, jnp.float64), n_iter=3)
         np.testing.assert_allclose(np.asarray(ll), np.asarray(ll_ref), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(got.means), np.asarray(ref.means), rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.usefixtures("user_errors")
@@ -452,7 +456,7 @@ def test_devices_must_be_devices(rng):
             hmm.baum_welch(p0, obs, n_iter=2, devices=bad)
 
 @pytest.mark.usefixtures("user_errors")
-def test_devices_take_the_chunks_in_turn(rng, monkeypatch):
+def test_devices_listed_twice_are_one_device(rng, monkeypatch):
     """An explicit device list lands the result on its first device; a device named twice is
     one device (the same numbers as the default placement's)."""
     p0, obs = _chunk_problem(rng, b=3)

@@ -271,9 +271,14 @@ def _fit_chunks(p, frames, n_iter: int, tol, cov_floor, devices):
     flat = p.means.shape[0]
     if isinstance(p.means, jax.core.Tracer):
         return _em_frames(p, *frames, n_iter, tol, cov_floor)
+    if flat == 0:  # an empty batch: empty results (no chunk to run)
+        shapes = jax.eval_shape(lambda p, frames: _em_frames(p, *frames, n_iter, tol, cov_floor), p, frames)
+        return jax.device_put(jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes), devices[0])
     n = max(-(-flat // FIT_CHUNK), 2 if flat >= FIT_SPLIT else 1)
     size = -(-flat // n)
-    use = tuple(_devices.distinct(devices)[:n])  # no device without a real chunk
+    # One chunk: the first device. More: every device (one with no chunk in a round gets a
+    # count of 0), so the program depends on the chunk size and the devices, not the chunk count.
+    use = tuple(_devices.distinct(devices)[: 1 if n == 1 else None])
     nd = len(use)
     mesh = _devices.mesh(use)
     spread, rep = NamedSharding(mesh, PartitionSpec("d")), NamedSharding(mesh, PartitionSpec())
