@@ -56,7 +56,7 @@ def test_groups_and_model_axes_equal_the_per_window_kernel(rng):
         np.testing.assert_allclose(got[b], ref, rtol=1e-6, atol=1e-4)
 
 
-def test_windows_split_over_devices_from_score_split(rng, monkeypatch):
+def test_a_device_named_twice_scores_as_one(rng, monkeypatch):
     """A device named twice is one device (one slice, the same numbers, also from SCORE_SPLIT
     padded windows a subject on), and a device list must hold devices. The split over several
     real devices, and one device below SCORE_SPLIT: tests/test_devices.py."""
