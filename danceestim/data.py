@@ -36,7 +36,7 @@ __all__ = [
 FORMAT_VERSION = 2  # 2: optional closed-loop arrays (decisions, executed, peak_force, detected); 1 still loads
 READABLE_VERSIONS = (1, 2)  # dataset files Dataset.load reads (version 1: open loop only, no closed-loop arrays)
 CHANNELS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
-KINDS = ("dataset", "estimator")
+KINDS = ("dataset", "estimator", "decider")
 """The kinds of file :func:`save_npz` writes (the header's ``kind``)."""
 
 DATASET_ARRAYS = ("forces", "n_samples", "steps", "boundaries", "subject", "trial")
@@ -459,7 +459,21 @@ class Dataset:
 
     def select(self, rollouts) -> "Dataset":
         """A dataset with only the given dance indices (or boolean mask)."""
-        idx = np.arange(self.n_rollouts)[rollouts]
+        n = self.n_rollouts
+        r = as_array("rollouts", rollouts)
+        if r.dtype == bool:
+            if r.shape != (n,):
+                raise ValueError(f"a boolean rollouts mask must have shape [{n}] (one entry a dance), got {r.shape}")
+        elif r.size == 0:
+            r = r.astype(np.int64)
+        elif r.dtype.kind not in "iu":
+            raise TypeError(f"rollouts must be dance indices (integers) or a boolean mask, got dtype {r.dtype}")
+        elif r.ndim > 1:
+            raise ValueError(f"rollouts must be a 1-d array of dance indices, got shape {r.shape}")
+        elif np.any((r < -n) | (r >= n)):
+            bad = np.unique(r[(r < -n) | (r >= n)])[:5].tolist()
+            raise ValueError(f"rollouts {bad} out of range: the dataset has {n} dances (indices 0..{n - 1})")
+        idx = np.arange(n)[r]
         closed = {f: getattr(self, f)[idx] for f in CLOSED_LOOP_ARRAYS if getattr(self, f) is not None}
         return dataclasses.replace(
             self,

@@ -26,8 +26,8 @@ decision time (a decision is rare: once a step), so no running sum drifts over a
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
-import pathlib
 from typing import Any
 
 import jax
@@ -35,15 +35,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
-from danceestim import files
-from danceestim.errors import FormatError, MissingFileError
+from danceestim.data import load_npz, save_npz
+from danceestim.errors import FormatError
 from danceestim.evaluator import check_kappa, check_l, decide as evaluator_decide
 from danceestim.features import segment_edges, segment_weights
-from danceestim.hmm import _kernels
+from danceestim.hmm import _kernels, check_obs_values
 from danceestim.hmm._stats import lse_leading
 from danceestim.hmm.emissions import component_log_probs, prepare
 from danceestim.knowledge import STOP, Step, candidate_table
-from danceestim.validation import check_real
+from danceestim.validation import as_array, check_int, check_real
 
 __all__ = [
     "OnlineSpec",
@@ -66,7 +66,8 @@ __all__ = [
     "EXPORT_FORMAT",
 ]
 
-EXPORT_FORMAT = 1
+EXPORT_FORMAT = 2
+"""The decider file's format version (its header's ``version``; the header's ``kind`` is ``"decider"``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -322,8 +323,7 @@ class OnlineEstimator:
             x = x[None]
         if x.ndim != 2 or x.shape[1] != self._d:
             raise ValueError(f"samples must have shape [{self._d}] or [n, {self._d}], got {np.shape(samples)}")
-        if not np.isfinite(x).all():
-            raise ValueError("samples contain NaN/inf values")
+        check_obs_values(x, None, self._dtype, what="samples")  # finite, and within what the dtype scores
         n = len(x)
         length = self.spec.length
         if n >= length:
@@ -352,10 +352,7 @@ class OnlineEstimator:
 
     def decide(self, prev, *, kappa: float | None = None, n_last: int | None = None) -> int:
         """The next step after ``prev`` (a Step value, name or int): a Step value, or -1 (STOP)."""
-        prev = Step.parse(prev) if isinstance(prev, str) else prev
-        if isinstance(prev, bool) or not isinstance(prev, (int, np.integer)) or not 0 <= int(prev) < len(Step):
-            raise ValueError(f"unknown previous step {prev!r} (Step values are 0..{len(Step) - 1}: "
-                             f"{', '.join(s.name for s in Step)})")
+        prev = _check_prev(prev)
         kap = self.kappa if kappa is None else float(check_kappa(kappa))
         nl = self.n_last if n_last is None else int(check_l(n_last, self.core.n_states))
         return int(self._decide(np.int32(prev), self._chrono(), self._dtype.type(np.log(kap)), np.int32(nl)))
@@ -372,20 +369,41 @@ def _segment_weights(spec: OnlineSpec) -> np.ndarray:
     return segment_weights(np.asarray(spec.edges, np.float64))
 
 
+def _check_prev(prev) -> int:
+    """A previous step (a Step, its name or its int value) as an int, or a ``ValueError``."""
+    if isinstance(prev, str):
+        prev = Step.parse(prev)
+    if isinstance(prev, (bool, np.bool_)) or not isinstance(prev, (int, np.integer)) or not 0 <= int(prev) < len(Step):
+        raise ValueError(f"unknown previous step {prev!r} (Step values are 0..{len(Step) - 1}: "
+                         f"{', '.join(s.name for s in Step)})")
+    return int(prev)
+
+
+def _decider_digest(header: dict, program: bytes) -> str:
+    """SHA-256 over the header (canonical JSON, without its own ``sha256``) and the program."""
+    h = hashlib.sha256(json.dumps({k: v for k, v in header.items() if k != "sha256"}, sort_keys=True).encode())
+    h.update(b"\0")
+    h.update(program)
+    return h.hexdigest()
+
+
 def export_decider(core: OnlineCore, path, *, subject: int | None = None, n_features: int = 6) -> None:
     """Serialise ``decide(prev, buffer [W + lag, D], log_kappa, n_last) -> step`` with the
     fitted models baked in (``jax.export``), plus a JSON header, into one ``.npz`` file that
-    :func:`load_decider` reads with ``jax`` and ``numpy`` only."""
+    :func:`load_decider` reads with ``jax`` and ``numpy`` only.
+
+    The header carries a SHA-256 digest of itself and the program, so a changed byte is
+    refused on load."""
     spec = core.spec
     fn, args = _buffer_decider(core, subject, n_features)
     exp = jax.export.export(fn)(*args)
-    header = dict(format=EXPORT_FORMAT, kind="danceestim-online-decider", method=core.kind, rate_hz=spec.rate_hz,
+    program = bytes(exp.serialize())
+    header = dict(version=EXPORT_FORMAT, kind="decider", method=core.kind, rate_hz=spec.rate_hz,
                   edges=list(spec.edges), lag=spec.lag, length=spec.length, n_features=n_features,
                   dtype=np.dtype(core.dtype).name, kappa=core.kappa, n_last=int(core.n_last),
                   n_states=core.n_states, subject=subject, steps=[s_.name for s_ in Step], stop=int(STOP))
-    blob = np.frombuffer(bytes(exp.serialize()), np.uint8)
-    with files.atomic_open(path, "wb") as f:
-        np.savez(f, header=np.asarray(json.dumps(header)), exported=blob)
+    header["sha256"] = _decider_digest(header, program)
+    save_npz(path, header, {"exported": np.frombuffer(program, np.uint8)}, kind="decider")
 
 
 class LoadedDecider:
@@ -400,28 +418,78 @@ class LoadedDecider:
 
     def __call__(self, prev: int, samples, *, kappa: float | None = None, n_last: int | None = None) -> int:
         h = self.header
-        w = np.asarray(samples, self._dtype)
+        prev = _check_prev(prev)
+        w = as_array("samples", samples)
+        if w.dtype.kind not in "fiu" or w.dtype.kind == "b":
+            raise TypeError(f"samples must be real numbers, got dtype {w.dtype}")
         if w.shape != (h["length"], h["n_features"]):
             raise ValueError(f"samples must have shape [{h['length']}, {h['n_features']}], got {w.shape}")
-        if not np.isfinite(w).all():
-            raise ValueError("samples contain NaN/inf values")
+        check_obs_values(w, None, self._dtype, what="samples")
+        w = w.astype(self._dtype)
         kap = h["kappa"] if kappa is None else float(check_kappa(kappa))
         nl = h["n_last"] if n_last is None else int(check_l(n_last, h["n_states"]))
         return int(self._exp.call(np.int32(prev), w, self._dtype.type(np.log(kap)), np.int32(nl)))
 
 
+def _check_decider_header(h: dict) -> None:
+    """Every header field of the right type and range, and consistent with the others."""
+    if h["method"] not in ("hmm", "nn"):
+        raise ValueError(f"method must be 'hmm' or 'nn', got {h['method']!r}")
+    check_real("rate_hz", h["rate_hz"], lo=0.0, lo_open=True)
+    edges = h["edges"]
+    if not isinstance(edges, list) or len(edges) < 2:
+        raise ValueError("edges must be a list of at least two segment edges")
+    e = np.asarray([check_real("edges[i]", x, lo=0.0) for x in edges])
+    if e[0] != 0.0 or np.any(np.diff(e) <= 0):
+        raise ValueError("edges must start at 0 and increase")
+    lag = check_int("lag", h["lag"], lo=0)
+    check_int("length", h["length"], lo=1)
+    if h["length"] != int(np.ceil(e[-1])) + lag:
+        raise ValueError(f"length {h['length']} is not the window ({int(np.ceil(e[-1]))}) plus the lag ({lag})")
+    check_int("n_features", h["n_features"], lo=1)
+    if h["dtype"] not in ("float32", "float64"):
+        raise ValueError(f"dtype must be float32 or float64, got {h['dtype']!r}")
+    n_states = check_int("n_states", h["n_states"], lo=1)
+    check_real("kappa", h["kappa"], lo=1.0)
+    check_l(check_int("n_last", h["n_last"]), n_states)
+    if h["method"] == "nn" and (n_states != 1 or len(edges) != 2):
+        raise ValueError("an nn decider has one input segment and n_states 1")
+    if h["subject"] is not None:
+        check_int("subject", h["subject"], lo=0)
+    if h["steps"] != [s.name for s in Step] or h["stop"] != int(STOP):
+        raise ValueError(f"the step names {h['steps']} / STOP {h['stop']} are not this version's "
+                         f"({[s.name for s in Step]} / {int(STOP)})")
+
+
 def load_decider(path) -> LoadedDecider:
-    """Read a file written by :func:`export_decider` (only ``jax`` and ``numpy`` are needed)."""
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise MissingFileError(f"{path}: no such decider file")
+    """Read a file written by :func:`export_decider` (only ``jax`` and ``numpy`` are needed).
+
+    The file is exactly what was exported or it is refused: a damaged, foreign or edited file
+    (its digest does not match, a header field is missing or out of range, the program's
+    signature is not the header's) is one :class:`~danceestim.errors.FormatError` naming it;
+    no file at ``path`` is a :class:`~danceestim.errors.MissingFileError`."""
+    header, z = load_npz(path, EXPORT_FORMAT, "decider", required=("exported",))
+    blob = z["exported"]
+    if blob.dtype != np.uint8 or blob.ndim != 1:
+        raise FormatError(f"{path}: the decider's program must be a 1-d uint8 array, got {blob.dtype} {blob.shape}")
+    program = blob.tobytes()
+    digest = header["sha256"]
+    if not isinstance(digest, str) or digest != _decider_digest(dict(header), program):
+        raise FormatError(f"{path}: the decider's header and program do not match the digest written with them "
+                          "(the file was changed or damaged after export); export it again")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(str(z["header"]))
-            blob = bytearray(z["exported"].tobytes())
-        if header.get("kind") != "danceestim-online-decider" or header.get("format") != EXPORT_FORMAT:
-            raise ValueError(f"not a format-{EXPORT_FORMAT} danceestim decider (header {header})")
-        exported = jax.export.deserialize(blob)
-    except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
-        raise FormatError(f"{path}: cannot read the decider: {e}") from None
-    return LoadedDecider(header, exported)
+        _check_decider_header(header)
+    except (TypeError, ValueError) as exc:
+        raise FormatError(f"{path}: not a valid decider header: {exc}") from None
+    try:
+        exported = jax.export.deserialize(bytearray(program))
+    except Exception as exc:  # noqa: BLE001 -- flatbuffers/StableHLO errors of a program that cannot be read
+        raise FormatError(f"{path}: the decider's program cannot be read ({type(exc).__name__}: {exc})") from None
+    dt = np.dtype(header["dtype"])
+    want = [((), np.dtype(np.int32)), ((header["length"], header["n_features"]), dt), ((), dt), ((), np.dtype(np.int32))]
+    got = [(tuple(a.shape), np.dtype(a.dtype)) for a in exported.in_avals]
+    out = [(tuple(a.shape), np.dtype(a.dtype)) for a in exported.out_avals]
+    if got != want or len(out) != 1 or out[0][0] != () or out[0][1].kind not in "iu":
+        raise FormatError(f"{path}: the decider's program takes {got} and returns {out}, not the header's "
+                          f"{want} -> one step")
+    return LoadedDecider(dict(header), exported)

@@ -179,3 +179,72 @@ def test_online_bad_inputs(fitted, tmp_path, user_errors):
         online.load_decider(bad)
     with pytest.raises(FileNotFoundError):
         online.load_decider(tmp_path / "missing.npz")
+
+
+def _rewrite_decider(src, dst, *, header=None, program=None, sign=True):
+    """A copy of a decider file with its header fields or program replaced; ``sign``: with a
+    digest that matches the new content (as a foreign tool would write it)."""
+    import json
+
+    with np.load(src) as z:
+        h, blob = json.loads(str(z["header"])), z["exported"]
+    h.update(header or {})
+    blob = blob if program is None else program
+    if sign:
+        h["sha256"] = online._decider_digest(h, blob.tobytes())
+    np.savez(dst, header=np.asarray(json.dumps(h)), exported=blob)
+
+
+def test_decider_file_is_exactly_what_was_exported_or_refused(fitted, tmp_path, user_errors):
+    pooled, _, nn, test = fitted
+    table = test.transitions()
+    path, other = tmp_path / "hmm.npz", tmp_path / "nn.npz"
+    pooled.online(test.rate_hz).export(path)
+    nn.online(test.rate_hz).export(other)
+    dec = online.load_decider(path)
+    r, b, p = int(table.rollout[0]), int(table.boundary[0]), int(table.prev[0])
+    x = test.forces[r, b - dec.header["length"]: b]
+    want = dec(p, x)
+    raw = path.read_bytes()
+    # one flipped bit anywhere (every 97th byte: header, zip records, the program) is refused,
+    # or lands where the zip format keeps nothing that is read (a timestamp): the same decider
+    loaded = []
+    for pos in range(0, len(raw), 97):
+        flipped = bytearray(raw)
+        flipped[pos] ^= 0x01
+        (tmp_path / "flip.npz").write_bytes(bytes(flipped))
+        try:
+            same = online.load_decider(tmp_path / "flip.npz")
+        except FormatError as exc:
+            assert "flip.npz" in str(exc)
+            continue
+        assert same.header == dec.header and same._exp.mlir_module_serialized == dec._exp.mlir_module_serialized
+        loaded.append(pos)
+    assert len(loaded) <= 2, loaded
+    with np.load(other) as z:  # another decider's program under this header: the digest differs
+        _rewrite_decider(path, tmp_path / "swap.npz", program=z["exported"], sign=False)
+    with pytest.raises(FormatError, match="digest"):
+        online.load_decider(tmp_path / "swap.npz")
+    # a header edited and re-signed is validated like any other file's
+    for edit, match in [({"n_states": 0}, "n_states"), ({"n_last": 9}, "L must"), ({"kappa": 0.1}, "kappa"),
+                        ({"length": 7}, "length"), ({"dtype": "int8"}, "dtype"), ({"steps": ["A"]}, "step names"),
+                        ({"method": "svm"}, "method"), ({"n_features": 5}, "takes")]:
+        _rewrite_decider(path, tmp_path / "edit.npz", header=edit)
+        with pytest.raises(FormatError, match=match):
+            online.load_decider(tmp_path / "edit.npz")
+    (tmp_path / "short.npz").write_bytes(raw[: len(raw) // 2])
+    for bad in (tmp_path / "short.npz", tmp_path, tmp_path / "empty.npz"):
+        if bad.name == "empty.npz":
+            bad.write_bytes(b"")
+        with pytest.raises(FormatError):
+            online.load_decider(bad)
+    assert online.load_decider(path)(p, x) == want  # the exported file itself still loads
+    for prev in (99, -1, 1.5, True, None):
+        with pytest.raises(ValueError, match="unknown previous step"):
+            dec(prev, x)
+    with pytest.raises(ValueError, match="float32 scores reliably"):
+        dec(p, np.full_like(x, 1e30))
+    with pytest.raises(ValueError, match="NaN"):
+        dec(p, np.full_like(x, np.nan))
+    with pytest.raises(TypeError, match="samples must be an array"):
+        dec(p, [[0.0] * 6, [0.0] * 5])
