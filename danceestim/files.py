@@ -1,25 +1,30 @@
 """Crash-safe file writes: every result file is written whole or not at all.
 
-One helper for the whole project (library, simulator, experiments). A write goes to a temp
-file with a name unique to the writer (``<name>.<pid>.<random>.tmp`` in the target's folder, so
-two writers never share one), is flushed and fsynced, then renamed over the target (atomic on
-POSIX); the folder is fsynced so the rename survives a power cut. If anything fails before the
-rename, the temp file is removed and the target is untouched.
+One helper for the whole project (library, simulator, experiments). A write goes to a hidden
+temp file with a name unique to the writer (``.<name>.<pid>.<random>.tmp`` in the target's
+folder, so two writers never share one), is flushed and fsynced, then renamed over the target
+(atomic on POSIX); the folder is fsynced so the rename survives a power cut. If anything fails
+before the rename, the temp file is removed and the target is untouched. A writer killed
+outright (SIGKILL, power cut) cannot clean up: the next write of the same target removes what
+it left (:func:`remove_stale_temps`). Errors name the target, never the temp file.
 """
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import io
 import json
 import os
 import pathlib
+import re
 import secrets
+import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import IO, Any
 
-__all__ = ["atomic_open", "write_text", "write_bytes", "write_json", "write_csv", "write_parquet", "typed_columns",
+__all__ = ["atomic_open", "remove_stale_temps", "write_text", "write_bytes", "write_json", "write_csv", "write_parquet", "typed_columns",
            "fsync_dir"]
 
 
@@ -37,9 +42,63 @@ def fsync_dir(folder: os.PathLike | str) -> None:
         os.close(fd)
 
 
+_STARTED = time.time()  # this process's start (as far as this module knows): older temp files are not its own
+
+
+def _temp_pattern(name: str) -> re.Pattern:
+    return re.compile(rf"\.{re.escape(name)}\.(\d+)\.[0-9a-f]{{8}}\.tmp")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, OSError):
+        return True  # someone else's live process, or not ours to judge: keep its file
+    return True
+
+
+def remove_stale_temps(path: os.PathLike | str) -> list[pathlib.Path]:
+    """Remove the temp files that writers of ``path`` killed mid-write left behind: those of
+    :func:`atomic_open`'s naming, older than this process and of a writer that is no longer
+    running. Returns what was removed; a file that cannot be removed is left alone."""
+    path = pathlib.Path(path)
+    pat = _temp_pattern(path.name)
+    removed = []
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return removed
+    for e in entries:
+        m = pat.fullmatch(e.name)
+        if not m or int(m.group(1)) == os.getpid():
+            continue
+        try:
+            if e.stat(follow_symlinks=False).st_mtime >= _STARTED or not e.is_file(follow_symlinks=False):
+                continue
+            if _pid_alive(int(m.group(1))):
+                continue
+            os.unlink(e.path)
+            removed.append(pathlib.Path(e.path))
+        except OSError:
+            continue
+    return removed
+
+
+def _named(exc: OSError, tmp: pathlib.Path, path: pathlib.Path) -> OSError:
+    """``exc`` naming the target ``path`` where it named the temp file."""
+    if exc.filename is not None and str(exc.filename) == str(tmp):
+        return type(exc)(exc.errno, f"cannot write {path}: {exc.strerror}", str(path))
+    return exc
+
+
 @contextlib.contextmanager
 def atomic_open(path: os.PathLike | str, mode: str = "w", **kw) -> Iterator[IO]:
     """Open a writer whose content replaces ``path`` only when the ``with`` block succeeds.
+
+    Temp files of ``path`` left by a writer that was killed are removed first
+    (:func:`remove_stale_temps`). An ``OSError`` names ``path``, never the temp file.
 
     Args:
         path: the target file; its folder is created if missing.
@@ -49,20 +108,28 @@ def atomic_open(path: os.PathLike | str, mode: str = "w", **kw) -> Iterator[IO]:
     if mode not in ("w", "wb"):
         raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
     path = pathlib.Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, f"cannot write {path}: it is a directory", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     if mode == "w":
         kw.setdefault("encoding", "utf-8")
-    fh = open(tmp, mode.replace("w", "x"), **kw)  # "x": never reuse an existing file
+    try:
+        fh = open(tmp, mode.replace("w", "x"), **kw)  # "x": never reuse an existing file
+    except OSError as exc:
+        raise _named(exc, tmp, path) from None
     try:
         with fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        if isinstance(exc, OSError):
+            raise _named(exc, tmp, path) from None
         raise
     fsync_dir(path.parent)
 

@@ -1,6 +1,10 @@
-"""danceestim.files: typed columns and the crash-safe Parquet writer; runs' Parquet copies."""
+"""danceestim.files: crash-safe writes (stale temp files, errors naming the target), typed columns and the
+Parquet writer; runs' Parquet copies."""
 
+import os
 import pathlib
+import re
+import time
 
 import pytest
 
@@ -68,3 +72,39 @@ def test_missing_file_error_prints_its_message():
     e = MissingFileError("no dataset file at x.npz", "x.npz")
     assert str(e) == "no dataset file at x.npz" and e.filename == "x.npz"
     assert isinstance(e, FormatError) and isinstance(e, FileNotFoundError)
+
+
+def _dead_pid() -> int:
+    """A process id no process can have (above the kernel's pid_max)."""
+    try:
+        return int(pathlib.Path("/proc/sys/kernel/pid_max").read_text()) + 1
+    except OSError:
+        return 2**22 + 1
+
+
+def test_a_save_removes_what_a_killed_writer_left(tmp_path):
+    target = tmp_path / "data.npz"
+    old = time.time() - 3600
+    dead = tmp_path / f".data.npz.{_dead_pid()}.0123abcd.tmp"  # a writer killed an hour ago
+    live = tmp_path / f".data.npz.{os.getppid()}.0123abcd.tmp"  # a writer still running
+    new = tmp_path / f".data.npz.{_dead_pid()}.89abcdef.tmp"  # written after this process started
+    other = tmp_path / f".other.npz.{_dead_pid()}.0123abcd.tmp"  # another target's
+    for p in (dead, live, new, other):
+        p.write_bytes(b"x" * 100)
+    for p in (dead, live, other):
+        os.utime(p, (old, old))
+    files.write_bytes(target, b"payload")
+    assert target.read_bytes() == b"payload"
+    assert not dead.exists() and live.exists() and new.exists() and other.exists()
+    assert files.remove_stale_temps(tmp_path / "other.npz") == [other]
+
+
+def test_write_errors_name_the_target_not_the_temp_file(tmp_path):
+    with pytest.raises(IsADirectoryError, match=re.escape(str(tmp_path))) as info:
+        files.write_text(tmp_path, "x")
+    assert ".tmp" not in str(info.value)
+    unwritable = pathlib.Path("/proc/self/result.json")  # no file can be created there, not even by root
+    with pytest.raises(OSError) as info:
+        files.write_json(unwritable, {"a": 1})
+    assert str(unwritable) in str(info.value) and ".tmp" not in str(info.value)
+    assert not list(tmp_path.glob(".*.tmp"))
