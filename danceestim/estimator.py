@@ -38,7 +38,7 @@ from danceestim.evaluator import check_kappa, check_l, decide, evaluate
 from danceestim.features import windows_for
 from danceestim.knowledge import N_TRANSITIONS, WALTZ, Step
 from danceestim.shapes import ArrayLike
-from danceestim.validation import check_float_dtype, check_int, check_int_array, check_real
+from danceestim.validation import as_array, check_float_dtype, check_int, check_int_array, check_real
 
 __all__ = [
     "EstimatorConfig",
@@ -231,6 +231,21 @@ def decide_grid(tails: Float[Array, "B 12 N"], prev: Int[Array, " B"], n_last: I
     return dec, lp
 
 
+def _check_subject_names(names, subjects) -> tuple[str, ...] | None:
+    """``names`` (None, or distinct non-empty strings, one per id up to the largest of
+    ``subjects``) as a tuple."""
+    if names is None:
+        return None
+    if isinstance(names, str) or not isinstance(names, (list, tuple)):
+        raise TypeError(f"subject_names must be a list of names, got {type(names).__name__}")
+    if not all(isinstance(n, str) and n for n in names) or len(set(names)) != len(names):
+        raise ValueError(f"subject_names must be distinct non-empty strings, got {list(names)!r}")
+    if subjects is not None and len(subjects) and max(subjects) >= len(names):
+        raise ValueError(f"subject_names {list(names)} name ids 0..{len(names) - 1}, but the models include "
+                         f"subject id {max(subjects)}")
+    return tuple(names)
+
+
 class StepEstimator:
     """The paper's HMM step estimator: a thin, validating convenience over
     :func:`training_set`, :func:`fit` and :func:`estimate`.
@@ -244,9 +259,19 @@ class StepEstimator:
     name = "hmm"
 
     def __init__(self, config: EstimatorConfig | None = None, **overrides):
-        cfg = config or EstimatorConfig()
+        cfg = EstimatorConfig() if config is None else config
+        if not isinstance(cfg, EstimatorConfig):
+            raise TypeError(f"config must be an EstimatorConfig, got {type(cfg).__name__}")
+        known = [f.name for f in dataclasses.fields(EstimatorConfig)]
+        unknown = sorted(set(overrides) - set(known))
+        if unknown:
+            raise TypeError(f"unknown EstimatorConfig field(s) {', '.join(unknown)}; the fields are {', '.join(known)}")
         self.config = dataclasses.replace(cfg, **overrides).validate()
         self.state: EstimatorState | None = None
+        self.subject_names: tuple[str, ...] | None = None
+        """The leaders' names behind the subject ids (``subject_names[i]`` is id ``i``'s), or
+        ``None``: set by :meth:`fit` from the dataset, saved inside the model file; a
+        per-subject estimator's :meth:`predict` matches a dataset's leaders to models by them."""
 
     @classmethod
     def from_state(cls, state: EstimatorState) -> "StepEstimator":
@@ -302,14 +327,22 @@ class StepEstimator:
         return training_set(self.config, dataset, table)[0]
 
     def fit(self, dataset: Dataset, *, by_subject: bool = False) -> "StepEstimator":
+        """Train the 12 transition models on ``dataset``'s transitions: pooled over its leaders,
+        or one set per leader (``by_subject=True``); records the leaders' names."""
+        if not isinstance(dataset, Dataset):
+            raise TypeError(f"dataset must be a danceestim Dataset, got {type(dataset).__name__}")
         train, subjects = training_set(self.config, dataset, by_subject=by_subject)
-        self.state = fit(self.config, train, subjects=subjects)
-        return self
+        return self.fit_windows(train, subjects=subjects, subject_names=dataset.subject_names)
 
-    def fit_windows(self, train: Float[ArrayLike, "*S 12 V T D"], *,
-                    subjects: tuple[int, ...] | None = None) -> "StepEstimator":
-        """Train from ready windows ``[(S,) 12, V, T, D]`` (one compiled call for all)."""
+    def fit_windows(self, train: Float[ArrayLike, "*S 12 V T D"], *, subjects: tuple[int, ...] | None = None,
+                    subject_names=None) -> "StepEstimator":
+        """Train from ready windows ``[(S,) 12, V, T, D]`` (one compiled call for all).
+
+        ``subject_names``: the leaders' names by id (every id in ``subjects`` must have one),
+        kept in :attr:`subject_names` and saved with the model."""
+        names = _check_subject_names(subject_names, subjects)
         self.state = fit(self.config, train, subjects=subjects)
+        self.subject_names = names
         return self
 
     # ------------------------------------------------------------------ scoring
@@ -333,7 +366,7 @@ class StepEstimator:
 
     def _check_inputs(self, prev, windows, subject):
         c = self.config
-        shape = np.shape(windows)
+        shape = as_array("windows", windows).shape
         if len(shape) != 3 or shape[1:] != (c.n_segments, self.params.n_features):
             raise ValueError(
                 f"windows must have shape [B, T={c.n_segments}, D={self.params.n_features}], got {tuple(shape)}"
@@ -365,6 +398,8 @@ class StepEstimator:
             unknown = set(np.unique(subject).tolist()) - set(self.subjects)
             if unknown:
                 raise ValueError(f"no models for subject(s) {sorted(unknown)}; fitted: {list(self.subjects)}")
+        elif subject is not None:
+            raise ValueError("this estimator is pooled (one model set for every leader): subject= does not apply")
         return prev, windows, subject
 
     def _tails(self, windows, subject):
@@ -436,12 +471,38 @@ class StepEstimator:
             if int(subject) not in self.subjects:
                 raise ValueError(f"no models for subject {int(subject)}; fitted: {list(self.subjects)}")
             subject = int(subject)
+        elif subject is not None:
+            raise ValueError("this estimator is pooled (one model set for every leader): subject= does not apply")
         return online.OnlineEstimator(core, subject=subject, n_features=self.params.n_features)
 
+    def model_subjects(self, dataset: Dataset) -> np.ndarray:
+        """Per subject id of ``dataset`` the model's subject id that scores it (``-1``: a
+        leader the models do not know). Matched by name where both have names, else by id."""
+        if self.subjects is None:
+            raise ValueError("this estimator is pooled (one model set for every leader): it has no subject ids")
+        n = len(dataset.subject_names)
+        if self.subject_names is None:
+            return np.asarray([s if s in self.subjects else -1 for s in range(n)], np.int64)
+        by_name = {self.subject_names[s]: s for s in self.subjects}
+        return np.asarray([by_name.get(name, -1) for name in dataset.subject_names], np.int64)
+
     def predict(self, dataset: Dataset, table: Transitions | None = None, **kw) -> np.ndarray:
-        """Decisions for every transition of ``dataset`` (the methods' common interface)."""
+        """Decisions for every transition of ``dataset`` (the methods' common interface).
+
+        A per-subject estimator scores each dance with its leader's models, found by name
+        (:attr:`subject_names`); a leader it has no models for is a ``ValueError``."""
+        if not isinstance(dataset, Dataset):
+            raise TypeError(f"dataset must be a danceestim Dataset, got {type(dataset).__name__}")
         table = dataset.transitions() if table is None else table
-        subject = table.subject if self.subjects is not None else None
+        subject = None
+        if self.subjects is not None:
+            ids = self.model_subjects(dataset)
+            subject = ids[np.asarray(table.subject, np.int64)]
+            if np.any(subject < 0):
+                unknown = sorted({dataset.subject_names[s] for s in np.asarray(table.subject)[subject < 0]})
+                have = [self.subject_names[s] for s in self.subjects] if self.subject_names else list(self.subjects)
+                raise ValueError(f"no models for leader(s) {', '.join(unknown)} of the data; this estimator was "
+                                 f"fitted per subject on {', '.join(map(str, have))}")
         return self.estimate(table.prev, self.windows(dataset, table), subject=subject, **kw)
 
     # ------------------------------------------------------------------ persistence
@@ -450,7 +511,8 @@ class StepEstimator:
         self._check_ready()
         st = self.state
         header = dict(version=FORMAT_VERSION, config=dataclasses.asdict(self.config), subjects=self.subjects,
-                      max_jump=self.params.max_jump)
+                      max_jump=self.params.max_jump,
+                      subject_names=None if self.subject_names is None else list(self.subject_names))
         arrays = {name: np.asarray(getattr(self.params, name)) for name in PARAM_LEAVES}
         arrays["train_loglik"] = np.asarray(st.train_loglik)
         if st.discriminative_loss is not None:
@@ -491,6 +553,7 @@ class StepEstimator:
                 config=est.config,
             )
             est._check_ready()
+            est.subject_names = _check_subject_names(header.get("subject_names"), est.subjects)
         except FormatError:
             raise
         except (TypeError, ValueError) as exc:

@@ -1,5 +1,7 @@
 """Step Estimator, baselines and metrics on synthetic windows (no mujoco)."""
 
+import dataclasses
+
 import numpy as np
 import jax
 import jax.numpy as jnp
@@ -295,3 +297,22 @@ def test_summarize_closed_loop_counts_never_reached():
     assert r["peak_force_stop_n"] == pytest.approx(30.0) and np.isnan(r["peak_force_mistake_n"])
     with pytest.raises(ValueError, match="cover"):
         summarize_closed_loop(decisions[:1], table)
+
+
+def test_per_subject_models_are_matched_to_leaders_by_name(tmp_path):
+    ds = synthetic_dataset(np.random.default_rng(11), n_trials=3, n_subjects=2)  # leaders S0, S1
+    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, n_iter=2).fit(ds, by_subject=True)
+    assert est.subject_names == ("S0", "S1")
+    est.save(tmp_path / "m.npz")
+    back = StepEstimator.load(tmp_path / "m.npz")
+    assert back.subject_names == ("S0", "S1") and back.subjects == (0, 1)
+    want = est.predict(ds)
+    # the same dances with the leaders listed the other way round: each still meets its own models
+    swapped = dataclasses.replace(ds, subject=(1 - ds.subject).astype(ds.subject.dtype), subject_names=("S1", "S0"))
+    np.testing.assert_array_equal(back.predict(swapped), want)
+    with pytest.raises(ValueError, match=r"no models for leader\(s\) X of the data"):
+        back.predict(dataclasses.replace(ds, subject_names=("S0", "X")))
+    assert np.array_equal(back.model_subjects(dataclasses.replace(ds, subject_names=("X", "S0"))), [-1, 0])
+    with pytest.raises(ValueError, match="subject_names"):
+        StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, n_iter=2).fit_windows(
+            back.training_set(ds)[None].repeat(2, 0), subjects=(0, 1), subject_names=["S0"])
