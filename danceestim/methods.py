@@ -11,5 +11,14 @@ from danceestim.estimator import StepEstimator
 
 __all__ = ["METHODS"]
 
-METHODS = {"hmm": StepEstimator, "nn": NeuralNetwork, "rules": ThresholdRules}
+
+
+class _Methods(dict):
+    """A dict whose unknown names are a ``KeyError`` listing the known ones."""
+
+    def __missing__(self, name):
+        raise KeyError(f"unknown method {name!r}; the methods are {', '.join(sorted(self))}")
+
+
+METHODS = _Methods(hmm=StepEstimator, nn=NeuralNetwork, rules=ThresholdRules)
 """Every method by name: ``METHODS[name]()`` has ``fit(dataset)`` and ``predict(dataset, table)``."""

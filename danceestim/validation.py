@@ -24,6 +24,7 @@ __all__ = [
     "check_finite_array",
     "int_ids",
     "as_array",
+    "check_key",
 ]
 
 FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
@@ -137,3 +138,18 @@ def as_array(name: str, x) -> np.ndarray:
         return np.asarray(x)
     except (ValueError, TypeError) as exc:  # ragged nested lists ...
         raise TypeError(f"{name} must be an array, got {type(x).__name__} ({exc})") from None
+
+
+def check_key(name: str, key):
+    """A JAX PRNG key: a typed key scalar (``jax.random.key``) or a raw ``uint32 [2]`` key
+    (``jax.random.PRNGKey``); anything else (``None``, an int seed, a batch of keys) is a
+    ``TypeError`` naming the argument. Returns ``key`` unchanged."""
+    dt = getattr(key, "dtype", None)
+    if dt is not None and jax.dtypes.issubdtype(dt, jax.dtypes.prng_key):
+        if np.ndim(key) != 0:
+            raise ValueError(f"{name} must be one PRNG key, got a batch of shape {np.shape(key)}")
+        return key
+    if dt is not None and np.dtype(dt) == np.uint32 and np.shape(key) == (2,):
+        return key
+    hint = " (make one with jax.random.key(seed))" if key is None or isinstance(key, numbers.Integral) else ""
+    raise TypeError(f"{name} must be a JAX PRNG key, got {_kind(key) if key is not None else 'None'}{hint}")

@@ -69,7 +69,7 @@ from danceestim.knowledge import (
     successors,
 )
 from danceestim.shapes import ArrayLike
-from danceestim.validation import check_int
+from danceestim.validation import as_array, check_int, check_key
 from danceestim.sim._shapes import Scalar
 from danceestim.sim.model import Geometry
 
@@ -145,10 +145,16 @@ def sample_subjects(
         skill: a scalar, an ``[S]`` array, or None (uniform in [0, 1]).
     """
     n = check_int("n", n, lo=1)
+    check_key("key", key)
     k_skill, k_var = jax.random.split(key)
     if skill is None:
         skill = np.asarray(jax.random.uniform(k_skill, (n,)))
-    skill = np.broadcast_to(np.asarray(skill, np.float64), (n,))
+    skill = as_array("skill", skill)
+    if skill.dtype.kind not in "fiu":
+        raise TypeError(f"skill must be real numbers in [0, 1], got dtype {skill.dtype}")
+    if skill.ndim > 1 or (skill.ndim == 1 and len(skill) != n):
+        raise ValueError(f"skill must be a scalar or one value per leader ([{n}]), got shape {skill.shape}")
+    skill = np.broadcast_to(skill.astype(np.float64), (n,))
     if np.any(~np.isfinite(skill)) or np.any((skill < 0) | (skill > 1)):
         raise ValueError("skill must lie in [0, 1]")
     lo, hi = SUBJECTS["C"], SUBJECTS["A"]

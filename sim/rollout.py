@@ -44,7 +44,7 @@ from danceestim.metrics import summarize_closed_loop
 from danceestim.knowledge import HOLD_DISTANCE, Decision, Step, candidate_table, check_sequence, compose, \
     follower_pose, step_pose
 from danceestim.shapes import ArrayLike
-from danceestim.validation import check_int
+from danceestim.validation import check_int, check_key
 from danceestim.sim import controller, human
 from danceestim.sim._shapes import Scalar, WorldKeys
 from danceestim.sim.model import Geometry, for_mjx, geometry, ids, mj_model, mjx_model
@@ -772,6 +772,7 @@ def plan_worlds(subjects: Subjects, sequences: Sequences, n_trials: int, *, key:
     subs = _resolve_subjects(subjects)
     seqs = _resolve_sequences(sequences)
     n_trials = check_int("n_trials", n_trials, lo=1)
+    check_key("key", key)
     k_max = max(len(s) for s in seqs)
     i, j, tr = (x.ravel().astype(np.int32) for x in np.indices((len(subs), len(seqs), n_trials)))
     w = i.shape[0]

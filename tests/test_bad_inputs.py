@@ -51,7 +51,7 @@ def _raises_naming(fn, names, types=(ValueError, TypeError)):
     assert any(n in msg for n in names), f"message does not name {names}: {msg!r}"
     # our own check raised it, not numpy/JAX internals
     tb = info.traceback[-1]
-    assert "danceestim" in str(tb.path), f"raised from {tb.path}: {msg}"
+    assert any(part in str(tb.path) for part in ("danceestim", "/sim/")), f"raised from {tb.path}: {msg}"
     return msg
 
 
@@ -366,3 +366,59 @@ def test_evaluator_rejects_nan_scores():
         evaluate(np.array([[np.nan, 0.0]]), np.array([[True, True]]), 0.0)
     with pytest.raises(ValueError, match="log_p"):
         decide(np.array([[np.nan, 0.0, 0.0]]), np.array([0]), 0.0)
+
+
+# ----------------------------------------------------------------------------- the library's other doors
+
+def test_library_entry_points_name_their_bad_arguments(fitted):
+    from danceestim.data import Dataset
+    from danceestim.methods import METHODS
+
+    est, windows, table = fitted
+    pooled = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5)
+    pooled.state, pooled.subject_names = est.state, None
+    _raises_naming(lambda: StepEstimator(bogus=1), ["unknown EstimatorConfig field(s) bogus"])
+    _raises_naming(lambda: StepEstimator(config="hmm"), ["config must be an EstimatorConfig"])
+    _raises_naming(lambda: StepEstimator().fit(None), ["dataset must be a danceestim Dataset"])
+    _raises_naming(lambda: est.predict(None), ["dataset must be a danceestim Dataset"])
+    with pytest.raises(KeyError, match="unknown method 'foo'; the methods are hmm, nn, rules"):
+        METHODS["foo"]
+    ragged = [[[0.0] * D] * T, [[0.0] * D] * (T - 1)]
+    _raises_naming(lambda: hmm.log_likelihood(PARAMS, ragged), ["obs must be an array"])
+    _raises_naming(lambda: est.estimate([0, 0], ragged, subject=0), ["windows must be an array"])
+    ds = synthetic_dataset(np.random.default_rng(0), n_trials=1)
+    assert isinstance(ds, Dataset)
+    n = ds.n_rollouts
+    for bad, names in [([10**6], ["out of range", f"0..{n - 1}"]), ([-n - 1], ["out of range"]), ([0.5], ["integers"]),
+                       (np.ones(n + 1, bool), [f"mask must have shape [{n}]"]), ([[0, 1]], ["1-d"]),
+                       ([[0], [1, 2]], ["rollouts must be an array"])]:
+        _raises_naming(lambda: ds.select(bad), names)
+    assert ds.select([]).n_rollouts == 0 and ds.select([-1]).n_rollouts == 1
+
+
+def test_subject_on_a_pooled_estimator_is_an_error():
+    ds = synthetic_dataset(np.random.default_rng(3), n_trials=2)
+    pooled = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, n_iter=2).fit(ds)
+    table = ds.transitions()
+    w = pooled.windows(ds, table)
+    _raises_naming(lambda: pooled.estimate(table.prev, w, subject=5), ["pooled", "subject="])
+    _raises_naming(lambda: pooled.online(ds.rate_hz, subject=5), ["pooled", "subject="])
+    on = pooled.online(ds.rate_hz)
+    for big in (1e30, 1e39):  # what the batch API refuses, the stream refuses too (1e39: past float32's max)
+        _raises_naming(lambda: on.push(np.full(6, big)), ["samples holds values up to", "float32 scores reliably"])
+    assert on.count == 0
+
+
+def test_simulator_entry_points_name_their_bad_arguments():
+    from danceestim import sim
+
+    _raises_naming(lambda: sim.simulate(["A"], [["CCL", "NT"]], 1, key=None), ["key must be a JAX PRNG key"])
+    _raises_naming(lambda: sim.simulate(["A"], [["CCL", "NT"]], 1, key=7), ["key must be a JAX PRNG key"])
+    _raises_naming(lambda: sim.plan_worlds(["A"], [["CCL", "NT"]], 1, key=jax.random.split(jax.random.key(0))),
+                   ["one PRNG key"])
+    key = jax.random.key(0)
+    _raises_naming(lambda: sim.sample_subjects(key, 3, skill=np.array([0.1, 0.2])), ["skill", "[3]"])
+    _raises_naming(lambda: sim.sample_subjects(key, 3, skill=np.ones((3, 1))), ["skill", "[3]"])
+    _raises_naming(lambda: sim.sample_subjects(key, 3, skill="high"), ["skill"])
+    _raises_naming(lambda: sim.sample_subjects(None, 3), ["key must be a JAX PRNG key"])
+    assert len(sim.sample_subjects(key, 3, skill=np.array([0.0, 0.5, 1.0]))) == 3

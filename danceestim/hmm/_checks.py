@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from danceestim.validation import check_finite_array, check_float_dtype, check_int, check_int_array, is_concrete
+from danceestim.validation import as_array, check_finite_array, check_float_dtype, check_int, check_int_array, is_concrete
 
 PROB_ATOL = 1e-4  # float32 probabilities summed over ~10 entries: a few ulps, with margin
 LOGPROB_ATOL = 1e-4  # |log sum p - 0| for normalised log-probability rows, same margin
@@ -152,7 +152,7 @@ def check_params(params, what: str = "params") -> None:
 
 
 def check_obs(obs, n_features: int, *, min_rank: int = 2, what: str = "obs") -> None:
-    shape = tuple(np.shape(obs))
+    shape = tuple(np.shape(obs)) if hasattr(obs, "shape") else as_array(what, obs).shape  # ragged lists: TypeError
     if len(shape) < min_rank:
         dims = "[..., V, T, D]" if min_rank == 3 else "[..., T, D]"
         raise ValueError(f"{what} must have shape {dims}, got rank {len(shape)} {shape}")
