@@ -26,8 +26,11 @@ Every failure is one line on stderr, never a traceback: a bad setting or combina
 results (``--fresh`` starts over there) exit with status 2 before any work; Ctrl-C (or
 SIGTERM) says what was saved and the command that resumes, with status 130 (143); a file
 system error during the run (disk full ...) exits with status 1. The data commands follow the
-same rules (a missing file, a model that does not fit the data, empty data: status 2) and start
-over when run again (their outputs are written whole at the end; Ctrl-C says so).
+same rules (a missing file, a model that does not fit the data or whose sidecar is corrupted,
+empty data, an output that is one of the command's inputs or would replace another kind of
+file, an output name that does not fit its format: status 2) and start over when run again
+(their outputs are written whole at the end; Ctrl-C says so). A seed is an integer in
+0..2**32 - 1 (the random key keeps its low 32 bits).
 """
 
 from __future__ import annotations
@@ -342,7 +345,8 @@ def _parser() -> argparse.ArgumentParser:
                  "  danceestim simulate --out bags --format rosbag --set sim.subjects=C --seed 7\n"
                  "  danceestim simulate --list-keys\n")
     m.add_argument("--out", default=None,
-                   help="where to write (required): a file for npz (e.g. train.npz), a folder otherwise")
+                   help="where to write (required): a file ending in .npz for npz (e.g. train.npz; an existing "
+                        "one only if it holds dances), a folder otherwise")
     m.add_argument("--format", dest="fmt", default=None, metavar="{" + ",".join(_FORMATS) + "}",
                    help="the file format (default: npz when --out ends with .npz)")
     m.add_argument("--split", choices=("train", "test"), default=None,
@@ -364,7 +368,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--data", default=None,
                    help="the recordings (required): an .npz dataset, ROS bag(s) or a folder of tables")
     f.add_argument("--out", default=None,
-                   help="the model file to write (required; e.g. model.npz), replaced atomically")
+                   help="the model file to write (required; e.g. model.npz), replaced atomically; neither the "
+                        "--data nor inside its folder, and an existing file only if it is a model")
     f.add_argument("--by-subject", action="store_true",
                    help="one model set per leader (the paper's protocol); evaluate then needs the same leaders. "
                         "Default: one pooled set for everyone")
@@ -458,6 +463,16 @@ def main(argv=None) -> int:
         args.out_given, args.shard_spec = args.out is not None, None
         args.out = SWEEP_OUT if args.out is None else args.out  # with --shard: see _main
     if args.command == "demo":
+        from danceestim.experiments import runs
+
+        try:
+            if args.seed < 0:
+                raise ValueError(f"--seed must be >= 0 (the generator of the demo's data takes no negative seed), "
+                                 f"got {args.seed}")
+            runs.check_writable(args.out)  # before JAX starts: a one-line error, not a traceback at the end
+        except ValueError as exc:
+            _error("demo", exc)
+            return 2
         _compile_cache(args)
         from danceestim.experiments import demo
 

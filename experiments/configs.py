@@ -24,7 +24,7 @@ from danceestim.features import window_samples
 from danceestim.knowledge import measure_duration
 
 __all__ = ["SimConfig", "RulesConfig", "PaperConfig", "SweepConfig", "default_config", "default_sweep_config",
-           "apply_overrides", "to_dict", "MIN_TRAIN_TRIALS", "max_window_s", "sample_rate_hz"]
+           "apply_overrides", "to_dict", "MIN_TRAIN_TRIALS", "SEED_MAX", "check_seed", "max_window_s", "sample_rate_hz"]
 
 MIN_TRAIN_TRIALS = 2
 """Fewest training trials (V, windows per transition and subject): with one, the NN baseline's
@@ -32,6 +32,24 @@ validation parts (its folds, or the ``nn.val_fraction`` hold-out) take the only 
 transitions out of a network's training samples, so it never learns them; two is the smallest
 V at which every transition can be in both. The HMMs need V >= M on top (one window per
 component)."""
+
+
+SEED_MAX = 2**32 - 1
+"""Largest seed of a run: ``jax.random.key(seed)`` keeps only the seed's low 32 bits (JAX
+without 64-bit mode, as here), so seed ``2**32`` would repeat seed 0's dances bit for bit, and
+it overflows from ``2**63`` on."""
+
+
+def check_seed(name: str, v) -> int:
+    """A run's seed: an integer in ``0 ..`` :data:`SEED_MAX` (a one-line ValueError naming ``name``)."""
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"{name} must be an integer, got {type(v).__name__} {v!r}")
+    if v < 0:
+        raise ValueError(f"{name} must be >= 0, got {v}")
+    if v > SEED_MAX:
+        raise ValueError(f"{name} must be <= {SEED_MAX} (2**32 - 1: the random key keeps a seed's low 32 bits, so "
+                         f"larger seeds would repeat smaller ones), got {v}")
+    return v
 
 
 def sample_rate_hz(decimate: int) -> float:
@@ -207,7 +225,7 @@ class PaperConfig:
 
     def validate(self) -> "PaperConfig":
         """Every field, then the combinations (L <= N, V >= M, windows that fit the dances)."""
-        _int("seed", self.seed, lo=0)
+        check_seed("seed", self.seed)
         self.sim.validate()
         _checked("hmm", self.hmm)
         _checked("nn", self.nn)
@@ -255,7 +273,7 @@ class SweepConfig:
 
     def validate(self) -> "SweepConfig":
         """Every field and grid value, then the combinations, before anything runs."""
-        _int("seed", self.seed, lo=0)
+        check_seed("seed", self.seed)
         self.sim.validate()
         _checked("hmm", self.hmm)
         _checked("nn", self.nn)

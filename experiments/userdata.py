@@ -6,19 +6,38 @@
   :mod:`danceestim.io` (npz, ROS bags, Parquet, CSV).
 * :func:`fit`: the HMM Step Estimator (:class:`danceestim.estimator.StepEstimator`) trained on
   recordings in any format :func:`danceestim.io.read_dataset` reads, pooled over the subjects
-  or one model set per subject; saved with ``StepEstimator.save`` plus a small sidecar
-  ``<model>.json`` (:data:`SIDECAR_SUFFIX`: the subject names, the recording rate and the
-  model file's digest -- the estimator file stores subject ids only).
+  or one model set per subject; saved with ``StepEstimator.save`` (a per-subject model file
+  carries the leaders' names behind its subject ids: ``StepEstimator.subject_names``) plus a
+  small sidecar ``<model>.json`` (:data:`SIDECAR_SUFFIX`: the names again, the recording rate,
+  the data and settings, the model file's digest and a digest of the sidecar itself).
 * :func:`evaluate`: a saved model on recordings: Tables I and II per subject and per step
   sequence (``danceestim.metrics.summarize``), the Fig. 11 outcome grid per subject, CSV +
   Markdown tables and ``results.json``.
 
-Subjects of a per-subject model are matched by name (the sidecar's names); a subject of the
-data the model has no models for is an error, never a silent fallback: a per-subject model file
-holds no pooled models, and scoring one leader's dances against another's models would report
-another person's numbers. Fit a pooled model (no ``--by-subject``) for leaders it has not seen.
-Without the sidecar (a model saved by library code) a per-subject model's ids are taken as
-positions in the data's subject list, with a warning.
+Subjects of a per-subject model are matched by name, the names the model file carries; a
+subject of the data the model has no models for is an error, never a silent fallback: a
+per-subject model file holds no pooled models, and scoring one leader's dances against
+another's models would report another person's numbers. Fit a pooled model (no
+``--by-subject``) for leaders it has not seen. A per-subject model whose file names no leaders
+(saved by library code without names) is refused: refit it with ``danceestim fit
+--by-subject``. The sidecar is optional (the model file is enough), but one that is there must
+be intact (:func:`read_sidecar`: readable JSON of this version, its own digest and the model's
+matching), else evaluate refuses it rather than ignoring it.
+
+Inputs and outputs never meet (paths compared by identity: links followed):
+
+* ``fit``: neither ``--out`` nor its sidecar may be the ``--data`` file or folder, or lie inside
+  the ``--data`` folder (the model would sit among the recordings: a bag-like name would be
+  read as one next time, and a re-export of that folder would refuse it). An existing
+  ``--out`` is replaced only if it is a model file (an earlier fit), never recordings or a
+  file of another program.
+* ``simulate``: an existing npz ``--out`` is replaced only if it holds dances (an earlier
+  simulate or ``Dataset.save``), never a model; the suffix matches the format (npz: ``.npz``;
+  the folder formats: not ``.npz``), so the readers take the output for what it is.
+* ``evaluate``: ``--out`` may not be the model, its sidecar or the data, and none of those may
+  be a file ``evaluate`` writes in ``--out`` (``results.json``, the tables, ``run.json``, ...).
+  An ``--out`` folder inside a data folder is accepted: evaluate writes only its own new files
+  there, which no reader of recordings takes for recordings.
 
 Every error is a one-line ``ValueError`` (the CLI prints it and exits with status 2).
 """
@@ -28,6 +47,7 @@ from __future__ import annotations
 import ast
 import contextlib
 import dataclasses
+import fnmatch
 import hashlib
 import inspect
 import io as _stdio
@@ -54,7 +74,9 @@ FORMATS = ("npz", "rosbag", "parquet", "csv")
 """The formats of :func:`danceestim.io.write_dataset` (npz: one file; the others: a folder)."""
 SPLITS = ("train", "test")
 SIDECAR_SUFFIX = ".json"
-SIDECAR_VERSION = 1
+SIDECAR_VERSION = 2
+SIDECAR_DIGEST = "sidecar_sha256"
+"""The sidecar's field holding the SHA-256 of its own content (every other field, canonical JSON)."""
 RESULTS_VERSION = 1
 EVALUATE_KIND = "evaluate"
 EVALUATE_RESULTS = ("table1.csv", "table1.md", "table2.csv", "table2.md", "results.json", "fig11_*.png")
@@ -79,7 +101,7 @@ class SimulateConfig:
     sim: SimConfig = SimConfig()
 
     def validate(self) -> "SimulateConfig":
-        configs._int("seed", self.seed, lo=0)
+        configs.check_seed("seed", self.seed)
         if self.split not in SPLITS:
             raise ValueError(f"split must be 'train' or 'test', got {self.split!r}")
         self.sim.validate()
@@ -214,25 +236,92 @@ def format_keys(cfg) -> str:
 
 # ---------------------------------------------------------------------------- progress
 # ---------------------------------------------------------------------------- paths
-def _check_file_target(out, what: str) -> pathlib.Path:
-    """``out`` will be written as one file: not a folder, and its folder takes a file (a
-    one-line error before any work)."""
-    from danceestim.experiments import runs
-
+def _check_file_target(out, what: str, example: str = "model.npz") -> pathlib.Path:
+    """``out`` will be written as one file: not a folder, and its folder exists (or is created)
+    and takes a file (a one-line error before any work)."""
     path = pathlib.Path(out)
     if path.is_dir():
-        raise ValueError(f"{what} {out} is a folder; give a file name (e.g. {path / 'model.npz'})")
+        raise ValueError(f"{what} {out} is a folder; give a file name (e.g. {path / example})")
     runs.check_writable(path.parent if str(path.parent) else ".")
     return path
 
 
+_KIND_NAMES = {"dataset": "recordings (a dataset file)", "estimator": "a fitted model",
+               "decider": "an exported decider"}
+
+
+def _npz_header(path) -> dict | None:
+    """The JSON header of a danceestim ``.npz`` file; None for any other file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(str(z["header"][()]))
+    except Exception:  # noqa: BLE001 -- not a danceestim file, whatever the reason
+        return None
+    return header if isinstance(header, dict) else None
+
+
+def _check_replaceable(out, kind: str, keys: tuple[str, ...], command: str) -> None:
+    """An existing file at ``out`` is replaced only if it is a danceestim file of ``kind`` (an
+    earlier output of this command; a file of before kinds were stored: its header has ``keys``),
+    never another command's file (recordings, a model) or another program's."""
+    path = pathlib.Path(out)
+    if not path.is_file():
+        return
+    header = _npz_header(path)
+    if header is not None and (header.get("kind") == kind or ("kind" not in header and all(k in header for k in keys))):
+        return
+    other = header.get("kind") if header is not None else None
+    found = _KIND_NAMES.get(other, f"a danceestim {other} file") if isinstance(other, str) else "not a danceestim file"
+    raise ValueError(f"--out {out} exists and holds {found}, not {_KIND_NAMES[kind]}: danceestim {command} replaces "
+                     f"only its own earlier output; choose another --out (or delete that file)")
+
+
+def _check_fit_paths(data, out) -> None:
+    """``fit`` never writes the model or its sidecar over or into its ``--data``, nor over another
+    kind of file (see the module docstring)."""
+    side = sidecar_path(out)
+    d = pathlib.Path(data)
+    if d.exists():
+        what = "folder" if d.is_dir() else "file"
+        for label, p in (("--out", pathlib.Path(out)), (f"--out {out}: its sidecar", side)):
+            if runs.same_path(p, d):
+                raise ValueError(f"{label} {p} is the --data {what} {data}: fit would replace the recordings it "
+                                 f"reads; choose another --out")
+            if d.is_dir() and runs.inside(p, d):
+                raise ValueError(f"{label} {p} is inside the --data folder {data}: the model would be written among "
+                                 f"the recordings; write it outside that folder")
+    _check_replaceable(out, "estimator", ("config", "subjects", "max_jump"), "fit")
+    if side.is_dir():
+        raise ValueError(f"--out {out}: its sidecar {side} is a folder; remove it or choose another --out")
+
+
+def _check_evaluate_paths(model, data, out) -> None:
+    """``evaluate``'s ``--out`` folder is none of its inputs, and no input is a file it writes
+    there (see the module docstring)."""
+    folder = pathlib.Path(out)
+    names = EVALUATE_OUTPUTS + (runs.RECORD_NAME, runs.LOCK_NAME)
+    for label, p in (("--model", model), ("--model's sidecar", sidecar_path(model)), ("--data", data)):
+        p = pathlib.Path(p)
+        if not p.exists():
+            continue
+        if runs.same_path(folder, p):
+            what = "folder" if p.is_dir() else "file"
+            raise ValueError(f"--out {out} is the {label} {what} {p}: evaluate writes its results into a folder of "
+                             f"their own; choose another --out")
+        if folder.is_dir() and runs.same_path(p.parent, folder) and any(fnmatch.fnmatchcase(p.name, n) for n in names):
+            raise ValueError(f"{label} {p} is {p.name} in --out {out}, a file evaluate writes there: choose another "
+                             f"--out")
+
+
 def _check_export_folder(out, fmt: str) -> None:
     """A folder ``danceestim.io`` can export into, checked before minutes of simulation: its
-    parent takes files (the export is built beside it and renamed into place) and it is new,
-    empty or an earlier export of this format (io refuses anything else, after the work)."""
-    from danceestim.experiments import runs
-
+    name does not end in ``.npz`` (read back as a file name), its parent takes files (the
+    export is built beside it and renamed into place) and it is new, empty or an earlier
+    export of this format (io refuses anything else, after the work)."""
     path = pathlib.Path(out)
+    if path.suffix == ".npz":
+        raise ValueError(f"--out {out} ends in .npz, the npz format's file: the {fmt} format writes a folder; name it "
+                         f"without .npz, or use --format npz")
     if path.exists() and not path.is_dir():
         raise ValueError(f"--out {out} is a file; the {fmt} format writes a folder")
     runs.check_writable(path.absolute().parent)
@@ -248,8 +337,6 @@ def _check_export_folder(out, fmt: str) -> None:
 
 
 def _check_folder_target(out) -> pathlib.Path:
-    from danceestim.experiments import runs
-
     return runs.check_writable(out)  # created and probed: a one-line RunError if it cannot be written
 
 
@@ -309,7 +396,12 @@ def simulate(cfg: SimulateConfig, out, fmt: str | None, *, progress: bool = True
         raise ValueError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
     cfg = cfg.validate()
     if fmt == "npz":
-        _check_file_target(out, "--out")
+        if pathlib.Path(out).suffix != ".npz":
+            raise ValueError(f"--out {out} does not end in .npz: the npz format writes one .npz file, which the "
+                             f"readers know by that suffix; name it {pathlib.Path(out).stem}.npz, or choose a folder "
+                             f"format ({', '.join(f for f in FORMATS if f != 'npz')})")
+        _check_file_target(out, "--out", "dances.npz")
+        _check_replaceable(out, "dataset", ("rate_hz", "subject_names"), "simulate")
     else:
         _check_export_folder(out, fmt)
     import jax
@@ -344,13 +436,22 @@ def _digest(path) -> str:
     return h.hexdigest()
 
 
+def _sidecar_digest(side: Mapping[str, Any]) -> str:
+    """The SHA-256 of a sidecar's content: every field but :data:`SIDECAR_DIGEST`, as canonical JSON."""
+    body = {k: v for k, v in side.items() if k != SIDECAR_DIGEST}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=True).encode()).hexdigest()
+
+
 def fit(cfg: FitConfig, data, out, *, by_subject: bool = False, progress: bool = True, **read_kw) -> dict:
     """Train the Step Estimator on the recordings at ``data`` and save it to ``out``
-    (``StepEstimator.save``, atomic) with its sidecar; returns the one-line summary's numbers."""
+    (``StepEstimator.save``, atomic; a per-subject model with the data's subject names) with
+    its sidecar; returns the one-line summary's numbers. ``out`` and its sidecar are checked
+    against ``data`` and what ``out`` holds before any work (see the module docstring)."""
     from danceestim import files
     from danceestim.estimator import StepEstimator, training_set
 
     cfg = cfg.validate()
+    _check_fit_paths(data, out)
     out = _check_file_target(out, "--out")
     stages = runs.Stages("fit", 3, progress=progress, leave=False, digits=3)  # read, train, save
     with stages.stage("read"):
@@ -358,8 +459,11 @@ def fit(cfg: FitConfig, data, out, *, by_subject: bool = False, progress: bool =
         _check_rate(ds, cfg.hmm, str(data))
     with stages.stage("train"):  # what StepEstimator.fit(ds, by_subject=...) does, keeping V for the summary
         train, subjects = training_set(cfg.hmm, ds, by_subject=by_subject)
-        est = StepEstimator(cfg.hmm).fit_windows(train, subjects=subjects)
+        est = StepEstimator(cfg.hmm).fit_windows(train, subjects=subjects, subject_names=ds.subject_names)
     with stages.stage("save"):
+        side_path = sidecar_path(out)
+        if side_path.exists():  # the old model's: never left beside the new model (it would not match it)
+            side_path.unlink()
         est.save(out)
         ll = np.asarray(est.train_loglik)[..., -1]  # [(S,) 12]: each model's training set, last iteration
         n_subjects = 1 if est.subjects is None else len(est.subjects)
@@ -376,7 +480,8 @@ def fit(cfg: FitConfig, data, out, *, by_subject: bool = False, progress: bool =
                 "fitted_subjects": [ds.subject_names[s] for s in est.subjects] if est.subjects is not None else None,
                 **{k: summary[k] for k in ("data", "by_subject", "dances", "transitions", "rate_hz", "train_loglik")},
                 "config": configs.to_dict(cfg)}
-        files.write_json(sidecar_path(out), side)
+        side[SIDECAR_DIGEST] = _sidecar_digest(side)
+        files.write_json(side_path, side)
     stages.close()
     return summary
 
@@ -392,47 +497,60 @@ def fit_line(s: Mapping[str, Any]) -> str:
 
 # ---------------------------------------------------------------------------- evaluate
 def read_sidecar(model) -> dict | None:
-    """The sidecar of ``model`` if it belongs to this very file (its digest matches), else None."""
+    """The sidecar of ``model`` (``<model>.json``), or None where there is none.
+
+    A sidecar that is there must be intact: readable JSON of this :data:`SIDECAR_VERSION`
+    whose :data:`SIDECAR_DIGEST` matches its content (an edited sidecar does not) and whose
+    ``model_sha256`` is the model file's (the sidecar of another model, or of an earlier one at
+    this path, does not); anything else is a one-line ValueError naming the sidecar.
+    """
     p = sidecar_path(model)
+    if not p.exists():
+        return None
+    fix = f"refit the model with danceestim fit, or delete {p} (the model file alone is enough)"
     try:
-        side = json.loads(p.read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(side, dict) or side.get("version") != SIDECAR_VERSION:
-        return None
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read the model's sidecar {p}: {exc.strerror or exc}; {fix}") from None
     try:
-        same = side.get("model_sha256") == _digest(model)
-    except OSError:
-        return None
-    return side if same else None
+        side = json.loads(raw.decode("utf-8"))
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"the model's sidecar {p} is corrupted (not JSON: {exc}); {fix}") from None
+    if not isinstance(side, dict):
+        raise ValueError(f"the model's sidecar {p} is corrupted (a JSON {type(side).__name__}, not an object); {fix}")
+    if side.get("version") != SIDECAR_VERSION:
+        raise ValueError(f"the model's sidecar {p} has version {side.get('version')!r}, not {SIDECAR_VERSION} (another "
+                         f"version of danceestim fit wrote it); {fix}")
+    if side.get(SIDECAR_DIGEST) != _sidecar_digest(side):
+        raise ValueError(f"the model's sidecar {p} was changed after danceestim fit wrote it (its content does not "
+                         f"match its {SIDECAR_DIGEST}); {fix}")
+    if side.get("model_sha256") != _digest(model):
+        raise ValueError(f"the model's sidecar {p} belongs to another model (its model_sha256 is not that of "
+                         f"{model}); {fix}")
+    return side
 
 
-def _model_subjects(est, side: dict | None, ds, model) -> tuple[np.ndarray | None, str | None]:
-    """Per dance of ``ds`` the model's subject id to score it with (None: a pooled model), and a
-    warning (or None). A data subject the per-subject model lacks is a ValueError."""
+def _model_subjects(est, ds, model) -> np.ndarray | None:
+    """Per dance of ``ds`` the model's subject id to score it with (None: a pooled model),
+    matched by the names the model file carries. A per-subject model without names, or a data
+    subject it has no models for, is a ValueError."""
     if est.subjects is None:
-        return None, None
-    fitted = list(est.subjects)
-    names = side.get("subject_names") if side else None
-    if isinstance(names, list) and all(isinstance(n, str) for n in names) and len(names) > max(fitted):
-        by_name = {names[i]: i for i in fitted}
-        missing = [n for n in ds.subject_names if n not in by_name and np.any(ds.subject == ds.subject_names.index(n))]
-        if missing:
-            have = ", ".join(names[i] for i in fitted)
-            raise ValueError(f"the model {model} was fitted per subject ({have}) and has no models for subject(s) "
-                             f"{', '.join(missing)} of the data: fit a pooled model (danceestim fit without "
-                             f"--by-subject) to estimate leaders it has not seen")
-        ids = np.asarray([by_name.get(n, -1) for n in ds.subject_names], np.int64)
-        return ids[ds.subject], None
-    present = sorted(set(np.unique(ds.subject).tolist()))
-    missing = [ds.subject_names[i] for i in present if i not in fitted]
+        return None
+    fitted = [int(i) for i in est.subjects]
+    names = est.subject_names  # checked by StepEstimator.load: one name per id up to the largest
+    if names is None:
+        raise ValueError(f"the model {model} was fitted per subject but its file names no leaders (only subject ids "
+                         f"{fitted}), so the data's leaders cannot be matched to its models: refit it with "
+                         f"danceestim fit --by-subject, which stores the leaders' names in the model file")
+    by_name = {names[i]: i for i in fitted}
+    missing = [n for n in ds.subject_names if n not in by_name and np.any(ds.subject == ds.subject_names.index(n))]
     if missing:
-        raise ValueError(f"the model {model} was fitted per subject (ids {fitted}; no {pathlib.Path(model).name}"
-                         f"{SIDECAR_SUFFIX} names them) and has no models for subject(s) {', '.join(missing)} "
-                         f"(positions {[ds.subject_names.index(n) for n in missing]} in the data)")
-    warn = (f"{model} was fitted per subject but has no sidecar {sidecar_path(model).name} naming them: the data's "
-            f"subject i ({', '.join(ds.subject_names)}) is scored with the model's subject i")
-    return ds.subject.astype(np.int64), warn
+        have = ", ".join(names[i] for i in fitted)
+        raise ValueError(f"the model {model} was fitted per subject ({have}) and has no models for subject(s) "
+                         f"{', '.join(missing)} of the data: fit a pooled model (danceestim fit without "
+                         f"--by-subject) to estimate leaders it has not seen")
+    ids = np.asarray([by_name.get(n, -1) for n in ds.subject_names], np.int64)
+    return ids[ds.subject]
 
 
 def sequence_names(ds) -> tuple[dict[str, tuple[int, ...]], np.ndarray]:
@@ -470,9 +588,10 @@ def evaluate(model, data, out, *, kappa: float | int | None = None, n_last: int 
              **read_kw) -> dict:
     """Evaluate the saved model ``model`` on the recordings at ``data`` into the folder ``out``
     (``table1.{csv,md}``, ``table2.{csv,md}``, ``results.json``, ``fig11_<subject>.png``);
-    returns ``results.json``'s contents. ``kappa`` / ``n_last``: the model's when None."""
+    returns ``results.json``'s contents. ``kappa`` / ``n_last``: the model's when None. The
+    model, its sidecar (:func:`read_sidecar`) and the paths (see the module docstring) are
+    checked before any work."""
     from danceestim.estimator import StepEstimator, check_kappa, check_l
-    from danceestim.experiments import runs
 
     if not pathlib.Path(model).exists():
         raise ValueError(f"no such model file: {model}")
@@ -481,13 +600,14 @@ def evaluate(model, data, out, *, kappa: float | int | None = None, n_last: int 
     kap = float(check_kappa(c.kappa if kappa is None else kappa))
     l_ = int(check_l(c.n_last if n_last is None else n_last, c.states))
     side = read_sidecar(model)
+    _check_evaluate_paths(model, data, out)
     folder = _check_folder_target(out)
     stages = runs.Stages("evaluate", 3, progress=progress, leave=False, digits=3)  # read, estimate, write
     with stages.stage("read"):
         ds = read_data(data, **read_kw)
         _check_rate(ds, c, str(data))
-        subject, warn = _model_subjects(est, side, ds, model)
-        warnings = [warn] if warn else []
+        subject = _model_subjects(est, ds, model)
+        warnings = []
         fitted_rate = side.get("rate_hz") if side is not None else None
         if isinstance(fitted_rate, (int, float)) and abs(fitted_rate - ds.rate_hz) > 1e-6 * ds.rate_hz:
             warnings.append(f"the model was fitted on data at {fitted_rate:g} Hz, {data} is at {ds.rate_hz:g} Hz "
@@ -558,7 +678,7 @@ def _write_evaluation(folder, display, est, side, ds, table, dec, *, model, data
     from danceestim import files
     from danceestim.experiments import figures, runs
     from danceestim.experiments.paper import TABLE1_TITLE, TABLE2_TITLE
-    from danceestim.knowledge import PAPER_SEQUENCES, Step
+    from danceestim.knowledge import Step
     from danceestim.metrics import format_table
 
     _claim_evaluate_folder(folder, display)

@@ -4,12 +4,19 @@ One tiny simulation (subject C, one trial of each paper sequence) is exported in
 ``fit`` and ``evaluate`` run on each export in-process, and their numbers are checked against
 the in-memory path (``StepEstimator.fit`` on the same Dataset, ``predict``,
 ``metrics.summarize``), exactly.
+
+The refusals of inputs taken as outputs, of bad output paths, seeds and suffixes, and of a
+model whose sidecar is corrupted or whose file names no leaders run on synthetic dances of two
+leaders (no simulator) and one small per-subject model fitted on them.
 """
 
 import argparse
 import csv
 import dataclasses
 import json
+import pathlib
+import shutil
+import types
 
 import jax
 import numpy as np
@@ -21,6 +28,7 @@ from danceestim.estimator import EstimatorConfig, StepEstimator
 from danceestim.experiments import cli, configs, runs, userdata
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import summarize
+from test_estimator import synthetic_dataset
 
 SIM = ["--set", "sim.subjects=C", "--set", "sim.train_trials=1", "--set", "sim.test_trials=1", "--no-progress"]
 HMM = {"n_mix": 1, "n_iter": 3}
@@ -260,3 +268,218 @@ def test_list_keys_names_every_key_with_its_value(capsys, command, base, key, va
         assert "# V: each paper sequence" in listed["sim.train_trials"] and "#" in listed["split"]  # from the source
     else:
         assert "# T" in listed["hmm.n_segments"]
+
+
+# ---------------------------------------------------------------------------- inputs, outputs, sidecars
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    """Synthetic dances of two leaders (S0, S1 leading with opposite forces; no simulator) as npz
+    and as a CSV tables folder, and a per-subject model ``danceestim fit`` made of them (~20 s,
+    mostly compiling)."""
+    root = tmp_path_factory.mktemp("synthetic")
+    ds = synthetic_dataset(np.random.default_rng(0), n_trials=2, n_subjects=2)
+    forces = ds.forces.copy()
+    forces[ds.subject == 1] *= -1  # scored with the other leader's models, about half the transitions fail
+    ds = dataclasses.replace(ds, forces=forces)
+    ds.save(root / "data.npz")
+    io.write_dataset(ds, root / "tables", "csv")
+    model = root / "model.npz"
+    assert cli.main(["fit", "--data", root / "data.npz", "--out", model, "--by-subject"] + FIT) == 0
+    return types.SimpleNamespace(root=root, ds=ds, data=root / "data.npz", tables=root / "tables", model=model)
+
+
+def _model_copy(synthetic, folder: pathlib.Path, *, sidecar: bool = True) -> pathlib.Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    model = folder / "model.npz"
+    shutil.copy(synthetic.model, model)
+    if sidecar:
+        shutil.copy(userdata.sidecar_path(synthetic.model), userdata.sidecar_path(model))
+    return model
+
+
+def _snapshot(*paths) -> dict:
+    return {str(f): f.read_bytes() for p in paths for f in ([p] if p.is_file() else sorted(p.rglob("*")))
+            if f.is_file()}
+
+
+def test_fit_stores_the_leaders_names_in_the_model_and_a_self_checking_sidecar(synthetic):
+    est = StepEstimator.load(synthetic.model)
+    assert est.subject_names == ("S0", "S1") and est.subjects == (0, 1)
+    side = userdata.read_sidecar(synthetic.model)
+    assert side["version"] == userdata.SIDECAR_VERSION and side["subject_names"] == ["S0", "S1"]
+    assert side[userdata.SIDECAR_DIGEST] == userdata._sidecar_digest(side)
+
+
+def test_evaluate_matches_leaders_by_the_models_names(synthetic, tmp_path, capsys):
+    """The same dances with the leaders' ids swapped score the same per leader; a missing
+    sidecar is fine (the model file names the leaders); an --out inside a data folder is accepted
+    and leaves the recordings readable."""
+    model = _model_copy(synthetic, tmp_path / "m", sidecar=False)
+    tables = shutil.copytree(synthetic.tables, tmp_path / "tables")
+    assert cli.main(["evaluate", "--model", model, "--data", tables, "--out", tables / "eval", "--no-progress"]) == 0
+    ds = synthetic.ds
+    swapped = dataclasses.replace(ds, subject_names=("S1", "S0"), subject=(1 - ds.subject).astype(ds.subject.dtype))
+    swapped.save(tmp_path / "swapped.npz")
+    assert cli.main(["evaluate", "--model", synthetic.model, "--data", tmp_path / "swapped.npz", "--out",
+                     tmp_path / "e", "--no-progress"]) == 0
+    capsys.readouterr()
+    first = json.loads((tables / "eval" / "results.json").read_text())
+    again = json.loads((tmp_path / "e" / "results.json").read_text())
+    assert not first["model_sidecar"] and again["model_sidecar"]
+    assert first["subjects"] == ["S0", "S1"] and again["subjects"] == ["S1", "S0"]
+    assert set(first["results"]) == {"S0", "S1", "all"} and again["results"] == first["results"]
+    assert all(first["results"][s]["all"]["rate_method1"] > 90.0 for s in ("S0", "S1"))  # each with its own models
+    back = io.read_dataset(tables)  # still the recordings, beside the results
+    assert back.subject_names == ds.subject_names and back.n_rollouts == ds.n_rollouts
+
+
+@pytest.mark.parametrize("case, message", [
+    ("not json", "is corrupted (not JSON: "),
+    ("a list", "is corrupted (a JSON list, not an object)"),
+    ("version 1", "has version 1, not 2 (another version of danceestim fit wrote it)"),
+    ("names edited", "was changed after danceestim fit wrote it (its content does not match its sidecar_sha256)"),
+    ("digest dropped", "was changed after danceestim fit wrote it"),
+    ("another model", "belongs to another model (its model_sha256 is not that of "),
+    ("a folder", "cannot read the model's sidecar "),
+])
+def test_evaluate_refuses_a_corrupted_sidecar(synthetic, tmp_path, capsys, user_errors, case, message):
+    model = _model_copy(synthetic, tmp_path / "m")
+    side_path = userdata.sidecar_path(model)
+    side = json.loads(side_path.read_text())
+    if case == "not json":
+        side_path.write_text(side_path.read_text()[:-20])
+    elif case == "a list":
+        side_path.write_text("[1, 2]")
+    elif case == "version 1":
+        side["version"] = 1
+        side[userdata.SIDECAR_DIGEST] = userdata._sidecar_digest(side)
+        side_path.write_text(json.dumps(side))
+    elif case == "names edited":
+        side_path.write_text(json.dumps({**side, "subject_names": ["S1", "S0"]}))
+    elif case == "digest dropped":
+        side_path.write_text(json.dumps({k: v for k, v in side.items() if k != userdata.SIDECAR_DIGEST}))
+    elif case == "another model":
+        side["model_sha256"] = "0" * 64
+        side[userdata.SIDECAR_DIGEST] = userdata._sidecar_digest(side)
+        side_path.write_text(json.dumps(side))
+    else:
+        side_path.unlink()
+        side_path.mkdir()
+    out = tmp_path / "e"
+    assert cli.main(["evaluate", "--model", model, "--data", synthetic.data, "--out", out, "--no-progress"]) == 2
+    line = _one_error(capsys, "evaluate")
+    assert f"the model's sidecar {side_path}" in line and message in line, line
+    assert f"refit the model with danceestim fit, or delete {side_path}" in line
+    assert not out.exists()  # refused before any output
+
+
+def test_evaluate_refuses_a_per_subject_model_without_names_or_an_unknown_leader(synthetic, tmp_path, capsys,
+                                                                                  user_errors):
+    est = StepEstimator.load(synthetic.model)
+    est.subject_names = None  # as library code may save it
+    nameless = tmp_path / "nameless.npz"
+    est.save(nameless)
+    assert cli.main(["evaluate", "--model", nameless, "--data", synthetic.data, "--out", tmp_path / "e",
+                     "--no-progress"]) == 2
+    line = _one_error(capsys, "evaluate")
+    assert f"the model {nameless} was fitted per subject but its file names no leaders (only subject ids [0, 1])" \
+        in line
+    assert "refit it with danceestim fit --by-subject" in line
+    stranger = dataclasses.replace(synthetic.ds, subject_names=("S0", "Z"))
+    stranger.save(tmp_path / "stranger.npz")
+    assert cli.main(["evaluate", "--model", synthetic.model, "--data", tmp_path / "stranger.npz", "--out",
+                     tmp_path / "e", "--no-progress"]) == 2
+    assert "was fitted per subject (S0, S1) and has no models for subject(s) Z of the data" in _one_error(
+        capsys, "evaluate")
+
+
+def test_no_command_takes_an_input_for_an_output(synthetic, tmp_path, capsys, user_errors):
+    data = shutil.copy(synthetic.data, tmp_path / "data.npz")
+    tables = shutil.copytree(synthetic.tables, tmp_path / "tables")
+    model = _model_copy(synthetic, tmp_path / "m")
+    link = tmp_path / "link.npz"
+    link.symlink_to(data)
+    before = _snapshot(tmp_path)
+    cases = [
+        (["fit", "--data", data, "--out", data],
+         f"--out {data} is the --data file {data}: fit would replace the recordings it reads"),
+        (["fit", "--data", link, "--out", data], f"--out {data} is the --data file {link}"),  # a link to it
+        (["fit", "--data", tables, "--out", tables / "model.npz"],
+         f"--out {tables / 'model.npz'} is inside the --data folder {tables}: the model would be written among "
+         f"the recordings"),
+        (["fit", "--data", tables, "--out", tables / "bags" / "model.mcap"], "is inside the --data folder"),
+        (["fit", "--data", synthetic.data, "--out", data],
+         f"--out {data} exists and holds recordings (a dataset file), not a fitted model: danceestim fit replaces "
+         f"only its own earlier output"),
+        (["simulate", "--out", model, "--format", "npz"] + SIM,
+         f"--out {model} exists and holds a fitted model, not recordings (a dataset file)"),
+        (["evaluate", "--model", model, "--data", tables, "--out", tables],
+         f"--out {tables} is the --data folder {tables}: evaluate writes its results into a folder of their own"),
+        (["evaluate", "--model", model, "--data", data, "--out", model], f"--out {model} is the --model file"),
+    ]
+    extra = {"fit": FIT, "simulate": [], "evaluate": ["--no-progress"]}
+    for args, message in cases:
+        assert cli.main(args + extra[args[0]]) == 2, args
+        assert message in _one_error(capsys, args[0]), args
+    # the sidecar of --out is an output too
+    side_named = tmp_path / "model.npz.json"
+    shutil.copytree(synthetic.tables, side_named)
+    assert cli.main(["fit", "--data", side_named, "--out", tmp_path / "model.npz"] + FIT) == 2
+    assert (f"--out {tmp_path / 'model.npz'}: its sidecar {side_named} is the --data folder {side_named}"
+            in _one_error(capsys, "fit"))
+    # an input named as a file evaluate writes in --out
+    out = tmp_path / "eval"
+    out.mkdir()
+    shutil.copy(synthetic.model, out / "results.json")
+    assert cli.main(["evaluate", "--model", out / "results.json", "--data", data, "--out", out, "--no-progress"]) == 2
+    assert (f"--model {out / 'results.json'} is results.json in --out {out}, a file evaluate writes there"
+            in _one_error(capsys, "evaluate"))
+    shutil.rmtree(side_named)
+    shutil.rmtree(out)
+    assert _snapshot(tmp_path) == before  # nothing written, nothing replaced
+
+
+def test_bad_output_paths_seeds_and_suffixes_are_one_line(synthetic, tmp_path, capsys, user_errors):
+    file = tmp_path / "notes.txt"
+    file.write_text("mine")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    folder_npz = tmp_path / "folder.npz"
+    folder_npz.mkdir()
+    big = str(2**70)
+    cases = [
+        (["fit", "--data", synthetic.data, "--out", folder] + FIT, f"--out {folder} is a folder; give a file name"),
+        (["fit", "--data", synthetic.data, "--out", file / "m.npz"] + FIT,
+         f"cannot write results to {file}: it exists and is not a folder"),
+        (["evaluate", "--model", synthetic.model, "--data", synthetic.data, "--out", file / "e"],
+         f"cannot create the output folder {file / 'e'}"),
+        (["evaluate", "--model", synthetic.model, "--data", synthetic.data, "--out", file],
+         f"cannot write results to {file}: it exists and is not a folder"),
+        (["simulate", "--out", file / "y.npz"] + SIM, f"cannot write results to {file}: it exists and is not a folder"),
+        (["simulate", "--out", folder_npz] + SIM, f"--out {folder_npz} is a folder; give a file name (e.g. "
+                                                  f"{folder_npz / 'dances.npz'})"),
+        (["simulate", "--out", file / "csv", "--format", "csv"] + SIM,
+         f"cannot write results to {file}: it exists and is not a folder"),
+        (["simulate", "--out", tmp_path / "x.csv", "--format", "npz"] + SIM,
+         f"--out {tmp_path / 'x.csv'} does not end in .npz: the npz format writes one .npz file"),
+        (["simulate", "--out", tmp_path / "x.npz", "--format", "csv"] + SIM,
+         f"--out {tmp_path / 'x.npz'} ends in .npz, the npz format's file: the csv format writes a folder"),
+        (["simulate", "--out", tmp_path / "s.npz", "--seed", big] + SIM, "seed must be <= 4294967295 (2**32 - 1"),
+        (["paper", "--seed", big, "--out", tmp_path / "p"], "seed must be <= 4294967295"),
+        (["sweep", "--seed", str(2**32), "--out", tmp_path / "s"], "seed must be <= 4294967295"),
+        (["demo", "--out", file / "demo"], f"cannot create the output folder {file / 'demo'}"),
+        (["demo", "--seed", "-3", "--out", tmp_path / "demo"], "--seed must be >= 0"),
+    ]
+    if pathlib.Path("/proc/self").is_dir():  # a folder nobody can create files in (root included)
+        cases += [
+            (["fit", "--data", synthetic.data, "--out", "/proc/danceestim/m.npz"] + FIT, "/proc/danceestim"),
+            (["evaluate", "--model", synthetic.model, "--data", synthetic.data, "--out", "/proc/danceestim"],
+             "cannot create the output folder /proc/danceestim"),
+            (["simulate", "--out", "/proc/danceestim", "--format", "rosbag"] + SIM, "cannot write results to /proc"),
+        ]
+    before = _snapshot(tmp_path)
+    for args, message in cases:
+        assert cli.main(args) == 2, args
+        assert message in _one_error(capsys, args[0]), args
+    assert _snapshot(tmp_path) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder", "folder.npz", "notes.txt"]
