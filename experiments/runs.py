@@ -12,7 +12,12 @@
   ``digest`` of what determines it (:class:`Artefact` ``parts``: the parts of the resolved
   config it depends on, the seed, :data:`RUN_FORMAT` and ``danceestim.__version__``). Work is
   reused only when its fingerprint matches the current run's. ``run.json`` records every
-  artefact's parts, so a mismatch can say what differs (:func:`check_folder`).
+  artefact's parts, so a mismatch can say what differs (:func:`check_folder`). A result row
+  also carries :func:`row_digest` of its own values, so an edited row is told from a written one.
+* :func:`check_idle`: a folder no live run is writing (its ``run.lock``), for commands that
+  read another run's folder (``sweep --merge``) without taking its lock.
+* :func:`same_path`, :func:`inside`: path identity (links followed), so that no command takes
+  one of its inputs as an output.
 """
 
 from __future__ import annotations
@@ -36,11 +41,12 @@ from danceestim import files
 
 __all__ = ["RUN_FORMAT", "LOCK_NAME", "RECORD_NAME", "RunError", "FolderBusy", "Artefact", "RunLock", "check_writable",
            "check_kind", "check_folder", "read_record", "write_record", "digest", "fingerprint", "row_fingerprint",
+           "row_digest", "DIGEST_FIELD", "check_idle", "same_path", "inside",
            "flatten", "matching", "remove_outputs", "clean_temp_files", "dataset_fingerprint", "cached_dataset",
            "dance_artefacts", "carries_fingerprint", "cached_dances", "claim_folder", "record_run", "run_in_folder",
            "CompileCount"]
 
-RUN_FORMAT = 1  # of run.json, the fingerprints and the result files' layout
+RUN_FORMAT = 2  # of run.json, the fingerprints and the result files' layout (rows with a value digest)
 LOCK_NAME = "run.lock"
 RECORD_NAME = "run.json"
 _FRESH_HINT = "use --fresh to start over in that folder, or choose another --out"
@@ -110,6 +116,19 @@ def row_fingerprint(artefact_fp: str, coords: Iterable) -> str:
     return digest([artefact_fp, list(coords)])
 
 
+DIGEST_FIELD = "digest"
+"""The column of a result row holding :func:`row_digest` of the row's other values."""
+
+
+def row_digest(row: Mapping[str, Any], fields: Iterable[str]) -> str:
+    """A short hash of a result row's values as its CSV holds them (every field of ``fields``
+    but :data:`DIGEST_FIELD`, each as ``csv`` writes it: ``str(value)``, None as empty), so the
+    digest computed when a row is written equals the one of the row read back, and an edited
+    value no longer matches."""
+    text = lambda v: "" if v is None else str(v)  # noqa: E731
+    return digest([[f, text(row.get(f))] for f in fields if f != DIGEST_FIELD])
+
+
 def matching(folder: pathlib.Path, patterns: Iterable[str]) -> list[pathlib.Path]:
     """The regular files in ``folder`` whose names match one of the glob ``patterns``."""
     try:
@@ -142,6 +161,21 @@ def check_writable(out) -> pathlib.Path:
     except OSError as exc:
         raise RunError(f"cannot write results to {out}: {exc.strerror or exc}") from None
     return path
+
+
+def same_path(a, b) -> bool:
+    """Whether ``a`` and ``b`` name the same file or folder: ``os.path.samefile`` where both
+    exist (symbolic and hard links, other spellings), else their resolved paths are equal."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return pathlib.Path(a).resolve() == pathlib.Path(b).resolve()
+
+
+def inside(path, folder) -> bool:
+    """Whether ``path`` is ``folder`` or lies anywhere below it (links followed)."""
+    p = pathlib.Path(path).resolve()
+    return any(same_path(a, folder) for a in (p, *p.parents) if a.exists())
 
 
 # ---------------------------------------------------------------------------- the lock
@@ -285,6 +319,32 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def check_idle(folder, *, display: str | None = None, what: str = "read it") -> None:
+    """Refuse (:class:`FolderBusy`) a folder that a run is still writing: its ``run.lock`` names
+    a live process of this host, a process of another host (its liveness unknown: the message
+    says how to clear a lock whose run is gone), or is being written (unreadable and younger
+    than :attr:`RunLock.SETUP_GRACE_S`). A stale lock is left alone; nothing is written."""
+    lock = RunLock(folder, display=display)
+    try:
+        age = time.time() - lock.path.stat().st_mtime
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise RunError(f"cannot read {lock.path}: {exc.strerror or exc}") from None
+    held = lock._read()
+    wait = f"wait for it to finish before you {what}"
+    if held is None:
+        if age < RunLock.SETUP_GRACE_S:
+            raise FolderBusy(f"{lock.display} is in use by a run (its lock {lock.path} is being written): {wait}")
+        return
+    alive = _alive(held)
+    if alive is False:
+        return
+    who = f"pid {held.get('pid')} on {held.get('host')}, since {held.get('since', '?')}"
+    extra = f"; if that run is gone, delete {lock.path}" if alive is None else ""
+    raise FolderBusy(f"{lock.display} is in use by a run ({who}): {wait}{extra}")
 
 
 # ---------------------------------------------------------------------------- cleanup

@@ -23,7 +23,8 @@ output folder.
 
 Nothing stale is ever reused (see :mod:`experiments.runs`): the simulated dances carry the
 fingerprint of what made them (seed, ``sim`` settings, package and format version), every
-result row the fingerprint of its artefact plus its grid coordinates, and ``run.json``
+result row the fingerprint of its artefact plus its grid coordinates and a digest of its own
+values (``digest``, the last column: an edited row no longer verifies), and ``run.json``
 records what each artefact depends on. A rerun reuses only matching work; a folder holding a
 run with other settings is refused before anything runs (``--fresh`` starts over). A changed
 grid (only ``kappa``, ``n_last``, ``n_mix``, ``n_segments``, ``n_states``, ``t_effective``)
@@ -37,7 +38,8 @@ The work units are, in this order, the groups (T, N) sorted, the NN trade-off of
 and together cover the grid. A shard's result rows and ``run.json`` carry its ``shard`` (a
 folder holding another shard's work, or an unsharded run's, is refused like any other stale
 run); it draws no heat maps or trade-off figure. :func:`merge_shards` checks that the shards
-agree (same config, same version, one folder per shard, all of them, each complete) and
+agree (same config, same version, one folder per shard, all of them, each complete, none still
+being written, every row as its shard wrote it) and
 writes what one unsharded run writes: the same ``cells.csv`` (rows, columns, row order,
 fingerprints), ``nn_tradeoff.csv``, ``population.csv``, figures, ``summary.json``,
 ``run.json``, ``config.json`` and the simulated dances, so the merged folder resumes as one.
@@ -78,7 +80,8 @@ KIND = "sweep"
 FIELDS = ["subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective", "success", "stop",
           "mistake", "transitions", "sequences", "successful_sequences", "rate_method1", "rate_method2"]
 KEY_FIELDS = ("subject", "kappa", "n_last", "n_mix", "n_states", "n_segments", "t_effective")
-CELL_FIELDS = FIELDS + ["fingerprint"]  # the row's fingerprint: its run's results + its coordinates
+CELL_FIELDS = FIELDS + ["fingerprint", runs.DIGEST_FIELD]  # fingerprint: the run's results + the coordinates;
+# digest: of the row's values (runs.row_digest)
 FIGURES = ("heat_kappa_L_*.png", "heat_M_N_*.png", "tradeoff_stop_mistake.png")
 RESULT_CSVS = ("cells.csv", "nn_tradeoff.csv", "population.csv", "closed_loop.csv")  # each with a Parquet copy
 OUTPUTS = ("train.npz", "test.npz", "cells.csv", "nn_tradeoff.csv", "population.csv", "skill.png", "closed_loop.csv",
@@ -237,7 +240,19 @@ def read_rows(path: pathlib.Path) -> tuple[list[str], list[dict], bool]:
     return list(reader.fieldnames or []), rows, torn
 
 
+def sealed(rows, fields: list[str]) -> list[dict]:
+    """The rows, each with its :func:`experiments.runs.row_digest` (the last column of every
+    result CSV): written with it, a row read back is known to hold the values it was written with."""
+    return [{**r, runs.DIGEST_FIELD: runs.row_digest(r, fields)} for r in rows]
+
+
+def _row_intact(row: dict, fields: list[str]) -> bool:
+    return row.get(runs.DIGEST_FIELD) == runs.row_digest(row, fields)
+
+
 def _rows_verify(path: pathlib.Path, fields: list[str], fp: str, key) -> bool:
+    """Whether the result CSV at ``path`` has this version's columns and every row carries the
+    fingerprint ``fp`` (with its coordinates) and the digest of its values."""
     try:
         header, rows, _ = read_rows(path)
     except (OSError, UnicodeDecodeError, csv.Error):
@@ -245,7 +260,7 @@ def _rows_verify(path: pathlib.Path, fields: list[str], fp: str, key) -> bool:
     if header != fields:
         return False
     try:
-        return all(r.get("fingerprint") == runs.row_fingerprint(fp, key(r)) for r in rows)
+        return all(r.get("fingerprint") == runs.row_fingerprint(fp, key(r)) and _row_intact(r, fields) for r in rows)
     except (KeyError, TypeError, ValueError):
         return False
 
@@ -288,7 +303,7 @@ class CellWriter:
             self._sync()
 
     def write(self, rows):
-        self.w.writerows(rows)
+        self.w.writerows(sealed(rows, CELL_FIELDS))
         self._sync()
 
     def _sync(self):
@@ -507,7 +522,7 @@ def saved_note(cfg: SweepConfig, out, shard: Shard | None = None) -> str:
 
 
 POPULATION_FIELDS = ["subject", "skill", "success", "stop", "mistake", "transitions", "sequences",
-                     "successful_sequences", "rate_method1", "rate_method2", "fingerprint"]
+                     "successful_sequences", "rate_method1", "rate_method2", "fingerprint", runs.DIGEST_FIELD]
 
 
 def _pop_key(row) -> tuple:
@@ -537,6 +552,7 @@ def run_population(cfg: SweepConfig, out: pathlib.Path, *, key, progress: bool, 
             r = {"subject": subj.name, "skill": float(skills[i]), **summarize(dec[sel], table.select(sel))}
             r["fingerprint"] = runs.row_fingerprint(art.fingerprint, _pop_key(r))
             rows.append(r)
+        rows = sealed(rows, POPULATION_FIELDS)
         files.write_csv(path, rows, POPULATION_FIELDS)
     return _skill_figure(out, rows)
 
@@ -552,7 +568,8 @@ def _skill_figure(out: pathlib.Path, rows: list[dict]) -> dict:
 CLOSED_FIELDS = ["subject", "kappa", "n_last", "mode", "closed_success", "closed_stop", "closed_mistake",
                  "closed_not_reached", "closed_completed", "closed_rate_method1", "closed_rate_method2",
                  "offline_success", "offline_stop", "offline_mistake", "offline_successful_sequences",
-                 "offline_rate_method1", "offline_rate_method2", "transitions", "sequences", "fingerprint"]
+                 "offline_rate_method1", "offline_rate_method2", "transitions", "sequences", "fingerprint",
+                 runs.DIGEST_FIELD]
 
 
 def _closed_key(row) -> tuple:
@@ -602,7 +619,7 @@ def run_closed_loop(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathli
                  "transitions": c["transitions"], "sequences": c["sequences"]}
             r["fingerprint"] = runs.row_fingerprint(art.fingerprint, _closed_key(r))
             rows[_closed_key(r)] = r
-        files.write_csv(path, _in_order(rows, order), CLOSED_FIELDS)
+        files.write_csv(path, sealed(_in_order(rows, order), CLOSED_FIELDS), CLOSED_FIELDS)
     _closed_figure(cfg, out, _in_order(rows, order))
     return {"cells": len(cells), "computed": len(todo), "seconds": time.perf_counter() - t0}
 
@@ -627,7 +644,7 @@ def _closed_figure(cfg: SweepConfig, out: pathlib.Path, rows: list[dict]) -> Non
 
 
 NN_FIELDS = ["subject", "method", "kappa", "success", "stop", "mistake", "transitions", "sequences",
-             "successful_sequences", "rate_method1", "rate_method2", "fingerprint"]
+             "successful_sequences", "rate_method1", "rate_method2", "fingerprint", runs.DIGEST_FIELD]
 
 
 def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Path, *,
@@ -667,7 +684,7 @@ def nn_tradeoff(cfg: SweepConfig, train: Dataset, test: Dataset, out: pathlib.Pa
 
 
 def _write_nn(path: pathlib.Path, by_subject: dict) -> None:
-    files.write_csv(path, [r for rs in by_subject.values() for r in rs if r is not None], NN_FIELDS)
+    files.write_csv(path, sealed([r for rs in by_subject.values() for r in rs if r is not None], NN_FIELDS), NN_FIELDS)
 
 
 class Reference(NamedTuple):
@@ -814,6 +831,7 @@ def load_shards(folders) -> tuple[SweepConfig, list[ShardFolder]]:
         folder, display = pathlib.Path(f), str(f)
         if not folder.is_dir():
             raise runs.RunError(f"{display} is not a folder: no shard to merge there")
+        runs.check_idle(folder, display=display, what="merge it")  # a shard still running is not read
         rec = runs.read_record(folder)
         if rec is None:
             raise runs.RunError(f"{display} holds no sweep shard (no readable {runs.RECORD_NAME})")
@@ -874,20 +892,36 @@ def load_shards(folders) -> tuple[SweepConfig, list[ShardFolder]]:
     return cfg, [seen[i] for i in sorted(seen)]
 
 
+def _shard_table(sf: ShardFolder, name: str, fields: list[str]) -> list[dict]:
+    """The rows of one shard's result file (none if it is missing), with this version's columns."""
+    path = sf.folder / name
+    if not path.exists():
+        return []
+    try:
+        header, rows, _ = read_rows(path)  # a torn last line is left out (its cell is then missing)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise runs.RunError(f"{sf.name}: cannot read {name}: {exc}") from None
+    if header == [f for f in fields if f != runs.DIGEST_FIELD]:
+        raise runs.RunError(f"{sf.name}: {name} has no {runs.DIGEST_FIELD} column (written by an older version, "
+                            f"whose rows cannot be checked): rerun that shard with --fresh")
+    if header != fields:
+        raise runs.RunError(f"{sf.name}: {name} has other columns than this version writes")
+    return rows
+
+
+def _check_intact(sf: ShardFolder, name: str, fields: list[str], i: int, row: dict, label: str) -> None:
+    """Row ``i`` of a shard's ``name`` holds the values it was written with (its digest)."""
+    if not _row_intact(row, fields):
+        raise runs.RunError(f"{sf.name}: {name} line {i + 2} ({label}) was changed after the shard wrote it (its "
+                            f"values do not match its {runs.DIGEST_FIELD}): rerun that shard with --fresh")
+
+
 def _shard_rows(sf: ShardFolder, name: str, fields: list[str], fp: str, key, expect: set, what: str) -> dict:
     """The rows of one shard's result file by key: each must carry the shard's fingerprint and
-    belong to its share (``expect``), and every key of the share must be there."""
-    path = sf.folder / name
-    rows = []
-    if path.exists():
-        try:
-            header, rows, _ = read_rows(path)  # a torn last line is left out (its cell is then missing)
-        except (OSError, UnicodeDecodeError, csv.Error) as exc:
-            raise runs.RunError(f"{sf.name}: cannot read {name}: {exc}") from None
-        if header != fields:
-            raise runs.RunError(f"{sf.name}: {name} has other columns than this version writes")
+    the digest of its values, belong to its share (``expect``), and every key of the share must
+    be there."""
     got: dict[tuple, dict] = {}
-    for r in rows:
+    for i, r in enumerate(_shard_table(sf, name, fields)):
         try:
             k = key(r)
             ok = r.get("fingerprint") == runs.row_fingerprint(fp, k)
@@ -896,6 +930,7 @@ def _shard_rows(sf: ShardFolder, name: str, fields: list[str], fp: str, key, exp
         if not ok:
             raise runs.RunError(f"{sf.name}: {name} has rows without this shard's fingerprint (made by another run, "
                                 f"shard or version)")
+        _check_intact(sf, name, fields, i, r, f"{what} {k}")
         if k not in expect:
             raise runs.RunError(f"{sf.name}: {name} holds {what} {k} outside the shard's share: the shards overlap")
         if k in got:
@@ -932,10 +967,16 @@ def _population_rows(sf: ShardFolder, cfg: SweepConfig, art: runs.Artefact) -> l
     if not path.exists():
         raise runs.RunError(f"{sf.name} is incomplete: population.csv missing; finish it first (rerun its command: "
                             f"it resumes)")
-    if not _rows_verify(path, POPULATION_FIELDS, art.fingerprint, _pop_key):
-        raise runs.RunError(f"{sf.name}: population.csv has rows without this shard's fingerprint (made by another "
-                            f"run, shard or version)")
-    rows = read_rows(path)[1]
+    rows = _shard_table(sf, "population.csv", POPULATION_FIELDS)
+    for i, r in enumerate(rows):
+        try:
+            ok = r.get("fingerprint") == runs.row_fingerprint(art.fingerprint, _pop_key(r))
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise runs.RunError(f"{sf.name}: population.csv has rows without this shard's fingerprint (made by "
+                                f"another run, shard or version)")
+        _check_intact(sf, "population.csv", POPULATION_FIELDS, i, r, f"subject {r.get('subject')}")
     if len(rows) != cfg.population:
         raise runs.RunError(f"{sf.name} is incomplete: population.csv has {len(rows)} of {cfg.population} subjects; "
                             f"finish it first (rerun its command: it resumes)")
@@ -945,13 +986,17 @@ def _population_rows(sf: ShardFolder, cfg: SweepConfig, art: runs.Artefact) -> l
 def merge_shards(folders, out, *, progress: bool = False, fresh: bool = False) -> dict:
     """Join finished shards (their folders) into ``out``: what one unsharded run of their
     config writes there (see the module docstring). Every check runs before ``out`` is
-    touched; ``out`` is then claimed like a sweep's folder (lock, stale results refused,
+    touched: no shard is still being written (its ``run.lock``), every row carries its shard's
+    fingerprint and the digest of its values (an edited row is refused, named), and ``out``
+    is neither a shard's folder nor inside one (the shards under ``out``, the default layout,
+    are fine). ``out`` is then claimed like a sweep's folder (lock, stale results refused,
     ``fresh``). Returns the contents of ``summary.json``; errors are RunErrors (one line)."""
     cfg, shards = load_shards(folders)
-    target = pathlib.Path(out).resolve()
     for sf in shards:
-        if sf.folder.resolve() == target:
+        if runs.same_path(out, sf.folder):
             raise runs.RunError(f"--out {out} is the folder of {sf.name}: merge into another folder")
+        if runs.inside(out, sf.folder):
+            raise runs.RunError(f"--out {out} is inside the folder of {sf.name}: merge into another folder")
     rows = _merged_rows(cfg, shards)
     work = functools.partial(_write_merged, shards=shards, rows=rows)
     return runs.run_in_folder(cfg, out, _prepare, work, progress=progress, fresh=fresh)
@@ -980,17 +1025,17 @@ def _write_merged(cfg: SweepConfig, out: pathlib.Path, arts: dict, progress: boo
     order = cell_order(cfg)
     refp = lambda r, fp, key: {**r, "fingerprint": runs.row_fingerprint(fp, key(r))}  # noqa: E731
     fp = arts["cells.csv"].fingerprint
-    files.write_csv(out / "cells.csv", [refp(cells[k], fp, _cell_key) for k in sorted(cells, key=order.__getitem__)],
-                    CELL_FIELDS)
+    merged = [refp(cells[k], fp, _cell_key) for k in sorted(cells, key=order.__getitem__)]
+    files.write_csv(out / "cells.csv", sealed(merged, CELL_FIELDS), CELL_FIELDS)
     fp = arts["nn_tradeoff.csv"].fingerprint
-    files.write_csv(out / "nn_tradeoff.csv", [refp(nn[(s, float(k))], fp, _nn_key) for s in cfg.sim.subjects
-                                              for k in cfg.kappa], NN_FIELDS)
+    files.write_csv(out / "nn_tradeoff.csv", sealed([refp(nn[(s, float(k))], fp, _nn_key) for s in cfg.sim.subjects
+                                                     for k in cfg.kappa], NN_FIELDS), NN_FIELDS)
     summary = {"cells": len(order), "cells_done": len(cells), "groups": len(cfg.groups()),
                "merged_from": [{"folder": sf.display, "shard": sf.shard.spec, **_share_json(share_of(cfg, sf.shard))}
                                for sf in shards]}
     if cfg.population > 0:
         fp = arts["population.csv"].fingerprint
-        pop = [refp(r, fp, _pop_key) for r in pop]
+        pop = sealed([refp(r, fp, _pop_key) for r in pop], POPULATION_FIELDS)
         files.write_csv(out / "population.csv", pop, POPULATION_FIELDS)
         summary["population"] = _skill_figure(out, pop)
     make_sweep_figures(cfg, out)

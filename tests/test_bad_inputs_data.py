@@ -653,3 +653,59 @@ def test_summarize_checks_its_table():
     _raises_naming(lambda: confusion(np.zeros((2, 2), int), np.zeros((2, 2), int)), "1-dimensional", ValueError)
     assert summarize(dec, TABLE)["rate_method1"] == 100.0
     assert isinstance(TABLE, Transitions)
+
+
+# ----------------------------------------------------------------------------- run seeds and result rows
+
+def _run_configs(seed):
+    from danceestim.experiments import calibrate, configs, userdata
+
+    return {"PaperConfig": configs.PaperConfig(seed=seed), "SweepConfig": configs.SweepConfig(seed=seed),
+            "SimulateConfig": userdata.SimulateConfig(seed=seed),
+            "CalibrationConfig": calibrate.CalibrationConfig(seed=seed, report_seed=0 if seed else 1),
+            "CalibrationConfig.report_seed": calibrate.CalibrationConfig(seed=0 if seed else 1, report_seed=seed)}
+
+
+@FEW
+@given(st.one_of(st.integers(max_value=-1), st.integers(min_value=2**32), st.sampled_from([2**63, 2**64, 2**70])))
+def test_run_seeds_out_of_range_are_refused(seed):
+    """A seed the run's key would alias (>= 2**32: its low 32 bits only) or overflow on, or a
+    negative one, is a one-line ValueError of the config's own check, before any work."""
+    for what, cfg in _run_configs(seed).items():
+        with pytest.raises(ValueError) as info:
+            cfg.validate()
+        msg = str(info.value)
+        assert "seed must be" in msg and str(seed) in msg and "\n" not in msg, (what, msg)
+        assert "experiments" in str(info.traceback[-1].path), (what, info.traceback[-1].path)
+
+
+@FEW
+@given(st.integers(0, 2**32 - 1))
+def test_run_seeds_in_range_are_accepted(seed):
+    for cfg in _run_configs(seed).values():
+        assert cfg.validate() is cfg
+
+
+_ROW_FIELDS = ["subject", "kappa", "success", "rate", "fingerprint", "digest"]
+_VALUES = st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=False, allow_infinity=False),
+                    st.text(st.characters(codec="utf-8", exclude_characters="\r\x00"), max_size=8), st.none())
+
+
+@SET
+@given(st.fixed_dictionaries({f: _VALUES for f in _ROW_FIELDS[:-1]}), st.sampled_from(_ROW_FIELDS[:-1]), _VALUES)
+def test_edited_result_rows_no_longer_verify(row, field, value):
+    """A row sealed with its digest verifies after a CSV round trip; any value edited (one that
+    reads back as other text) does not."""
+    import csv as _csv
+
+    from danceestim.experiments import sweep
+
+    buf = io.StringIO()
+    w = _csv.DictWriter(buf, fieldnames=_ROW_FIELDS)
+    w.writeheader()
+    w.writerows(sweep.sealed([row], _ROW_FIELDS))
+    [back] = list(_csv.DictReader(io.StringIO(buf.getvalue())))
+    assert sweep._row_intact(back, _ROW_FIELDS)
+    edited = dict(back, **{field: "" if value is None else str(value)})
+    assume(edited[field] != back[field])
+    assert not sweep._row_intact(edited, _ROW_FIELDS)

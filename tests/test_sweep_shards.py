@@ -2,7 +2,9 @@
 
 The quick tests check the shard spec, the assignment of the work and every refusal of the
 merge on shard folders made without any computation (``sweep._prepare`` records them as a
-shard run does; their rows are made up but carry the right fingerprints). The end-to-end test
+shard run does; their rows are made up but carry the right fingerprints and digests): shards
+missing, overlapping, disagreeing, incomplete, edited, without digests or still being written,
+and an output that is a shard's folder. The end-to-end test
 runs a tiny sweep unsharded and in 2 shards and compares the merged files with the unsharded
 ones exactly (about 30 s on 2 cores); the one with a population (3 shards) is marked ``slow``.
 """
@@ -99,12 +101,12 @@ def _fake_shard(root, cfg, shard, *, fingerprint_of=None):
     for k in sweep.grid_keys(cfg, groups=share.groups):
         row = dict(zip(sweep.KEY_FIELDS, k), **counts)
         cells.append({**row, "fingerprint": runs.row_fingerprint(fp_arts["cells.csv"].fingerprint, k)})
-    files.write_csv(folder / "cells.csv", cells, sweep.CELL_FIELDS)
+    files.write_csv(folder / "cells.csv", sweep.sealed(cells, sweep.CELL_FIELDS), sweep.CELL_FIELDS)
     if share.nn_subjects:
         nn = [{"subject": s, "method": "nn", "kappa": float(k), **counts,
                "fingerprint": runs.row_fingerprint(fp_arts["nn_tradeoff.csv"].fingerprint, (s, float(k)))}
               for s in share.nn_subjects for k in cfg.kappa]
-        files.write_csv(folder / "nn_tradeoff.csv", nn, sweep.NN_FIELDS)
+        files.write_csv(folder / "nn_tradeoff.csv", sweep.sealed(nn, sweep.NN_FIELDS), sweep.NN_FIELDS)
     return folder
 
 
@@ -175,7 +177,8 @@ def test_merge_refuses_missing_overlapping_disagreeing_or_incomplete_shards(tmp_
     stray = dict(_rows(s1 / "cells.csv")[0], n_states=5, n_segments=5)  # a cell of shard 2, with shard 1's fingerprint
     stray["fingerprint"] = runs.row_fingerprint(sweep.artefacts(cfg, sweep.Shard(1, 3))["cells.csv"].fingerprint,
                                                 sweep._cell_key(stray))
-    files.write_csv(s1 / "cells.csv", _rows(s1 / "cells.csv") + [stray], sweep.CELL_FIELDS)
+    files.write_csv(s1 / "cells.csv", _rows(s1 / "cells.csv") + sweep.sealed([stray], sweep.CELL_FIELDS),
+                    sweep.CELL_FIELDS)
     assert "cells.csv holds cell ('A', 1.0, 1, 1, 5, 5, 0.3) outside the shard's share: the shards overlap" in _merge(
         capsys, out, s1, s2, s3)
     (s1 / "cells.csv").write_text("".join(lines))
@@ -187,6 +190,95 @@ def test_merge_refuses_missing_overlapping_disagreeing_or_incomplete_shards(tmp_
     assert f"{unsharded} holds an unsharded sweep, not a shard" in _merge(capsys, out, s1, unsharded, s3)
     assert cli.main(["sweep", "--merge", str(s1), str(s2), str(s3), "--out", str(s1), "--no-progress"]) == 2
     assert f"--out {s1} is the folder of {s1} (shard 1/3): merge into another folder" in _error_line(capsys)
+
+
+def _edit(path, line: int, field: str, value: str) -> dict:
+    """Change one value of a result CSV in place (its fingerprint and digest kept); returns the row."""
+    rows = _rows(path)
+    rows[line - 2][field] = value
+    with open(path, newline="") as fh:
+        header = next(csv.reader(fh))
+    files.write_csv(path, rows, header)
+    return rows[line - 2]
+
+
+def test_merge_refuses_an_edited_row_naming_the_shard_and_the_row(tmp_path, capsys, fake):
+    _, (s1, s2, s3) = fake
+    out = tmp_path / "merged"
+    original = {f: (f / n).read_bytes() for f in (s1, s2, s3) for n in ("cells.csv",)}
+    row = _edit(s2 / "cells.csv", 7, "success", "3")  # one count of one cell, its fingerprint still right
+    key = sweep._cell_key(row)
+    assert (f"{s2} (shard 2/3): cells.csv line 7 (cell {key}) was changed after the shard wrote it (its values do "
+            f"not match its digest): rerun that shard with --fresh") in _merge(capsys, out, s1, s2, s3)
+    (s2 / "cells.csv").write_bytes(original[s2])
+    _edit(s1 / "nn_tradeoff.csv", 2, "rate_method1", "99.0")
+    assert f"{s1} (shard 1/3): nn_tradeoff.csv line 2 (NN trade-off row ('C', 1.0)) was changed" in _merge(
+        capsys, out, s1, s2, s3)
+
+
+def test_merge_refuses_shards_without_row_digests(tmp_path, capsys, fake):
+    """Shards of a version whose rows carry no digest are refused, with what to do."""
+    _, (s1, s2, s3) = fake
+    rows = _rows(s3 / "cells.csv")
+    files.write_csv(s3 / "cells.csv", [{k: v for k, v in r.items() if k != runs.DIGEST_FIELD} for r in rows],
+                    [f for f in sweep.CELL_FIELDS if f != runs.DIGEST_FIELD])
+    assert (f"{s3} (shard 3/3): cells.csv has no digest column (written by an older version, whose rows cannot be "
+            f"checked): rerun that shard with --fresh") in _merge(capsys, tmp_path / "merged", s1, s2, s3)
+
+
+def _lock(folder, **info):
+    import os
+    import socket
+
+    held = {"pid": os.getpid(), "host": socket.gethostname(), "start": runs._proc_stat(os.getpid())[1],
+            "token": "t", "since": "2024-01-01T00:00:00", **info}
+    (folder / runs.LOCK_NAME).write_text(json.dumps(held))
+
+
+def test_merge_refuses_a_shard_still_being_written(tmp_path, capsys, fake):
+    _, (s1, s2, s3) = fake
+    out = tmp_path / "merged"
+    _lock(s2)  # this very process: alive
+    assert f"{s2} is in use by a run (pid " in (line := _merge(capsys, out, s1, s2, s3))
+    assert "wait for it to finish before you merge it" in line and "delete" not in line
+    _lock(s2, host="another-host")  # liveness unknown: refused, with how to clear a dead run's lock
+    assert f"if that run is gone, delete {s2 / runs.LOCK_NAME}" in _merge(capsys, out, s1, s2, s3)
+    _lock(s2, pid=999_999_999)  # its process is gone: a stale lock does not stop the merge (and stays)
+    assert _merge(capsys, out, s1, s2, s3) is None
+    assert (s2 / runs.LOCK_NAME).exists()
+
+
+def test_merge_output_is_no_shard_folder_nor_inside_one(tmp_path, capsys, fake):
+    _, (s1, s2, s3) = fake
+    assert f"--out {s2 / 'merged'} is inside the folder of {s2} (shard 2/3): merge into another folder" in _merge(
+        capsys, s2 / "merged", s1, s2, s3)
+    link = tmp_path / "link"
+    link.symlink_to(s3, target_is_directory=True)  # another name of shard 3's folder
+    before = {p.name: p.read_bytes() for p in s3.iterdir()}
+    assert cli.main(["sweep", "--merge", str(s1), str(s2), str(s3), "--out", str(link), "--no-progress"]) == 2
+    assert f"--out {link} is the folder of {s3} (shard 3/3)" in _error_line(capsys)
+    assert {p.name: p.read_bytes() for p in s3.iterdir()} == before
+
+
+def test_resume_refuses_an_edited_cell(tmp_path, capsys):
+    """An unsharded sweep's folder whose cells.csv was edited is refused before any work."""
+    cfg = _config()
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    arts = sweep._prepare(cfg, folder, str(folder), False)
+    fp = arts["cells.csv"].fingerprint
+    counts = dict(success=2, stop=1, mistake=1, transitions=4, sequences=1, successful_sequences=0, rate_method1=50.0,
+                  rate_method2=0.0)
+    cells = [{**dict(zip(sweep.KEY_FIELDS, k), **counts), "fingerprint": runs.row_fingerprint(fp, k)}
+             for k in sweep.grid_keys(cfg)[:3]]
+    files.write_csv(folder / "cells.csv", sweep.sealed(cells, sweep.CELL_FIELDS), sweep.CELL_FIELDS)
+    assert sweep._rows_verify(folder / "cells.csv", sweep.CELL_FIELDS, fp, sweep._cell_key)
+    _edit(folder / "cells.csv", 3, "rate_method1", "75.0")
+    assert not sweep._rows_verify(folder / "cells.csv", sweep.CELL_FIELDS, fp, sweep._cell_key)
+    before = (folder / "cells.csv").read_bytes()
+    assert cli.main(["sweep", "--out", str(folder)] + TINY) == 2
+    assert "holds results of another run or an older version (cells.csv" in _error_line(capsys)
+    assert (folder / "cells.csv").read_bytes() == before
 
 
 def test_rerun_with_another_shard_spec_is_refused(capsys, fake):
