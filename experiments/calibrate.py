@@ -111,6 +111,10 @@ SMOOTH_K = 5  # candidates whose metrics are averaged to rank one (itself and it
 SMOOTH_RADIUS = 0.15  # ... within this distance in the unit cube (the coarse round's points are farther apart)
 LITERAL_DIGITS = 4  # decimals of the calibrated parameters (the sim.Subject literal and the report's C)
 PARENT_DIST = 0.1  # refinement parents are at least this far apart in the unit cube (several basins)
+SIGMA_MAX = 0.5
+"""Largest refinement perturbation (unit cube): a wider one is no longer a search around the
+parents (half its points would leave the cube on some axis and pile up on its faces when
+clipped), which the coarse Latin-hypercube round does better."""
 
 
 class CalibrationError(ValueError):
@@ -138,10 +142,15 @@ class CalibrationConfig:
     chunk_size: int = 256
 
     def validate(self) -> "CalibrationConfig":
+        """Every setting's type and range, and the combinations the search needs, before any work:
+        a refinement round per sigma, sigma in (0, :data:`SIGMA_MAX`], no more parents than
+        candidates of the coarse round (the first refinement's parents are drawn from them), no
+        more finalists than candidates of the whole loop (they are the loop's best)."""
+        from danceestim.experiments.configs import check_seed
         from danceestim.validation import check_int, check_real
 
-        check_int("seed", self.seed, lo=0)
-        check_int("report_seed", self.report_seed, lo=0)
+        check_seed("seed", self.seed)
+        check_seed("report_seed", self.report_seed)
         if self.report_seed == self.seed:
             raise ValueError("report_seed must differ from seed: the report is made on other dances than the fit")
         check_int("coarse", self.coarse, lo=1)
@@ -150,13 +159,22 @@ class CalibrationConfig:
         for n in self.refine:
             check_int("refine", n, lo=1)
         for s in self.refine_sigma:
-            check_real("refine_sigma", s, lo=0.0, lo_open=True)
+            if check_real("refine_sigma", s, lo=0.0, lo_open=True) > SIGMA_MAX:
+                raise ValueError(f"refine_sigma = {s:g} is wider than {SIGMA_MAX:g} (the unit cube's half width): a "
+                                 f"refinement perturbs the best candidates locally; search widely with --coarse")
         check_int("parents", self.parents, lo=1)
+        if self.refine and self.parents > self.coarse:
+            raise ValueError(f"parents = {self.parents} is more than the coarse round's {self.coarse} candidates, "
+                             f"which the first refinement round's parents are chosen from")
         for name in ("loop_train_trials", "train_trials"):
             check_int(name, getattr(self, name), lo=2)  # V >= M = 2 and the NN's validation folds
         check_int("loop_test_trials", self.loop_test_trials, lo=1)
         check_int("test_trials", self.test_trials, lo=1)
         check_int("final", self.final, lo=1)
+        loop = self.coarse + sum(self.refine)
+        if self.final > loop:
+            raise ValueError(f"final = {self.final} is more than the loop's {loop} candidates (coarse + refine), "
+                             f"which the finalists are chosen from")
         check_int("final_seeds", self.final_seeds, lo=1)
         check_int("loop_replicates", self.loop_replicates, lo=1)
         check_int("final_replicates", self.final_replicates, lo=1)
@@ -409,7 +427,8 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
     contents.
 
     Args:
-        out: the output folder (created).
+        out: the output folder (created; a file there, or a folder that cannot be written, is a
+            one-line ValueError before any work).
         config: the settings (default :class:`CalibrationConfig`).
         progress: progress bars and one line per stage on stderr.
         fresh: start over in a folder holding another calibration (or this one's stages).
@@ -422,7 +441,7 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
 
     cfg = (config or CalibrationConfig()).validate()
     out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    _check_out(out)
     state = _load_state(out, cfg, fresh)
     base = base or sim.SUBJECTS["C"]
     t_start = time.perf_counter()
@@ -621,9 +640,26 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _error(msg) -> None:
+    text = " ".join(str(msg).split()) or type(msg).__name__
+    print(f"danceestim calibrate: error: {text}", file=sys.stderr, flush=True)
+
+
+def _check_out(out) -> None:
+    """``--out`` is a folder that takes files (created if missing; a RunError otherwise)."""
+    from danceestim.experiments import runs
+
+    path = pathlib.Path(out)
+    if path.exists() and not path.is_dir():
+        raise CalibrationError(f"--out {out} is a file: the calibration writes a folder; choose another --out")
+    runs.check_writable(path)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``danceestim calibrate`` / ``python -m danceestim.experiments.calibrate``: exit status 0, or
-    2 with one line on stderr for bad settings or a folder holding another calibration."""
+    """``danceestim calibrate`` / ``python -m danceestim.experiments.calibrate``: exit status 0;
+    2 with one line on stderr for bad settings (checked before any work), an ``--out`` that is
+    a file or cannot be written, or a folder holding another calibration; 1 with one line for a
+    file system failure during the run."""
     args = _parser().parse_args(argv)
     try:
         cfg = CalibrationConfig(
@@ -633,13 +669,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             final_seeds=args.final_seeds, final_replicates=args.final_replicates,
             train_trials=args.train_trials, test_trials=args.test_trials, chunk_size=args.chunk_size).validate()
     except (TypeError, ValueError) as exc:
-        print(f"danceestim calibrate: {exc}", file=sys.stderr)
+        _error(exc)
         return 2
     try:
         res = run_calibration(args.out, cfg, progress=not args.quiet, fresh=args.fresh)
-    except CalibrationError as exc:
-        print(f"danceestim calibrate: {exc}", file=sys.stderr)
+    except ValueError as exc:  # CalibrationError, RunError: the folder cannot take this calibration
+        _error(exc)
         return 2
+    except OSError as exc:  # the file system failed during the run; the stages done so far are kept
+        _error(f"{exc}; the finished stages are kept in {args.out}: rerun the same command to resume")
+        return 1
     if not args.quiet:
         print(_markdown(res))
     return 0

@@ -3,6 +3,8 @@ budget (files, resume, refusal of another calibration's folder)."""
 
 import csv
 import json
+import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -63,6 +65,63 @@ def test_config_is_checked():
     with pytest.raises(SystemExit) as exc:
         cal.main(["--help"])
     assert exc.value.code == 0
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(seed=2**70), "seed must be <= 4294967295 (2**32 - 1"),
+    (dict(report_seed=2**32), "report_seed must be <= 4294967295"),
+    (dict(seed=-1), "seed must be >= 0, got -1"),
+    (dict(refine=(4,), refine_sigma=(5.0,)), "refine_sigma = 5 is wider than 0.5"),
+    (dict(refine=(4,), refine_sigma=(0.0,)), "refine_sigma must be > 0"),
+    (dict(parents=111), "parents = 111 is more than the coarse round's 110 candidates"),
+    (dict(final=246), "final = 246 is more than the loop's 245 candidates"),
+    (dict(parents=0), "parents must be >= 1"),
+])
+def test_config_bounds(changes, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        cal.CalibrationConfig(**changes).validate()
+
+
+def test_tiny_bounds_are_met():
+    """The bounds admit the smallest search (one coarse candidate, no refinement)."""
+    assert TINY.validate() is TINY
+    cal.CalibrationConfig(coarse=1, refine=(), refine_sigma=(), parents=5, final=1).validate()
+    cal.CalibrationConfig(refine=(4,), refine_sigma=(cal.SIGMA_MAX,), final=114, parents=110).validate()
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("danceestim calibrate: error: "), err
+    return err[0]
+
+
+def test_command_line_errors_are_one_line_before_any_work(tmp_path, capsys, monkeypatch):
+    from danceestim.experiments import cli
+
+    monkeypatch.chdir(tmp_path)  # the default --out, results/calibration, must not appear
+    for args, message in [
+        (["--seed", str(2**70)], "seed must be <= 4294967295"),
+        (["--refine", "4", "--refine-sigma", "5", "--parents", "100", "--final", "50"], "refine_sigma = 5 is wider"),
+        (["--refine-sigma", "5"], "one entry per round"),
+        (["--parents", "200"], "parents = 200 is more than"),
+        (["--final", "500"], "final = 500 is more than"),
+    ]:
+        assert cli.main(["calibrate"] + args) == 2, args
+        assert message in _error_line(capsys), args
+    assert not (tmp_path / "results").exists()
+    file = tmp_path / "notes.txt"
+    file.write_text("mine")
+    assert cal.main(["--out", str(file), "--quiet"]) == 2
+    assert f"--out {file} is a file: the calibration writes a folder" in _error_line(capsys)
+    assert file.read_text() == "mine"
+    assert cal.main(["--out", str(file / "cal"), "--quiet"]) == 2  # under a file: cannot be created
+    assert f"cannot create the output folder {file / 'cal'}" in _error_line(capsys)
+    if pathlib.Path("/proc/self").is_dir():  # a folder nobody can create files in (root included)
+        assert cal.main(["--out", "/proc/danceestim-cal", "--quiet"]) == 2
+        assert "cannot create the output folder /proc/danceestim-cal" in _error_line(capsys)
+    with pytest.raises(ValueError, match="is a file"):  # the library call checks it too, before any work
+        cal.run_calibration(file, TINY, progress=False)
 
 
 def cal_c(res):
@@ -145,5 +204,5 @@ def test_calibration_end_to_end_on_a_tiny_budget(tmp_path, capsys):
     other = cal.CalibrationConfig(**{**TINY.__dict__, "coarse": 4})
     with pytest.raises(cal.CalibrationError, match="other settings"):
         cal.run_calibration(out, other, progress=False)
-    assert cal.main(["--out", str(out), "--coarse", "5", "--quiet"]) == 2
+    assert cal.main(["--out", str(out), "--coarse", "9", "--quiet"]) == 2  # (9: at least the 8 default parents)
     assert "other settings" in capsys.readouterr().err
