@@ -23,6 +23,12 @@ storage, ROS 1 ``.bag``), one dance per bag:
   loop) its decisions, so a written dataset reads back whole. A ROS 1 bag has no custom
   metadata, so both versions carry it as a topic.
 
+A written bag's ``/dance/info`` also holds ``sha256``: the SHA-256 of the wrench stream (header
+stamps and the six values, as stored), the step messages (receive times and texts) and the
+rest of the info object (:func:`_bag_parts`). A bag whose content does not match it is a
+:class:`FormatError`, and so is danceestim's info message on another topic; a bag without
+the digest (recorded by other tools) reads without the check.
+
 **Tables** (:func:`read_table`, :func:`write_table`): two tables, one row a sample and one
 row a step.
 
@@ -42,6 +48,14 @@ Dances come in the order of their first row in the samples table. Parquet files 
 the seed, meta and full subject_names (schema metadata ``danceestim``); CSV files do not
 (seed -1, meta ``{}``, subject_names in order of first appearance).
 
+Written Parquet files are checked on read: their pages carry CRC checksums (pyarrow 15 and
+later, verified on read) and their ``danceestim`` metadata a ``sha256`` of every column
+(name, type, nulls, values) and of the rest of the metadata (:func:`_table_parts`). Content
+that does not match, or one Parquet table of a pair with the metadata and the other
+without, is a :class:`FormatError`; tables without it (written by other tools) read without
+the check. CSV files carry no checksum on purpose: CSV is the format meant for editing by hand
+and by spreadsheet tools, so an edited value there is the user's data, not damage.
+
 :func:`read_dataset` / :func:`write_dataset` dispatch on a path / a format name
 (:data:`FORMATS`). What is not stored anywhere: padding beyond a dance's ``n_samples`` and
 steps (a dataset reads back padded to its longest dance).
@@ -50,6 +64,7 @@ steps (a dataset reads back padded to its longest dance).
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import math
@@ -98,6 +113,9 @@ TABLE_FORMATS = ("parquet", "csv")
 _TABLE_SUFFIXES = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
 _META_KEY = b"danceestim"
 _BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+DIGEST_KEY = "sha256"  # the digest's key in a bag's /dance/info and in a Parquet file's danceestim metadata
+MARK_KEY = "danceestim.sha256"  # ... and in a rosbag2 folder's metadata.yaml custom_data (the same digest)
+_ARROW_KEYS = (b"ARROW:schema", b"pandas")  # schema metadata that pyarrow / pandas write
 
 
 # ----------------------------------------------------------------------------- optional packages
@@ -298,6 +316,63 @@ def _n_steps(dataset: Dataset, i: int) -> int:
     return int(np.sum(np.asarray(dataset.steps[i]) >= 0))
 
 
+# ----------------------------------------------------------------------------- arguments and digests
+def _path_arg(name: str, value) -> pathlib.Path:
+    """``value`` (a ``str`` or ``os.PathLike``) as a path; anything else is a TypeError or
+    ValueError naming the argument ``name``."""
+    if isinstance(value, os.PathLike):
+        value = os.fspath(value)
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be a path (a str or os.PathLike), got {type(value).__name__}: {value!r:.80}")
+    if not value:
+        raise ValueError(f"{name} must be a path, got an empty string")
+    if "\0" in value:
+        raise ValueError(f"{name} must be a path, got {value!r:.80}, which holds a NUL character")
+    return pathlib.Path(value)
+
+
+def _digest(parts: Sequence[tuple[str, object]]) -> str:
+    """The SHA-256 (hex) of named parts, in order: a numpy array by its dtype, shape and
+    little-endian bytes, anything else by its canonical JSON (sorted keys, no spaces; ``repr``
+    of what JSON has no form for). Every name and body is length-prefixed, so two different
+    lists of parts never hash alike."""
+    h = hashlib.sha256()
+    for name, value in parts:
+        if isinstance(value, np.ndarray):
+            a = np.ascontiguousarray(value)
+            if a.dtype.byteorder == ">":
+                a = a.astype(a.dtype.newbyteorder("<"))
+            head, body = f"{name}|{a.dtype.str}|{a.shape}", a.tobytes()
+        else:
+            head, body = f"{name}|json", json.dumps(value, sort_keys=True, separators=(",", ":"), default=repr).encode()
+        for b in (head.encode(), body):
+            h.update(len(b).to_bytes(8, "little"))
+            h.update(b)
+    return h.hexdigest()
+
+
+def _stored_digest(container: dict, where: str) -> str | None:
+    """The digest a file carries (``None``: it has none), checked for form."""
+    if DIGEST_KEY not in container:
+        return None
+    v = container[DIGEST_KEY]
+    if not (isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v)):
+        raise FormatError(f"{where}: bad {DIGEST_KEY!r}: {v!r:.80} (a SHA-256 digest is 64 lowercase hex digits)")
+    return v
+
+
+def _check_digest(stored: str, parts: Sequence[tuple[str, object]], path, what: str) -> None:
+    if _digest(parts) != stored:
+        raise FormatError(
+            f"{path}: its content does not match the SHA-256 digest written with it ({what}): it was changed or "
+            "corrupted after it was written"
+        )
+
+
+def _without_digest(info: dict) -> dict:
+    return {k: v for k, v in info.items() if k != DIGEST_KEY}
+
+
 # ----------------------------------------------------------------------------- ROS bags
 def _is_bag(p: pathlib.Path) -> bool:
     return (p.is_file() and p.suffix in _BAG_SUFFIXES) or (p.is_dir() and (p / "metadata.yaml").is_file())
@@ -309,8 +384,8 @@ def _bag_paths(path) -> list:
         if not path:
             raise ValueError("path: an empty list of bags")
         bags = []
-        for p in path:
-            p = pathlib.Path(p)
+        for i, p in enumerate(path):
+            p = _path_arg(f"path[{i}]", p)
             if not p.exists():
                 raise MissingFileError(f"{p}: no such ROS bag", p)
             if not _is_bag(p):
@@ -320,7 +395,10 @@ def _bag_paths(path) -> list:
         if dup:
             raise ValueError(f"path: bags listed twice: {', '.join(dup)}")
         return bags
-    p = pathlib.Path(path)
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"path must be a bag or folder path (a str or os.PathLike) or a list of bag paths, "
+                        f"got {type(path).__name__}: {path!r:.80}")
+    p = _path_arg("path", path)
     if not p.exists():
         raise MissingFileError(f"{p}: no such ROS bag or folder", p)
     if _is_bag(p):
@@ -358,20 +436,23 @@ def _messages(reader, bag, topic: str, conns: list):
         raise FormatError(f"{bag}: topic {topic!r}: cannot read a message ({type(exc).__name__}: {exc})") from exc
 
 
-def _read_wrench(reader, bag, topic: str, rate_hz: float) -> tuple[np.ndarray, int]:
-    """``(forces [n, 6] float32 at rate_hz, t0 ns)`` from the wrench topic."""
+def _wrench_stream(reader, bag, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(header stamps [N] int64 ns, values [N, 6] float64)`` of the wrench topic, as stored."""
     conns = _connections(reader, bag, topic, WRENCH_TYPE)
     stamps, values = [], []
     for _, m in _messages(reader, bag, topic, conns):
         s, f, q = m.header.stamp, m.wrench.force, m.wrench.torque
         stamps.append(int(s.sec) * 1_000_000_000 + int(s.nanosec))
         values.append((f.x, f.y, f.z, q.x, q.y, q.z))
+    return np.asarray(stamps, np.int64), np.asarray(values, np.float64).reshape(-1, len(CHANNELS))
+
+
+def _wrench_forces(bag, topic: str, stamps: np.ndarray, x: np.ndarray, rate_hz: float) -> tuple[np.ndarray, int]:
+    """``(forces [n, 6] float32 at rate_hz, t0 ns)`` from the wrench stream, checked."""
     where = f"{bag}: topic {topic!r}"
     if len(stamps) < 2:
         raise FormatError(f"{where}: {len(stamps)} message(s); need at least 2 to know the sensor rate")
-    stamps = np.asarray(stamps, np.int64)
     t0 = int(stamps[0])
-    x = np.asarray(values, np.float64)
     bad = ~np.isfinite(x)
     if bad.any():
         i, c = (int(v[0]) for v in np.nonzero(bad))
@@ -420,13 +501,22 @@ def _read_wrench(reader, bag, topic: str, rate_hz: float) -> tuple[np.ndarray, i
     return forces, t0
 
 
-def _read_step_topic(reader, bag, topic: str, wrench_topic: str, t0: int, n: int, rate_hz: float):
-    """(steps, boundaries) from the step topic (receive times)."""
+def _step_stream(reader, bag, topic: str) -> tuple[np.ndarray, list]:
+    """``(receive times [K] int64 ns, texts)`` of the step topic, as stored."""
     conns = _connections(reader, bag, topic, STRING_TYPE)
+    times, texts = [], []
+    for t, m in _messages(reader, bag, topic, conns):
+        times.append(int(t))
+        texts.append(str(m.data))
+    return np.asarray(times, np.int64), texts
+
+
+def _step_bounds(bag, topic: str, wrench_topic: str, stream: tuple, t0: int, n: int, rate_hz: float):
+    """(steps, boundaries) from the step topic's stream (receive times), checked."""
     where = f"{bag}: topic {topic!r}"
     names, times, end = [], [], None
-    for i, (t, m) in enumerate(_messages(reader, bag, topic, conns)):
-        word = str(m.data).strip()
+    for i, (t, data) in enumerate(zip(stream[0].tolist(), stream[1])):
+        word = data.strip()
         if end is not None:
             raise FormatError(f"{where}: message {i} ({word!r}, t = {(t - t0) / 1e9:.6f} s) comes after {END}")
         if word.upper() == END:
@@ -434,7 +524,7 @@ def _read_step_topic(reader, bag, topic: str, wrench_topic: str, t0: int, n: int
             continue
         if word.upper() not in Step.__members__:
             raise FormatError(
-                f"{where}: message {i} (t = {(t - t0) / 1e9:.6f} s): unknown step {m.data!r}; known steps: "
+                f"{where}: message {i} (t = {(t - t0) / 1e9:.6f} s): unknown step {data!r}; known steps: "
                 f"{', '.join(s.name for s in Step)}, then {END} when the last step ends"
             )
         names.append(word)
@@ -461,9 +551,33 @@ def _read_step_topic(reader, bag, topic: str, wrench_topic: str, t0: int, n: int
     return steps, bounds
 
 
-def _read_info(reader, bag, n_steps: int) -> dict | None:
+def _info_message(reader, bag, skip: Sequence[str]) -> dict | None:
+    """The bag's ``/dance/info`` JSON object (``None``: the bag has none), not yet checked.
+
+    A bag without one is also checked for danceestim's info message on another String topic
+    (not in ``skip``), which only a changed topic name puts there: that is a FormatError, not
+    a foreign bag."""
     conns = _connections(reader, bag, INFO_TOPIC, STRING_TYPE, required=False)
     if not conns:
+        for con in reader.connections:
+            if con.msgtype != STRING_TYPE or con.topic in skip:
+                continue
+            first = _messages(reader, bag, con.topic, [con])
+            try:
+                msg = next(first, None)
+            except FormatError:  # an unreadable topic the dance does not need
+                continue
+            finally:
+                first.close()
+            try:
+                obj = None if msg is None else json.loads(msg[1].data)
+            except (ValueError, RecursionError):
+                continue
+            if isinstance(obj, dict) and obj.get("format") == "danceestim":
+                raise FormatError(
+                    f"{bag}: topic {con.topic!r} holds a danceestim dance info message, which belongs on "
+                    f"{INFO_TOPIC!r}: the bag was changed or corrupted after it was written"
+                )
         return None
     where = f"{bag}: topic {INFO_TOPIC!r}"
     msgs = [m for _, m in _messages(reader, bag, INFO_TOPIC, conns)]
@@ -475,6 +589,29 @@ def _read_info(reader, bag, n_steps: int) -> dict | None:
         raise FormatError(f"{where}: not valid JSON ({exc})") from None
     if not isinstance(info, dict):
         raise FormatError(f"{where}: must be a JSON object, got {type(info).__name__}")
+    return info
+
+
+def _bag_mark(reader) -> object:
+    """The digest a rosbag2 folder's metadata.yaml records in its custom_data (``None``: none,
+    or a ROS 1 bag / bare storage file, which have no custom_data)."""
+    for r in getattr(reader, "readers", ()):
+        for part in (r, getattr(r, "storage", None)):  # rosbags: Reader.storage.metadata.custom
+            custom = getattr(getattr(part, "metadata", None), "custom", None)
+            if isinstance(custom, dict) and MARK_KEY in custom:
+                return custom[MARK_KEY]
+    return None
+
+
+def _bag_parts(stamps: np.ndarray, values: np.ndarray, times: np.ndarray, texts: Sequence[str], info: dict) -> list:
+    """What a written bag's digest (in ``/dance/info``) covers: the wrench stream (header
+    stamps int64 ns, values float64), the step messages (receive times int64 ns, texts) and
+    the rest of the info object."""
+    return [("wrench stamps", stamps), ("wrench values", values), ("step times", times), ("step texts", list(texts)),
+            ("info", _without_digest(info))]
+
+
+def _check_info(info: dict, n_steps: int, where: str) -> dict:
     checks = {"subject": lambda v: isinstance(v, str) and v != "",
               "subject_names": lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
               "trial": lambda v: isinstance(v, int) and not isinstance(v, bool),
@@ -490,6 +627,8 @@ def _read_info(reader, bag, n_steps: int) -> dict | None:
 
 
 def _read_one_bag(bag, *, wrench_topic: str, step_topic: str, rate_hz: float):
+    """One dance from one bag: the streams are read whole, checked against the digest in
+    ``/dance/info`` (where it has one), then decoded and checked."""
     any_reader, _, _, _, stores, get_typestore = _rosbags()
     store = stores.ROS1_NOETIC if bag.suffix == ".bag" else stores.ROS2_HUMBLE
     try:
@@ -498,11 +637,28 @@ def _read_one_bag(bag, *, wrench_topic: str, step_topic: str, rate_hz: float):
     except Exception as exc:  # noqa: BLE001 -- any failure to open a foreign file is a format error
         raise FormatError(f"{bag}: not a readable ROS bag ({type(exc).__name__}: {exc})") from exc
     try:
-        forces, t0 = _read_wrench(reader, bag, wrench_topic, rate_hz)
-        steps, bounds = _read_step_topic(reader, bag, step_topic, wrench_topic, t0, len(forces), rate_hz)
-        info = _read_info(reader, bag, len(steps))
+        mark = _bag_mark(reader)
+        stamps, values = _wrench_stream(reader, bag, wrench_topic)
+        stream = _step_stream(reader, bag, step_topic)
+        info = _info_message(reader, bag, (wrench_topic, step_topic))
     finally:
         reader.close()
+    where = f"{bag}: topic {INFO_TOPIC!r}"
+    stored = None if info is None else _stored_digest(info, where)
+    if mark is not None:
+        mark = _stored_digest({DIGEST_KEY: mark}, f"{bag}: metadata.yaml custom_data {MARK_KEY!r}")
+        if mark != stored:
+            found = f"no {INFO_TOPIC!r} message" if info is None else f"another digest (or none) in {INFO_TOPIC!r}"
+            raise FormatError(
+                f"{bag}: its metadata.yaml records the digest of a bag written by danceestim.io (custom_data "
+                f"{MARK_KEY!r}), but the bag holds {found}: it was changed or corrupted after it was written"
+            )
+    if stored is not None:
+        _check_digest(stored, _bag_parts(stamps, values, *stream, info), bag, f"in {INFO_TOPIC!r}")
+    forces, t0 = _wrench_forces(bag, wrench_topic, stamps, values, rate_hz)
+    steps, bounds = _step_bounds(bag, step_topic, wrench_topic, stream, t0, len(forces), rate_hz)
+    if info is not None:
+        info = _check_info(info, len(steps), where)
     closed = None if info is None else info.get("closed_loop")
     if closed is not None and "rate_hz" in info and float(info["rate_hz"]) != rate_hz:  # sample indices at the written rate
         d = closed["detected"]
@@ -561,7 +717,10 @@ def read_rosbag(path, *, wrench_topic: str = WRENCH_TOPIC, step_topic: str = STE
             unknown step name, stamps that do not increase, a gap in the wrench stream (over
             1.5 sample periods), a sensor rate that is no integer multiple of ``rate_hz``, a
             step outside the recorded span, no ``END``, NaN/inf forces, a sequence that breaks
-            the waltz rules. MissingFileError for a path that does not exist.
+            the waltz rules, content that does not match the digest in ``/dance/info``.
+            MissingFileError for a path that does not exist.
+        TypeError, ValueError: naming the argument, for a ``path`` that is not a path (a
+            ``str`` or ``os.PathLike``) or a list of them, and other bad arguments.
     """
     rate_hz = check_real("rate_hz", rate_hz, lo=0.0, lo_open=True)
     for name, topic in (("wrench_topic", wrench_topic), ("step_topic", step_topic)):
@@ -605,7 +764,8 @@ def _ros_types(ts, ros1: bool):
     return wrench_msg, lambda text: string(data=text)
 
 
-def _info_json(dataset: Dataset, i: int) -> str:
+def _info(dataset: Dataset, i: int) -> dict:
+    """Dance ``i``'s ``/dance/info`` object, as JSON reads it back (without its digest)."""
     n = _n_steps(dataset, i)
     info = {"format": "danceestim", "version": INFO_VERSION, "dance": i,
             "subject": dataset.subject_names[int(dataset.subject[i])], "subject_names": list(dataset.subject_names),
@@ -615,7 +775,7 @@ def _info_json(dataset: Dataset, i: int) -> str:
         rows = _closed_rows(dataset, i, n)
         info["closed_loop"] = {f: [None if (f == "peak_force" and np.isnan(x)) else x for x in a.tolist()]
                                for f, a in rows.items()}
-    return json.dumps(info)
+    return json.loads(json.dumps(info))
 
 
 def _write_bag(dataset: Dataset, i: int, path: pathlib.Path, *, version: int, storage: str, factor: int) -> None:
@@ -631,13 +791,17 @@ def _write_bag(dataset: Dataset, i: int, path: pathlib.Path, *, version: int, st
     stamps = START_NS + np.rint(np.arange(len(raw)) * (1e9 / (rate * factor))).astype(np.int64)
     names = [Step(int(s)).name for s in dataset.steps[i, :k]] + [END]
     events = START_NS + np.rint(np.asarray(dataset.boundaries[i, : k + 1], np.float64) * (1e9 / rate)).astype(np.int64)
+    info = _info(dataset, i)
+    info[DIGEST_KEY] = _digest(_bag_parts(stamps, raw, events, names, info))
     writer = writer1(path) if ros1 else writer2(
         path, version=ROSBAG2_VERSION, storage_plugin=plugin.MCAP if storage == "mcap" else plugin.SQLITE3)
+    if not ros1:
+        writer.set_custom_data(MARK_KEY, info[DIGEST_KEY])
     with writer:
         c_info = writer.add_connection(INFO_TOPIC, STRING_TYPE, typestore=ts)
         c_wrench = writer.add_connection(WRENCH_TOPIC, WRENCH_TYPE, typestore=ts)
         c_step = writer.add_connection(STEP_TOPIC, STRING_TYPE, typestore=ts)
-        writer.write(c_info, START_NS, serialize(string_msg(_info_json(dataset, i)), STRING_TYPE))
+        writer.write(c_info, START_NS, serialize(string_msg(json.dumps(info)), STRING_TYPE))
         e = 0
         for j, (ns, row) in enumerate(zip(stamps.tolist(), raw.tolist())):
             while e < len(events) and events[e] <= ns:
@@ -675,10 +839,11 @@ def write_rosbag(dataset: Dataset, folder, *, version: int = 2, storage: str = "
         The folder (absolute).
     """
     dataset = _check_dataset(dataset)
+    folder = _path_arg("folder", folder)
     version = check_int("version", version)
     if version not in (1, 2):
         raise ValueError(f"version must be 1 (ROS 1) or 2 (rosbag2), got {version}")
-    if storage not in ("mcap", "sqlite3"):
+    if not isinstance(storage, str) or storage not in ("mcap", "sqlite3"):
         raise ValueError(f"storage must be 'mcap' or 'sqlite3', got {storage!r}")
     factor = 1
     if sensor_rate_hz is not None:
@@ -702,8 +867,8 @@ def write_rosbag(dataset: Dataset, folder, *, version: int = 2, storage: str = "
 class _Table:
     """Columns of one CSV or Parquet file, converted on demand with errors naming file/column/row."""
 
-    def __init__(self, path):
-        self.path = pathlib.Path(path)
+    def __init__(self, path, name: str):
+        self.path = _path_arg(name, path)
         if not self.path.exists():
             raise MissingFileError(f"{self.path}: no such table file", self.path)
         if not self.path.is_file():
@@ -739,29 +904,37 @@ class _Table:
     def _read_parquet(self):
         pa, pq = _pyarrow()
         try:
-            table = pq.read_table(self.path)
-        except Exception as exc:  # noqa: BLE001 -- ArrowInvalid, OSError, ... on a foreign file
+            table = pq.read_table(self.path, **_page_checksums(pa, "page_checksum_verification"))
+            names = table.column_names
+            dup = sorted({h for h in names if names.count(h) > 1})
+            if dup:
+                raise FormatError(f"{self.path}: duplicate columns {dup}")
+            self.n = table.num_rows
+            self.columns = _arrow_columns(pa, table)
+        except FormatError:
+            raise
+        except Exception as exc:  # noqa: BLE001 -- ArrowInvalid, OSError (a page checksum), ... on a foreign file
             raise FormatError(f"{self.path}: cannot read the Parquet file ({type(exc).__name__}: {exc})") from exc
-        names = table.column_names
-        dup = sorted({h for h in names if names.count(h) > 1})
-        if dup:
-            raise FormatError(f"{self.path}: duplicate columns {dup}")
-        self.n = table.num_rows
-        self.columns = {}
-        for h in names:
-            col = table.column(h).combine_chunks()
-            if pa.types.is_dictionary(col.type):
-                col = col.dictionary_decode()
-            self.columns[h] = col
-        raw = (table.schema.metadata or {}).get(_META_KEY)
-        if raw is not None:
-            try:
-                meta = json.loads(raw)
-            except (ValueError, RecursionError) as exc:
-                raise FormatError(f"{self.path}: the danceestim metadata is not valid JSON ({exc})") from None
-            if not isinstance(meta, dict):
-                raise FormatError(f"{self.path}: the danceestim metadata must be a JSON object")
-            self.meta = meta
+        stored = table.schema.metadata or {}
+        raw = stored.get(_META_KEY)
+        if raw is None:
+            for key, value in stored.items():
+                if key not in _ARROW_KEYS and _json_object(value, (DIGEST_KEY, "rate_hz", "subject_names")):
+                    raise FormatError(
+                        f"{self.path}: the schema metadata {key!r} holds danceestim's metadata, which belongs under "
+                        f"{_META_KEY!r}: the file was changed or corrupted after it was written"
+                    )
+            return
+        try:
+            meta = json.loads(raw)
+        except (ValueError, RecursionError) as exc:
+            raise FormatError(f"{self.path}: the danceestim metadata is not valid JSON ({exc})") from None
+        if not isinstance(meta, dict):
+            raise FormatError(f"{self.path}: the danceestim metadata must be a JSON object")
+        digest = _stored_digest(meta, f"{self.path}: the danceestim metadata")
+        if digest is not None:
+            _check_digest(digest, _table_parts(pa, self.columns, meta), self.path, "in its danceestim metadata")
+        self.meta = meta
 
     def row(self, i: int) -> str:
         return f"line {i + 2}" if self.kind == "csv" else f"row {i}"
@@ -864,6 +1037,19 @@ class _Table:
         raise FormatError(f"{self.path}: column {name!r} must hold integer or string dance ids, got {col.type}")
 
 
+def _same_marks(a: _Table, b: _Table) -> None:
+    """Two Parquet tables of one export both carry the danceestim metadata (a damaged footer
+    can lose a file's whole schema metadata, which would read it as a foreign table)."""
+    if a.kind != "parquet" or b.kind != "parquet" or (a.meta is None) == (b.meta is None):
+        return
+    has, lacks = (a, b) if b.meta is None else (b, a)
+    if DIGEST_KEY in has.meta:
+        raise FormatError(
+            f"{lacks.path}: has no danceestim metadata, though {has.path} (written by danceestim.io) has: it was "
+            "changed or corrupted after it was written, or the two tables come from different exports"
+        )
+
+
 def _groups(ids: list) -> dict:
     """id -> row indices, ids in order of first appearance."""
     out: dict = {}
@@ -891,12 +1077,16 @@ def read_table(samples, steps, *, rate_hz: float | None = None) -> Dataset:
     Raises:
         FormatError: naming the file, column and row, for missing columns, values of the wrong
             type, missing values, NaN/inf, non-uniform ``t``, unknown step names, steps that do
-            not tile their dance, dances in one table but not the other.
+            not tile their dance, dances in one table but not the other, a written Parquet
+            file whose content does not match its checksums.
+        TypeError, ValueError: naming the argument, for ``samples`` / ``steps`` that are not
+            paths, a bad ``rate_hz``.
     """
     if rate_hz is not None:
         rate_hz = check_real("rate_hz", rate_hz, lo=0.0, lo_open=True)
-    st = _Table(steps)
-    sa = _Table(samples)
+    st = _Table(steps, "steps")
+    sa = _Table(samples, "samples")
+    _same_marks(sa, st)
     sa.require(SAMPLE_COLUMNS, "samples")
     st.require(STEP_COLUMNS[:4], "steps")
     closed_cols = [c for c in CLOSED_LOOP_COLUMNS if c in st.columns]
@@ -1057,12 +1247,56 @@ def _write_csv_file(path: pathlib.Path, columns: dict) -> None:
         fh.write(buf.getvalue())
 
 
+def _page_checksums(pa, option: str) -> dict:
+    """``{option: True}`` where pyarrow has Parquet page checksums (15 and later), else ``{}``."""
+    major = pa.__version__.split(".", 1)[0]
+    return {option: True} if major.isdigit() and int(major) >= 15 else {}
+
+
+def _arrow_columns(pa, table) -> dict:
+    """name -> the column as one array, dictionary-encoded columns decoded."""
+    out = {}
+    for h in table.column_names:
+        col = table.column(h).combine_chunks()
+        if pa.types.is_dictionary(col.type):
+            col = col.dictionary_decode()
+        out[h] = col
+    return out
+
+
+def _table_parts(pa, columns: dict, meta: dict) -> list:
+    """What a written Parquet file's digest (in its danceestim metadata) covers: every column
+    in order (name, type, null mask, values: numbers as their bytes, anything else as a JSON
+    list) and the rest of the danceestim metadata."""
+    parts = []
+    for name, col in columns.items():
+        head = f"column {name!r} {col.type}"
+        parts.append((f"{head} nulls", np.asarray(col.is_null(), bool)))
+        if pa.types.is_integer(col.type) or pa.types.is_floating(col.type):
+            parts.append((f"{head} values", np.asarray(col.fill_null(0).to_numpy(zero_copy_only=False))))
+        else:
+            parts.append((f"{head} values", col.to_pylist()))
+    parts.append(("danceestim metadata", _without_digest(meta)))
+    return parts
+
+
+def _json_object(raw: bytes, keys: Sequence[str]) -> bool:
+    """Whether ``raw`` is a JSON object holding all of ``keys``."""
+    try:
+        obj = json.loads(raw)
+    except (ValueError, RecursionError):
+        return False
+    return isinstance(obj, dict) and all(k in obj for k in keys)
+
+
 def _write_parquet_file(path: pathlib.Path, columns: dict, types: dict, meta: dict) -> None:
     pa, pq = _pyarrow()
-    arrays = {c: pa.array(v, type=types[c]) for c, v in columns.items()}
-    table = pa.table(arrays).replace_schema_metadata({_META_KEY: json.dumps(meta).encode()})
+    table = pa.table({c: pa.array(v, type=types[c]) for c, v in columns.items()})
+    meta = json.loads(json.dumps(meta))
+    meta[DIGEST_KEY] = _digest(_table_parts(pa, _arrow_columns(pa, table), meta))
+    table = table.replace_schema_metadata({_META_KEY: json.dumps(meta).encode()})
     with atomic_open(path, "wb") as fh:
-        pq.write_table(table, fh)
+        pq.write_table(table, fh, **_page_checksums(pa, "write_page_checksum"))
 
 
 def write_table(dataset: Dataset, folder, *, format: str = "parquet") -> pathlib.Path:  # noqa: A002 -- the spec's name
@@ -1080,7 +1314,8 @@ def write_table(dataset: Dataset, folder, *, format: str = "parquet") -> pathlib
         The folder (absolute).
     """
     dataset = _check_dataset(dataset)
-    if format not in TABLE_FORMATS:
+    folder = _path_arg("folder", folder)
+    if not isinstance(format, str) or format not in TABLE_FORMATS:
         raise ValueError(f"format must be one of {', '.join(TABLE_FORMATS)}, got {format!r}")
     if format == "parquet":
         pa, _ = _pyarrow()
@@ -1107,9 +1342,16 @@ def write_table(dataset: Dataset, folder, *, format: str = "parquet") -> pathlib
 
 
 # ----------------------------------------------------------------------------- dispatch
+_BAG_OPTIONS = ("wrench_topic", "step_topic", "rate_hz", "subject")  # read_rosbag's
+
+
 def _no_options(kw: dict, what: str) -> None:
     if kw:
         raise TypeError(f"{', '.join(sorted(kw))}: not an option for {what}")
+
+
+def _only_options(kw: dict, allowed: Sequence[str], what: str) -> None:
+    _no_options({k: v for k, v in kw.items() if k not in allowed}, what)
 
 
 def read_dataset(path, **kw) -> Dataset:
@@ -1122,12 +1364,17 @@ def read_dataset(path, **kw) -> Dataset:
       ``steps.parquet``: :func:`read_table` (``kw``: ``rate_hz``).
 
     Options given as ``None`` are dropped (the reader's default applies), so a caller can pass
-    its optional settings through unchanged.
+    its optional settings through unchanged; an option the reader does not take is a TypeError
+    naming it.
     """
     kw = {k: v for k, v in kw.items() if v is not None}
     if isinstance(path, (list, tuple)):
+        _only_options(kw, _BAG_OPTIONS, "ROS bags")
         return read_rosbag(path, **kw)
-    p = pathlib.Path(path)
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"path must be a dataset file or folder path (a str or os.PathLike) or a list of ROS bag "
+                        f"paths, got {type(path).__name__}: {path!r:.80}")
+    p = _path_arg("path", path)
     if not p.exists():
         raise MissingFileError(f"{p}: no such dataset file or folder", p)
     if p.is_file():
@@ -1135,6 +1382,7 @@ def read_dataset(path, **kw) -> Dataset:
             _no_options(kw, "a .npz dataset file")
             return Dataset.load(p)
         if _is_bag(p):
+            _only_options(kw, _BAG_OPTIONS, "ROS bags")
             return read_rosbag(p, **kw)
         raise FormatError(f"{p}: not a dataset file (a .npz file or a ROS bag: .bag, .mcap, .db3)")
     tables = {e: (p / f"samples.{e}", p / f"steps.{e}") for e in TABLE_FORMATS}
@@ -1146,8 +1394,10 @@ def read_dataset(path, **kw) -> Dataset:
         missing = [q.name for q in (a, b) if not q.is_file()]
         if missing:
             raise FormatError(f"{p}: has {(b if missing[0] == a.name else a).name} but no {missing[0]}")
+        _only_options(kw, ("rate_hz",), f"{found[0]} tables")
         return read_table(a, b, **kw)
     if _is_bag(p) or any(_is_bag(c) for c in p.iterdir() if not c.name.startswith(".")):
+        _only_options(kw, _BAG_OPTIONS, "ROS bags")
         return read_rosbag(p, **kw)
     raise FormatError(
         f"{p}: no dataset here: expected a ROS bag or a folder of them (.bag/.mcap/.db3, rosbag2 folders), "
@@ -1160,16 +1410,18 @@ def write_dataset(dataset: Dataset, out, format: str, **kw) -> pathlib.Path:  # 
     (:meth:`Dataset.save`); ``"rosbag"`` -> the folder ``out`` (:func:`write_rosbag`, ``kw``:
     its options); ``"parquet"``/``"csv"`` -> the folder ``out`` (:func:`write_table`). Options
     given as ``None`` are dropped. Returns ``out``."""
-    if format not in FORMATS:
+    if not isinstance(format, str) or format not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
     kw = {k: v for k, v in kw.items() if v is not None}
+    out = _path_arg("out", out)
     if format == "npz":
         if not isinstance(dataset, Dataset):
             raise TypeError(f"dataset must be a danceestim.data.Dataset, got {type(dataset).__name__}")
         _no_options(kw, "npz files")
         dataset.save(out)
-        return pathlib.Path(out)
+        return out
     if format == "rosbag":
+        _only_options(kw, ("version", "storage", "sensor_rate_hz"), "ROS bags")
         return write_rosbag(dataset, out, **kw)
     _no_options(kw, f"{format} tables")
     return write_table(dataset, out, format=format)

@@ -42,11 +42,11 @@ def bag_path(folder, kind, name="bag"):
 
 
 def write_test_bag(path, kind, *, stamps=None, values=None, steps=(), latency_ns=0, receive=None,
-                   wrench_topic=dio.WRENCH_TOPIC,
-                   wrench_type=WRENCH, step_topic=dio.STEP_TOPIC, step_type=STRING, info=None):
+                   wrench_topic=dio.WRENCH_TOPIC, wrench_type=WRENCH, step_topic=dio.STEP_TOPIC, step_type=STRING,
+                   info=None, info_topic=dio.INFO_TOPIC):
     """A bag written with rosbags' own writer: wrench ``values [n, 6]`` with header ``stamps``
     (received ``latency_ns`` later, or at ``receive``), ``steps`` = ``[(receive time ns, text)]``; ``None`` stamps
-    leave the wrench topic out, ``steps=None`` the step topic."""
+    leave the wrench topic out, ``steps=None`` the step topic; ``info`` (a JSON object) goes on ``info_topic``."""
     ros1 = kind == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
@@ -78,7 +78,7 @@ def write_test_bag(path, kind, *, stamps=None, values=None, steps=(), latency_ns
                 m = T[STRING](data=text) if step_type == STRING else T[step_type](x=1.0, y=2.0, z=3.0)
                 msgs.append((int(t), c, ser(m, step_type)))
         if info is not None:
-            c = writer.add_connection(dio.INFO_TOPIC, STRING, typestore=ts)
+            c = writer.add_connection(info_topic, STRING, typestore=ts)
             msgs.append((T0, c, ser(T[STRING](data=json.dumps(info)), STRING)))
         for t, c, raw in sorted(msgs, key=lambda m: m[0]):
             writer.write(c, t, raw)
@@ -571,7 +571,9 @@ def test_table_errors(tmp_path, ds):
 @pytest.mark.usefixtures("user_errors")
 def test_parquet_table_errors(tmp_path, ds):
     samples, steps = _tables(tmp_path, ds, "parquet")
-    good_samples, good_steps = pq.read_table(samples), pq.read_table(steps)
+    # as another tool writes them: without danceestim's metadata (and its digest), which the edits would break
+    good_samples, good_steps = (pq.read_table(p).replace_schema_metadata(None) for p in (samples, steps))
+    pq.write_table(good_samples, samples)
 
     def put(path, table, column, array):
         pq.write_table(table.set_column(table.column_names.index(column), column, array), path)
