@@ -8,6 +8,10 @@ Public API (outside scripts rely on these names):
   :func:`final_state_posterior`, :func:`final_state_log_posterior`, :func:`posteriors`
 * the Calculator's kernel (pure, traceable, one model and one sequence):
   :func:`score_final_states`
+* the recursions over per-frame log-likelihoods (pure, traceable; every score and every
+  E-step runs through them): :func:`filter` (log space), :func:`banded_forward` (its
+  recursion, for any trailing batch layout), :func:`band_of` / :func:`band_into` (the
+  band), :func:`scaled_forward_backward` (the E-step's)
 * learning: :func:`baum_welch`, :func:`fit_gradient` (and its parameterisation
   :class:`Unconstrained`, :func:`to_unconstrained`, :func:`from_unconstrained`),
   :data:`DEFAULT_COV_FLOOR`, :func:`channel_scale`, :func:`floor_covariance`
@@ -15,7 +19,8 @@ Public API (outside scripts rely on these names):
 * validation (host side, what every entry point runs): :func:`check_params`,
   :func:`check_obs_values`, :func:`check_scores_finite`
 
-Modules: ``params`` (the pytree), ``emissions`` (GMM log-densities), ``inference``,
+Modules: ``params`` (the pytree), ``filtering`` (the recursions), ``emissions`` (GMM
+log-densities), ``inference``,
 ``learning`` (Baum-Welch), ``gradient`` (optax), ``init``; package-private ``_stats`` (the
 leaf: floor, scale, safe log, logsumexp), ``_kernels`` (forward-backward, validation,
 batching), ``_checks``, ``_batch``, ``_devices`` (host-level dispatch over the local
@@ -24,6 +29,7 @@ devices: the fit's chunks, the Calculator's window slices), ``_smallla``.
 
 from danceestim.hmm._checks import check_obs_values, check_params, check_scores_finite
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, channel_scale, floor_covariance
+from danceestim.hmm.filtering import ScaledPosteriors, band_into, band_of, banded_forward, filter, scaled_forward_backward
 from danceestim.hmm.params import HMMParams, band_mask, from_probs, pad_mixtures, to_probs
 from danceestim.hmm.inference import (
     Posteriors,
@@ -49,6 +55,12 @@ __all__ = [
     "final_state_log_posterior",
     "posteriors",
     "score_final_states",
+    "filter",
+    "banded_forward",
+    "band_of",
+    "band_into",
+    "scaled_forward_backward",
+    "ScaledPosteriors",
     "baum_welch",
     "DEFAULT_COV_FLOOR",
     "channel_scale",

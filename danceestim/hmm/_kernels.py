@@ -1,13 +1,10 @@
 """Package-private kernels of the engine (siblings import this module, never its names).
 
-The forward algorithm for one left-to-right GMM-HMM and one sequence in log space (scoring:
-:func:`filter_one`), the scaled forward-backward E-step (training and posteriors:
-:func:`estep`), time in ``lax.scan``; host-side validation of the public entry points and the
-batching prologue (nested ``vmap`` broadcasting, see ``_batch``).
-
-The transition step is banded: with ``max_jump = J`` only ``J + 1`` diagonals are non-zero
-(paper eq. 9), so one step costs ``N (J+1)`` instead of ``N^2``. Padding frames (``t >=
-length``) are no-ops in every recursion.
+The per-model halves of scoring and training around the recursions of
+:mod:`~danceestim.hmm.filtering`: one model and one sequence in log space (:func:`filter_one`),
+many models and windows batch-minor (:func:`filter_many`, the Calculator's layout), the E-step
+(:func:`estep`); host-side validation of the public entry points and the batching prologue
+(nested ``vmap`` broadcasting, see ``_batch``). Padding frames (``t >= length``) are no-ops.
 """
 
 from __future__ import annotations
@@ -15,55 +12,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 from jax.scipy.special import logsumexp
 
-from danceestim.hmm import _checks
+from danceestim.hmm import _checks, filtering
 from danceestim.hmm._batch import broadcast_apply, broadcast_shape
 from danceestim.hmm._stats import channel_scale, lse_leading
 from danceestim.hmm.emissions import Prepared, component_log_probs, prepare
 from danceestim.hmm.params import EVENT_DIMS, HMMParams
-
-
-def _shift_right(x: jax.Array, d: int) -> jax.Array:
-    """``y[j] = x[j - d]``, ``-inf`` where ``j < d``."""
-    if d == 0:
-        return x
-    pad = jnp.full((d,), -jnp.inf, x.dtype)
-    return jnp.concatenate([pad, x[:-d]])
-
-
-def _band_into(band: jax.Array) -> jax.Array:
-    """``[J+1, N]`` with entry ``[d, j] = log a_{j-d, j}`` (``-inf`` for ``j < d``)."""
-    return jnp.stack([_shift_right(band[:, d], d) for d in range(band.shape[-1])])
-
-
-def banded_predict(log_alpha: jax.Array, into: jax.Array) -> jax.Array:
-    """``log sum_i alpha_i a_ij`` for a banded ``a`` given as ``into = _band_into(band)``.
-
-    The state vector is padded once with ``J`` leading ``-inf`` and sliced, which is much
-    faster under ``vmap`` than shifting each diagonal separately.
-    """
-    width = into.shape[0]
-    n = log_alpha.shape[-1]
-    padded = jnp.concatenate([jnp.full((width - 1,), -jnp.inf, log_alpha.dtype), log_alpha])
-    return lse_leading([padded[width - 1 - d: width - 1 - d + n] + into[d] for d in range(width)])
-
-
-def forward(prep: Prepared, log_b: jax.Array, length) -> jax.Array:
-    """Unnormalised log forward variables ``log alpha_t(i)``, ``[T, N]``; frozen past length."""
-    t_max = log_b.shape[0]
-    first = prep.log_init + log_b[0]
-    into = _band_into(prep.band)
-
-    def step(log_alpha, inputs):
-        ll_t, t = inputs
-        new = banded_predict(log_alpha, into) + ll_t
-        new = jnp.where(t < length, new, log_alpha)
-        return new, new
-
-    _, rest = lax.scan(step, first, (log_b[1:], jnp.arange(1, t_max)))
-    return jnp.concatenate([first[None], rest])
 
 
 def valid_frames(obs, length):
@@ -77,8 +32,8 @@ def filter_one(params: HMMParams, obs: jax.Array, length) -> tuple[jax.Array, ja
     prep = prepare(params)
     obs = valid_frames(obs.astype(params.means.dtype), length)
     log_b = lse_leading(component_log_probs(prep, obs))
-    log_alpha = forward(prep, log_b, length)
-    final = log_alpha[-1]
+    mask = jnp.arange(obs.shape[0]) < length
+    final = filtering.banded_forward(prep.log_init, filtering.band_into(prep.band), log_b, mask)
     ll = logsumexp(final)
     return ll, final - ll
 
@@ -122,91 +77,32 @@ def filter_many(params: HMMParams, obs: jax.Array) -> tuple[jax.Array, jax.Array
     """
     prep = jax.vmap(jax.vmap(prepare))(params)
     dtype = params.means.dtype
-    width = params.max_jump + 1
     x = jnp.transpose(obs.astype(dtype), (2, 3, 0, 1))[:, :, :, None, :]  # [T, D, G, 1, B]
     log_cb = minor_component_log_probs(prep, x, lambda a: a[..., None])  # [T, N, M, G, P, B]
     log_b = lse_leading([log_cb[:, :, m] for m in range(log_cb.shape[2])])  # [T, N, G, P, B]
-    band_into = jax.vmap(jax.vmap(_band_into))(prep.band)  # [G, P, J+1, N]
+    band_into = jax.vmap(jax.vmap(filtering.band_into))(prep.band)  # [G, P, J+1, N]
     into = jnp.transpose(band_into, (2, 3, 0, 1))[..., None]  # [J+1, N, G, P, 1]
-    n = log_b.shape[1]
-
-    def step(log_alpha, t):  # log_alpha [N, G, P, B]; the band's shifts are along a leading axis
-        pad = jnp.full((width - 1,) + log_alpha.shape[1:], -jnp.inf, dtype)
-        padded = jnp.concatenate([pad, log_alpha])
-        pred = lse_leading([padded[width - 1 - j: width - 1 - j + n] + into[j] for j in range(width)])
-        return pred + lax.dynamic_index_in_dim(log_b, t, keepdims=False), None
-
-    first = jnp.moveaxis(prep.log_init, -1, 0)[..., None] + log_b[0]
-    final, _ = lax.scan(step, first, jnp.arange(1, log_b.shape[0]))  # log_b indexed, not sliced
+    log_init = jnp.moveaxis(prep.log_init, -1, 0)[..., None]  # [N, G, P, 1]
+    final = filtering.banded_forward(log_init, into, log_b)  # [N, G, P, B]: the sequences minor
     ll = lse_leading([final[i] for i in range(final.shape[0])])
     return ll, final - ll[None]
 
 
 def estep(params: HMMParams, obs: jax.Array, length):
-    """E-step statistics of one sequence by the *scaled* forward-backward algorithm.
+    """E-step statistics of one sequence (:func:`~danceestim.hmm.filtering.scaled_forward_backward`).
 
     Returns ``(log P(O), gamma [T, N], mixture responsibilities [T, N, M], expected
     transition counts [N, N])``, zero on padding frames.
-
-    Probabilities, not logs: each forward step is a matmul with the ``[N, N]`` transition
-    matrix and one ``exp`` per state, normalised to sum one (the scale ``c_t``); ``log P(O) =
-    sum_t log c_t + m_t``. The emissions of step t are taken relative to ``m_t``, the largest
-    log-emission among the states the chain can be in (``pred > 0``), so the best reachable
-    term is exactly 1 and ``c_t >= 1``-ish: no step can underflow to 0 or divide by 0, however
-    far the data lie from the model. A state whose emission is more than ~87 nats (float32)
-    below the best reachable one gets responsibility exactly 0 instead of ``e^-87``: nothing a
-    training statistic can see. Several times faster than log-space recursions (no
-    logsumexp per band entry); scoring keeps the log-space forward (:func:`filter_one`), where
-    tiny final-state posteriors matter to eq. 13.
     """
     with jax.named_scope("emissions"):
         prep = prepare(params)
         obs = valid_frames(obs.astype(params.means.dtype), length)
         log_cb = component_log_probs(prep, obs)  # [M, T, N]
         log_b = lse_leading(log_cb)  # [T, N]
-    t_max, n = log_b.shape
-    valid = jnp.arange(t_max) < length
-    trans = jnp.exp(params.log_trans)  # [N, N], exactly 0 outside the band
-    zero = jnp.zeros((), log_b.dtype)
-
-    def scaled(pred, lb):
-        reach = pred > 0
-        m = jnp.max(jnp.where(reach, lb, -jnp.inf))
-        b = jnp.where(reach, jnp.exp(lb - jnp.where(jnp.isfinite(m), m, zero)), zero)
-        new = pred * b
-        c = jnp.sum(new)
-        return new / c, b, c, m
-
-    a0, b0, c0, m0 = scaled(jnp.exp(params.log_init), log_b[0])
-
-    def fstep(a, inputs):
-        lb, ok = inputs
-        new, b, c, m = scaled(a @ trans, lb)
-        one = jnp.ones((), c.dtype)
-        return jnp.where(ok, new, a), (jnp.where(ok, new, a), jnp.where(ok, b, one), jnp.where(ok, c, one),
-                                        jnp.where(ok, m, zero))
-
-    with jax.named_scope("forward"):
-        _, (alphas, bs, cs, ms) = lax.scan(fstep, a0, (log_b[1:], valid[1:]))
-    alpha = jnp.concatenate([a0[None], alphas])
-    b = jnp.concatenate([b0[None], bs])
-    c = jnp.concatenate([c0[None], cs])
-    ll = jnp.sum(jnp.log(c) + jnp.concatenate([m0[None], ms]))
-
-    def bstep(beta, inputs):
-        b1, c1, ok = inputs
-        new = (trans @ (b1 * beta)) / c1
-        return jnp.where(ok, new, beta), jnp.where(ok, new, beta)
-
-    last = jnp.ones((n,), log_b.dtype)
-    with jax.named_scope("backward"):
-        _, betas = lax.scan(bstep, last, (b[1:], c[1:], valid[1:]), reverse=True)
-    beta = jnp.concatenate([betas, last[None]])
-    gamma = jnp.where(valid[:, None], alpha * beta, zero)
+    valid = jnp.arange(log_b.shape[0]) < length
+    ll, gamma, counts = filtering.scaled_forward_backward(params.log_init, params.log_trans, log_b, valid)
     within = jnp.moveaxis(jax.nn.softmax(jnp.where(jnp.isfinite(log_b)[None], log_cb, 0.0), axis=0), 0, -1)
     mixture = gamma[..., None] * within  # [T, N, M]
-    xi = alpha[:-1, :, None] * trans[None] * ((b[1:] * beta[1:]) / c[1:, None])[:, None, :]
-    counts = jnp.sum(jnp.where(valid[1:, None, None], xi, zero), axis=0)
     return ll, gamma, mixture, counts
 
 

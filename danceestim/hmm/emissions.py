@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from danceestim.hmm import _smallla
+from danceestim.hmm.filtering import band_of
 from danceestim.hmm.params import HMMParams
 
 __all__ = ["Prepared", "prepare", "component_log_probs", "log_trans_band"]
@@ -35,13 +36,8 @@ class Prepared(NamedTuple):
     log_norm: jax.Array  # [N, M]: log c_im - sum log diag L - D/2 log 2 pi
 
 
-def log_trans_band(log_trans: jax.Array, max_jump: int) -> jax.Array:
-    """Diagonals of a ``[N, N]`` log transition matrix: ``[N, max_jump + 1]``."""
-    n = log_trans.shape[-1]
-    i = jnp.arange(n)[:, None]
-    j = i + jnp.arange(max_jump + 1)[None, :]
-    vals = jnp.take_along_axis(log_trans, jnp.minimum(j, n - 1), axis=-1)
-    return jnp.where(j < n, vals, -jnp.inf)
+log_trans_band = band_of
+"""Diagonals of a ``[N, N]`` log transition matrix: ``[N, max_jump + 1]`` (:func:`~danceestim.hmm.filtering.band_of`)."""
 
 
 def prepare(params: HMMParams) -> Prepared:
