@@ -36,14 +36,15 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int
 
+from danceestim import online
 from danceestim.data import Dataset, Transitions, check_table
 from danceestim.evaluator import check_kappa, decide
-from danceestim.features import extract_instant
+from danceestim.features import extract_instant, segment_edges
 from danceestim.knowledge import Step, candidate_table, successors
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int, check_real
 
-__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig", "NNState", "nn_inputs", "nn_log_probs", "nn_decide"]
+__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig", "NNState", "nn_inputs", "nn_log_probs", "nn_decide", "nn_core"]
 
 
 def _check_dataset(name: str, dataset) -> Dataset:
@@ -263,6 +264,19 @@ def nn_log_probs(state: NNState, instant: Float[ArrayLike, "*batch D"], prev: In
     return jax.scipy.special.logsumexp(member, axis=0) - jnp.log(member.shape[0])
 
 
+def _nn_scores(state, subjects, window, prev, subject, n_last):
+    """The online core's scores: :func:`nn_log_probs` of the window's one segment mean."""
+    return nn_log_probs(state, window[0], prev)
+
+
+def nn_core(state: NNState, rate_hz: float, t_instant: float) -> online.OnlineCore:
+    """The ``online.OnlineCore`` of a fitted NN (``NNState``): its input is the mean of the last
+    ``t_instant`` seconds, the same as ``features.extract_instant``."""
+    spec = online.OnlineSpec(float(rate_hz), tuple(float(e) for e in segment_edges(t_instant, 1, rate_hz)), 0)
+    return online.OnlineCore(state, None, jnp.log(jnp.asarray(state.kappa, jnp.float32)), jnp.asarray(1, jnp.int32),
+                             spec, "nn", _nn_scores, 1)
+
+
 def nn_decide(state: NNState, instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batch"],
               kappa: Float[ArrayLike, ""] | float | None = None) -> Int[Array, "*batch"]:
     """The NN method's decision (Step value or -1 STOP); ``kappa`` defaults to the fitted one."""
@@ -360,15 +374,11 @@ class NeuralNetwork:
     def online_core(self, rate_hz: float):
         """The fitted network's online decision as a pytree (``danceestim.online.OnlineCore``):
         the mean of the last ``t_instant`` seconds of the stream, then :func:`nn_decide`."""
-        from danceestim import online
-
         self._check_fitted()
-        return online.nn_core(self.state, rate_hz, self.config.t_instant)
+        return nn_core(self.state, rate_hz, self.config.t_instant)
 
     def online(self, rate_hz: float):
         """A streaming ``danceestim.online.OnlineEstimator`` of the fitted network."""
-        from danceestim import online
-
         return online.OnlineEstimator(self.online_core(rate_hz), n_features=int(self.state.mean.shape[-1]) - len(Step))
 
     def _check_fitted(self):

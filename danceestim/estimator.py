@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, Shaped
 
-from danceestim import hmm
+from danceestim import hmm, online
 from danceestim.calculator import bucket_size, candidate_log_probs, reference_log_probs, tails_for_windows
 from danceestim.data import Dataset, FormatError, Transitions, load_npz, save_npz
 from danceestim.discriminative import fine_tune
@@ -451,8 +451,6 @@ class StepEstimator:
     def online_core(self, rate_hz: float, *, kappa: Any = None, n_last: Any = None):
         """The fitted estimator's online decision as a pytree (``danceestim.online.OnlineCore``)
         for F/T streams at ``rate_hz``: what a simulated robot carries into its control loop."""
-        from danceestim import online
-
         self._check_ready()
         spec = online.online_spec(self.config, rate_hz)
         return online.hmm_core(self.params, self.subjects, spec, kappa=self.config.kappa if kappa is None else kappa,
@@ -461,8 +459,6 @@ class StepEstimator:
     def online(self, rate_hz: float, *, subject: Any = None, kappa: Any = None, n_last: Any = None):
         """A streaming ``danceestim.online.OnlineEstimator`` of this fitted estimator for F/T
         samples at ``rate_hz`` (``subject=`` picks a per-subject estimator's models)."""
-        from danceestim import online
-
         core = self.online_core(rate_hz, kappa=kappa, n_last=n_last)
         if self.subjects is not None:
             if subject is None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -39,7 +40,7 @@ from danceestim.data import load_npz, save_npz
 from danceestim.errors import FormatError
 from danceestim.evaluator import check_kappa, check_l, decide as evaluator_decide
 from danceestim.features import segment_edges, segment_weights
-from danceestim.hmm import _kernels, check_obs_values
+from danceestim.hmm import check_obs_values, filtering
 from danceestim.hmm._stats import lse_leading
 from danceestim.hmm.emissions import component_log_probs, prepare
 from danceestim.knowledge import STOP, Step, candidate_table
@@ -55,7 +56,6 @@ __all__ = [
     "ready",
     "OnlineCore",
     "hmm_core",
-    "nn_core",
     "core_scores",
     "core_decide",
     "prepare_models",
@@ -169,13 +169,8 @@ def _tail_at(prep, window, n_last):
     """Eq. 13 for one prepared model and L = ``n_last`` (data): ``log P(O) + log sum`` of the
     last L final-state posteriors = ``logsumexp`` of the last L final forward variables."""
     log_b = lse_leading(component_log_probs(prep, window.astype(prep.center.dtype)))  # [T, N]
-    # The forward recursion unrolled over T (a handful of frames): one fused program instead of
-    # a while loop, whose per-iteration dispatch dominated a decision (~150 us -> see
-    # benchmarks/online.py). Same arithmetic as the scan in _kernels.forward.
-    into = _kernels._band_into(prep.band)
-    final = prep.log_init + log_b[0]
-    for t in range(1, log_b.shape[0]):
-        final = _kernels.banded_predict(final, into) + log_b[t]
+    # unrolled over the handful of frames: one fused program, no loop to dispatch per frame
+    final = filtering.banded_forward(prep.log_init, filtering.band_into(prep.band), log_b, unroll=True)
     n = final.shape[0]
     last = jnp.arange(n) >= n - n_last
     return logsumexp(jnp.where(last, final, -jnp.inf))
@@ -190,18 +185,21 @@ def prepare_models(params):
 @dataclasses.dataclass(frozen=True)
 class OnlineCore:
     """A fitted method's online decision, as a pytree (what a simulated robot carries into its
-    ``lax.scan``; vmappable over worlds). Made by ``StepEstimator.online_core`` and
-    ``NeuralNetwork.online_core``; decided by :func:`core_decide`.
+    ``lax.scan``; vmappable over worlds). Made by ``StepEstimator.online_core`` (:func:`hmm_core`)
+    and ``NeuralNetwork.online_core`` (``baselines.nn_core``); decided by :func:`core_decide`.
 
     Attributes:
-        models: ``hmm``: the 12 models' precomputed scoring quantities (batch ``[12]`` or
-            ``[S, 12]``); ``nn``: the fitted ``NNState``.
+        models: the method's fitted quantities (``hmm``: the 12 models' precomputed scoring
+            quantities, batch ``[12]`` or ``[S, 12]``; ``nn``: the fitted ``NNState``).
         subjects: ``[S]`` sorted subject ids of a per-subject estimator, else ``None``.
-        log_kappa: the Evaluator's threshold (data).
+        log_kappa: the Evaluator's threshold (data; its dtype is the core's working dtype).
         n_last: ``L`` (data; unused by ``nn``).
         spec: the stream geometry (static): T_effective windows for ``hmm``, the
             ``t_instant`` mean for ``nn``.
-        kind: ``"hmm"`` or ``"nn"`` (static).
+        kind: the method's name, ``"hmm"`` or ``"nn"`` (static; a label, not a switch).
+        score: ``score(models, subjects, window [T, D], prev, subject, n_last) -> [K_max]``,
+            the method's own scores of ``prev``'s candidates (static: a module-level function).
+        n_states: the range of L (static; N of the HMMs, 1 for the NN).
     """
 
     models: Any
@@ -210,16 +208,13 @@ class OnlineCore:
     n_last: Any
     spec: OnlineSpec = dataclasses.field(metadata=dict(static=True))
     kind: str = dataclasses.field(metadata=dict(static=True))
+    score: Callable = dataclasses.field(metadata=dict(static=True))
+    n_states: int = dataclasses.field(metadata=dict(static=True))
 
     @property
     def dtype(self):
         """The working float type of the stream and the scores."""
-        return self.models.center.dtype if self.kind == "hmm" else jnp.dtype(jnp.float32)
-
-    @property
-    def n_states(self) -> int:
-        """N of the HMMs (the range of L); 1 for the NN."""
-        return self.models.log_init.shape[-1] if self.kind == "hmm" else 1
+        return jnp.asarray(self.log_kappa).dtype
 
     @property
     def kappa(self) -> float:
@@ -230,6 +225,14 @@ class OnlineCore:
         return init_stream(self.spec, n_features, self.dtype)
 
 
+def _hmm_scores(prep, subjects, window, prev, subject, n_last):
+    """eq. 13 of ``prev``'s candidates under the (subject's) 12 prepared models."""
+    if subjects is not None:
+        pos = jnp.searchsorted(subjects, jnp.asarray(subject))
+        prep = jax.tree.map(lambda x: x[pos], prep)
+    return _candidate_tails(prep, prev, window, n_last)
+
+
 def hmm_core(params, subjects, spec: OnlineSpec, *, kappa: float, n_last: int) -> OnlineCore:
     """The :class:`OnlineCore` of HMM models ``[12]`` (``subjects=None``) or ``[S, 12]``."""
     batch = params.batch_shape
@@ -238,14 +241,8 @@ def hmm_core(params, subjects, spec: OnlineSpec, *, kappa: float, n_last: int) -
     dtype = params.dtype
     return OnlineCore(prep, None if subjects is None else jnp.asarray(subjects, jnp.int32),
                       jnp.asarray(np.log(float(check_kappa(kappa))), dtype),
-                      jnp.asarray(int(check_l(n_last, params.n_states)), jnp.int32), spec, "hmm")
-
-
-def nn_core(state, rate_hz: float, t_instant: float) -> OnlineCore:
-    """The :class:`OnlineCore` of a fitted NN baseline (``NNState``): its input is the mean of
-    the last ``t_instant`` seconds, the same as ``features.extract_instant``."""
-    spec = OnlineSpec(float(rate_hz), tuple(float(e) for e in segment_edges(t_instant, 1, rate_hz)), 0)
-    return OnlineCore(state, None, jnp.log(jnp.asarray(state.kappa, jnp.float32)), jnp.asarray(1, jnp.int32), spec, "nn")
+                      jnp.asarray(int(check_l(n_last, params.n_states)), jnp.int32), spec, "hmm", _hmm_scores,
+                      int(params.n_states))
 
 
 def core_scores(core: OnlineCore, stream: Stream, prev, subject=None, *, n_last=None):
@@ -253,15 +250,7 @@ def core_scores(core: OnlineCore, stream: Stream, prev, subject=None, *, n_last=
     Evaluator thresholds: eq. 13 (``log P_k``) for the HMM, the log-probability for the NN.
     Pure, traceable; what :func:`core_decide` decides on (and a closed loop's second guess)."""
     window = stream_window(core.spec, stream)
-    if core.kind == "nn":
-        from danceestim.baselines import nn_log_probs
-
-        return nn_log_probs(core.models, window[0], prev)
-    prep = core.models
-    if core.subjects is not None:
-        pos = jnp.searchsorted(core.subjects, jnp.asarray(subject))
-        prep = jax.tree.map(lambda x: x[pos], prep)
-    return _candidate_tails(prep, prev, window, core.n_last if n_last is None else n_last)
+    return core.score(core.models, core.subjects, window, prev, subject, core.n_last if n_last is None else n_last)
 
 
 def core_decide(core: OnlineCore, stream: Stream, prev, subject=None, *, log_kappa=None, n_last=None):
@@ -493,3 +482,13 @@ def load_decider(path) -> LoadedDecider:
         raise FormatError(f"{path}: the decider's program takes {got} and returns {out}, not the header's "
                           f"{want} -> one step")
     return LoadedDecider(dict(header), exported)
+
+
+def __getattr__(name):
+    # ``online.nn_core`` lives in ``danceestim.baselines`` (the NN's own module); the old name
+    # resolves there for one more version.
+    if name == "nn_core":
+        import danceestim.baselines
+
+        return danceestim.baselines.nn_core
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

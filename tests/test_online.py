@@ -239,6 +239,10 @@ def test_decider_file_is_exactly_what_was_exported_or_refused(fitted, tmp_path, 
         with pytest.raises(FormatError):
             online.load_decider(bad)
     assert online.load_decider(path)(p, x) == want  # the exported file itself still loads
+    with pytest.raises(IsADirectoryError, match="it is a directory"):
+        online.export_decider(nn.online_core(test.rate_hz), tmp_path)
+    with pytest.raises(OSError, match="cannot write /proc/self/d.npz"):
+        online.export_decider(nn.online_core(test.rate_hz), "/proc/self/d.npz")
     for prev in (99, -1, 1.5, True, None):
         with pytest.raises(ValueError, match="unknown previous step"):
             dec(prev, x)
