@@ -21,7 +21,7 @@ DEFAULT_COV_FLOOR = 1e-2
 """Eigenvalue floor of every covariance, relative to the training data's per-channel variance.
 
 The one default of the engine, the estimator and the discriminative fine-tuning: the value the
-estimator used for every result in the README (the engine's separate 1e-3 default is gone).
+estimator used for every result in the README.
 With V = 15 windows, M = 2 and D = 6 a component holds ~7 frames, so without a floor its
 covariance is nearly singular; the floor is a regulariser, not a parameter of the paper."""
 

@@ -13,9 +13,9 @@ frames' features ``[y, vech(y y^T)]``, ``y`` the frame minus the model's mean fr
 offset of the data, e.g. +1000, cancels exactly), and the covariance is ``E[y y^T] - (mu -
 c)(mu - c)^T``. That form loses ``log2(E[y_i^2] / var_i)`` bits to cancellation; where any
 component of a batch would lose more than :data:`CANCELLATION_BITS`, that iteration takes
-the exact two-pass form for the batch (accumulated around the new means, any spread).
-Measured on 48 models (N = T = 8, M = 2, D = 6, V = 15): the moments 1.59 -> 1.03 ms an
-iteration, the 20-iteration fit 78 -> 65 ms; the paper run's fits never take the fallback.
+the exact two-pass form for the batch (accumulated around the new means, any spread). The
+one contraction is the faster form (``benchmarks/population.py --profile`` times the phases);
+the paper run's fits never take the fallback.
 
 Degenerate cases keep finite, sensible parameters: a component with no responsibility keeps
 its mean and covariance (its weight goes to zero, as EM says), a state never visited keeps all
