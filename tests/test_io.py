@@ -4,6 +4,7 @@ The reader is checked on bags written here with rosbags' own writers (not ours),
 by round trips; every reader error has a test naming its message.
 """
 
+import csv
 import json
 import math
 import pathlib
@@ -342,14 +343,14 @@ def test_interrupted_write_leaves_the_old_export(tmp_path, ds, monkeypatch):
     before = dio.read_rosbag(out)
     calls = []
 
-    def dying(*a, **kw):
+    def dying(self):  # the second bag never opens: interrupted between two bags
         calls.append(1)
         if len(calls) == 2:
             raise KeyboardInterrupt
-        return real(*a, **kw)
+        return real(self)
 
-    real = dio._write_bag
-    monkeypatch.setattr(dio, "_write_bag", dying)
+    real = Writer2.open
+    monkeypatch.setattr(Writer2, "open", dying)
     with pytest.raises(KeyboardInterrupt):
         dio.write_rosbag(ds.select([1, 2]), out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bags"]
@@ -357,10 +358,10 @@ def test_interrupted_write_leaves_the_old_export(tmp_path, ds, monkeypatch):
     tables = tmp_path / "tables"
     dio.write_table(ds, tables, format="csv")
     text = (tables / "steps.csv").read_text()
-    def interrupted(path, columns):
+    def interrupted(*a, **kw):  # before the first table is written
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(dio, "_write_csv_file", interrupted)
+    monkeypatch.setattr(csv, "writer", interrupted)
     with pytest.raises(KeyboardInterrupt):
         dio.write_table(ds.select([0]), tables, format="csv")
     assert (tables / "steps.csv").read_text() == text

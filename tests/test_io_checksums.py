@@ -17,6 +17,7 @@ pytest.importorskip("rosbags")
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
+import danceestim  # noqa: E402
 from danceestim import Step  # noqa: E402
 from danceestim import io as dio  # noqa: E402
 from danceestim.data import Dataset  # noqa: E402
@@ -262,7 +263,8 @@ def test_metadata_yaml_records_the_digest_too(tmp_path, kind):
 # ----------------------------------------------------------------------------- bad arguments
 def _ours(excinfo) -> bool:
     """The error was raised by danceestim's own code (not inside Python, numpy, rosbags, pyarrow)."""
-    return pathlib.Path(str(excinfo.traceback[-1].path)).parent.name == "danceestim"
+    package = pathlib.Path(danceestim.__file__).resolve().parent
+    return package in pathlib.Path(str(excinfo.traceback[-1].path)).resolve().parents
 
 
 @pytest.mark.usefixtures("user_errors")
