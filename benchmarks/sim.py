@@ -13,7 +13,7 @@ counted by JAX's monitoring events and reported apart) and the median of later c
 
 ``--profile`` adds the share of the closed loop's XLA time per MJX stage (``jax.profiler``
 trace of one ``jit(vmap)`` call on one device; the stages are named scopes in
-``sim.rollout``), the profile behind the step's design.
+``sim.physics``), the profile behind the step's design.
 
 Run: ``python benchmarks/sim.py [--batches 1 256 1024 4096] [--steps 1000] [--plan-worlds 1000
 10000] [--profile]``; writes ``results/bench_sim.json``.
@@ -40,10 +40,12 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from danceestim import sim
-from danceestim import PAPER_SEQUENCES
-from danceestim.sim import rollout as ro
+from danceestim import PAPER_SEQUENCES, sim
+from danceestim.estimator import StepEstimator
+from danceestim.sim.closed_loop import ClosedLoop, closed_batch_runner
 from danceestim.sim.model import geometry, mj_model, mjx_model
+from danceestim.sim.physics import batch_runner, rollout_native, run_worlds
+from danceestim.sim.plan import boundary_samples
 
 
 def _one_world():
@@ -79,14 +81,14 @@ STAGES = ("leader", "controller", "fwd_position", "fwd_velocity", "fwd_actuation
 
 def profile_stages(batch, steps, decimate=10):
     """Share of the closed loop's XLA thunk time per stage (one traced call, one device): the
-    named scopes of ``sim.rollout`` (leader, controller, the MJX stages); the rest is the loop
+    named scopes of ``sim.physics`` (leader, controller, the MJX stages); the rest is the loop
     itself and the recording. Tracing adds a cost per thunk: read the shares, not the times."""
     tp0, key0 = _one_world()
     tp = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tp0)
     ks = jax.random.split(key0, batch)
     m = mjx_model()
-    compiled = ro._batch_runner().lower(m, tp, ks, n_blocks=steps // decimate, decimate=decimate,
-                                        geom=geometry()).compile()
+    compiled = batch_runner().lower(m, tp, ks, n_blocks=steps // decimate, decimate=decimate,
+                                    geom=geometry()).compile()
     jax.block_until_ready(compiled(m, tp, ks))
 
     def stage(op_name):
@@ -118,10 +120,10 @@ def bench_batch(batch, steps, repeats, decimate=10, nthread=2):
     m = mjx_model()
     n_blocks = steps // decimate
     t0 = time.perf_counter()  # single device, one jit(vmap) (compile timed by lower().compile())
-    compiled = ro._batch_runner().lower(m, tp, ks, n_blocks=n_blocks, decimate=decimate, geom=geometry()).compile()
+    compiled = batch_runner().lower(m, tp, ks, n_blocks=n_blocks, decimate=decimate, geom=geometry()).compile()
     compile_1 = time.perf_counter() - t0
     t0 = time.perf_counter()  # all host devices (shard_map + lax.map groups): first call minus a later one
-    jax.block_until_ready(ro.run_worlds(tp, ks, n_blocks, decimate))
+    jax.block_until_ready(run_worlds(tp, ks, n_blocks, decimate))
     first = time.perf_counter() - t0
 
     mm = mj_model()
@@ -130,12 +132,13 @@ def bench_batch(batch, steps, repeats, decimate=10, nthread=2):
     control = np.random.default_rng(0).normal(scale=0.1, size=(batch, steps, mujoco.mj_stateSize(mm, spec)))
     state0 = np.zeros((batch, mujoco.mj_stateSize(mm, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
     with mj_rollout.Rollout(nthread=nthread) as r:
-        fns = {"mjx_1dev": lambda: compiled(m, tp, ks), "mjx": lambda: ro.run_worlds(tp, ks, n_blocks, decimate),
+        fns = {"mjx_1dev": lambda: compiled(m, tp, ks), "mjx": lambda: run_worlds(tp, ks, n_blocks, decimate),
                "rollout": lambda: r.rollout(mm, datas, state0, control, control_spec=spec)}
         fns["rollout"]()  # warm-up
         times, med = _interleaved(fns, repeats)
     ratio = float(np.median(np.array(times["rollout"]) / np.array(times["mjx"])))
-    return dict(mjx_1dev_compile_s=compile_1, mjx_1dev_run_s=med["mjx_1dev"], mjx_compile_s=max(first - med["mjx"], 0.0),
+    return dict(mjx_1dev_compile_s=compile_1, mjx_1dev_run_s=med["mjx_1dev"],
+                mjx_compile_s=max(first - med["mjx"], 0.0),
                 mjx_run_s=med["mjx"], rollout2_run_s=med["rollout"], ratio_mjx_vs_rollout2=ratio)
 
 
@@ -144,8 +147,6 @@ def bench_closed_loop(batch, steps, repeats, decimate=10, train_trials=3):
     with the online estimator inside the scan (halt mode, a StepEstimator fitted on a small
     simulated set of subjects A and C) and without; the ratio is the median of the per-round
     ratios (interleaved rounds). Steps should span boundaries (a paper step is ~2 s)."""
-    from danceestim.estimator import StepEstimator
-
     train = sim.simulate(["A", "C"], list(PAPER_SEQUENCES.values()), train_trials, key=jax.random.key(9))
     est = StepEstimator().fit(train)
     plan = sim.plan_worlds(["A", "C"], list(PAPER_SEQUENCES.values()), max(1, batch // 4), key=jax.random.key(4))
@@ -154,13 +155,13 @@ def bench_closed_loop(batch, steps, repeats, decimate=10, train_trials=3):
     ks = plan.noise_keys[idx]
     rate = 1.0 / (float(mj_model().opt.timestep) * decimate)
     core = est.online_core(rate)
-    loop = ro.ClosedLoop(jnp.asarray(ro._boundary_samples(plan, rate)[idx]), jnp.asarray(plan.subject[idx]))
+    loop = ClosedLoop(jnp.asarray(boundary_samples(plan, rate)[idx]), jnp.asarray(plan.subject[idx]))
     m, n_blocks = mjx_model(), steps // decimate
     t0 = time.perf_counter()
-    closed = ro._closed_batch_runner().lower(m, core, tp, ks, loop, n_blocks=n_blocks, decimate=decimate,
-                                             geom=geometry(), on_error="halt").compile()
+    closed = closed_batch_runner().lower(m, core, tp, ks, loop, n_blocks=n_blocks, decimate=decimate,
+                                         geom=geometry(), on_error="halt").compile()
     compile_closed = time.perf_counter() - t0
-    opened = ro._batch_runner().lower(m, tp, ks, n_blocks=n_blocks, decimate=decimate, geom=geometry()).compile()
+    opened = batch_runner().lower(m, tp, ks, n_blocks=n_blocks, decimate=decimate, geom=geometry()).compile()
     fns = {"open": lambda: opened(m, tp, ks), "closed": lambda: closed(m, core, tp, ks, loop)}
     for fn in fns.values():
         jax.block_until_ready(fn())
@@ -173,7 +174,7 @@ def bench_closed_loop(batch, steps, repeats, decimate=10, train_trials=3):
 
 def bench_native(steps, repeats):
     tp, key = _one_world()
-    return _common.median_seconds(lambda: ro._rollout_native(tp, key, n_blocks=steps // 10, decimate=10), repeats)
+    return _common.median_seconds(lambda: rollout_native(tp, key, n_blocks=steps // 10, decimate=10), repeats)
 
 
 def bench_native_physics(steps, repeats):
@@ -204,7 +205,8 @@ def main(argv=None):
     closed_row = None
     if args.closed_batch:
         closed_row = bench_closed_loop(args.closed_batch, args.closed_steps, args.repeats)
-        print(f"closed loop (estimator in the scan, {closed_row['batch']} worlds, {closed_row['steps']} steps, one device): "
+        print(f"closed loop (estimator in the scan, {closed_row['batch']} worlds, {closed_row['steps']} steps, "
+              "one device): "
               f"{closed_row['closed_steps_per_s']:.3g} steps/s vs open loop {closed_row['open_steps_per_s']:.3g}: "
               f"ratio {closed_row['ratio_closed_vs_open']:.2f}x (goal >= 0.75x)", flush=True)
     plan_rows = []
@@ -228,15 +230,19 @@ def main(argv=None):
     for b in args.batches:
         t = bench_batch(b, args.steps, args.repeats)
         sps = lambda sec: b * args.steps / sec  # noqa: E731
-        rows.append(dict(batch=b, **t, mjx_steps_per_s=sps(t["mjx_run_s"]), mjx_1dev_steps_per_s=sps(t["mjx_1dev_run_s"]),
+        rows.append(dict(batch=b, **t, mjx_steps_per_s=sps(t["mjx_run_s"]),
+                         mjx_1dev_steps_per_s=sps(t["mjx_1dev_run_s"]),
                          devices=jax.local_device_count(), rollout2_steps_per_s=sps(t["rollout2_run_s"]),
                          native_steps_per_s=native_sps, native_physics_steps_per_s=native_phys_sps))
         print(rows[-1], flush=True)
-    print(f"{'batch':>6s} {'MJX compile s':>13s} {'MJX steps/s':>12s} {'MJX 1-dev steps/s':>17s} {'rollout(2) steps/s':>18s} {'native steps/s':>14s} {'mj_step loop':>12s} {'MJX/rollout':>11s}")
+    print(f"{'batch':>6s} {'MJX compile s':>13s} {'MJX steps/s':>12s} {'MJX 1-dev steps/s':>17s} "
+          f"{'rollout(2) steps/s':>18s} {'native steps/s':>14s} {'mj_step loop':>12s} {'MJX/rollout':>11s}")
     for r in rows:
-        print(f"{r['batch']:6d} {r['mjx_compile_s']:13.2f} {r['mjx_steps_per_s']:12.3g} {r['mjx_1dev_steps_per_s']:17.3g} "
-              f"{r['rollout2_steps_per_s']:18.3g} {r['native_steps_per_s']:14.3g} {r['native_physics_steps_per_s']:12.3g} {r['ratio_mjx_vs_rollout2']:11.2f}")
-    _common.write_json(args.out, dict(steps=args.steps, rows=rows, plan=plan_rows, profile=profile, closed_loop=closed_row,
+        print(f"{r['batch']:6d} {r['mjx_compile_s']:13.2f} {r['mjx_steps_per_s']:12.3g} "
+              f"{r['mjx_1dev_steps_per_s']:17.3g} {r['rollout2_steps_per_s']:18.3g} {r['native_steps_per_s']:14.3g} "
+              f"{r['native_physics_steps_per_s']:12.3g} {r['ratio_mjx_vs_rollout2']:11.2f}")
+    _common.write_json(args.out, dict(steps=args.steps, rows=rows, plan=plan_rows, profile=profile,
+                                      closed_loop=closed_row,
                                       cpu_count=os.cpu_count(), jax=jax.__version__,
                                       mujoco=mujoco.__version__))
 

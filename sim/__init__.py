@@ -5,6 +5,18 @@ a :class:`WorldPlan`), :data:`SUBJECTS`, :class:`Subject`, :func:`sample_subject
 :mod:`sim.distributed` runs one simulation over several processes. Depends on ``danceestim``
 (Knowledge, the dataset type); never the reverse.
 
+Its modules, each importing only those above it:
+
+* :mod:`sim.model` (the MJCF, its geometry), :mod:`sim.controller` (coupling, Motion
+  Generator), :mod:`sim.human` (leaders, their trials and hand motion);
+* :mod:`sim.plan`: every world of a simulation and its trial parameters;
+* :mod:`sim.parallel`: compile options and the split of a batch over devices and processes;
+* :mod:`sim.physics`: the 1 kHz step, one world's open-loop rollout, batches, native MuJoCo;
+* :mod:`sim.closed_loop`: the robot deciding online inside the rollout;
+* :mod:`sim.simulation`: :func:`simulate` (chunks, the Dataset) and ``closed_loop_summary``;
+* :mod:`sim.rollout`: the names of the last five under one module, for code importing them
+  from there; :mod:`sim.distributed`: processes (imports only this package's ``__init__``).
+
 The names are imported on first use: ``from danceestim import sim`` (or ``danceestim.sim.distributed``) runs no
 JAX computation, so :func:`sim.distributed.initialize` can still start ``jax.distributed``
 after it (``sim.human`` computes constants with JAX when it is imported).
@@ -15,21 +27,24 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-__all__ = ["simulate", "plan_worlds", "WorldPlan", "SUBJECTS", "Subject", "sample_subjects", "SIM_VERSION"]
+__all__ = ["SIM_VERSION", "SUBJECTS", "Subject", "WorldPlan", "plan_worlds", "sample_subjects", "simulate"]
 
 SIM_VERSION = 2
 """Version of what the simulator computes from a key (the dances, not the file layout): 2 = each
 dance starts with a lead-in measure before ``boundaries[0]``, the leader turns his frame about
 his own axis, vague leads are the mean of the candidates' leads, the stiffer Motion Generator
-and the calibrated subjects (issue 13). Stored in ``Dataset.meta["sim_version"]``."""
+and the calibrated subjects. Stored in ``Dataset.meta["sim_version"]``."""
 
-_HOME = {"simulate": "danceestim.sim.rollout", "plan_worlds": "danceestim.sim.rollout", "WorldPlan": "danceestim.sim.rollout",
-         "SUBJECTS": "danceestim.sim.human", "Subject": "danceestim.sim.human", "sample_subjects": "danceestim.sim.human"}
-_SUBMODULES = ("controller", "distributed", "human", "model", "rollout")
+_HOME = {"simulate": "danceestim.sim.simulation", "plan_worlds": "danceestim.sim.plan",
+         "WorldPlan": "danceestim.sim.plan", "SUBJECTS": "danceestim.sim.human", "Subject": "danceestim.sim.human",
+         "sample_subjects": "danceestim.sim.human"}
+_SUBMODULES = ("closed_loop", "controller", "distributed", "human", "model", "parallel", "physics", "plan", "rollout",
+               "simulation")
 
 if TYPE_CHECKING:
     from danceestim.sim.human import SUBJECTS, Subject, sample_subjects
-    from danceestim.sim.rollout import WorldPlan, plan_worlds, simulate
+    from danceestim.sim.plan import WorldPlan, plan_worlds
+    from danceestim.sim.simulation import simulate
 
 
 def __getattr__(name: str):

@@ -20,9 +20,9 @@ loop) so both backends run the same equations.
   = 0.11 s), so a lead of ~50 N at the boundary (the paper's novice, Sec. V-C) is a ~6 cm
   shift of his hands.
 
-Why these gains (issue 13): with ``c`` = 300 N s/m and ``k_p`` = 2/s (600 N/m) the robot gave
-way to any lead, transmitting 0.29 ``k d``: leads of 10-40 N arrived as 5-12 N at the boundary,
-five to ten times below the paper's 30-60 N. A trajectory-following partner robot holds its
+Why these gains: with ``c`` = 300 N s/m and ``k_p`` = 2/s (600 N/m) the robot gives way to
+any lead, transmitting 0.29 ``k d``: leads of 10-40 N arrive as 5-12 N at the boundary, five
+to ten times below the paper's 30-60 N. A trajectory-following partner robot holds its
 own step firmly and yields a few centimetres; ``k_p`` = 5/s (time constant 0.2 s) and ``c`` =
 400 N s/m do that, and the larger ``c`` also lowers the inertial feedback gain below.
 """
@@ -38,8 +38,14 @@ from danceestim.sim._shapes import Scalar
 from danceestim.sim.model import Geometry
 
 __all__ = [
-    "ADMITTANCE_LIN", "ADMITTANCE_ROT", "TRACK_GAIN", "SENSOR_FILTER_TAU",
-    "filter_sensor", "hold_point", "coupling_wrench", "motion_generator",
+    "ADMITTANCE_LIN",
+    "ADMITTANCE_ROT",
+    "SENSOR_FILTER_TAU",
+    "TRACK_GAIN",
+    "coupling_wrench",
+    "filter_sensor",
+    "hold_point",
+    "motion_generator",
 ]
 
 # The body's geometry (hold offset and height, the upper body's centre of mass, the arms'

@@ -28,11 +28,15 @@ detects all three arguments itself (SLURM, Open MPI, ...: ``jax.distributed.init
 from __future__ import annotations
 
 import argparse
+import pathlib
 from collections.abc import Sequence
 
 import jax
+from jax._src import xla_bridge
 
-__all__ = ["initialize", "shutdown", "main"]
+from danceestim import PAPER_SEQUENCES, sim
+
+__all__ = ["initialize", "main", "shutdown"]
 
 
 def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
@@ -52,8 +56,6 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
         cpu_collectives: cross-process collectives on CPU ("gloo", over TCP, or "mpi").
         **kwargs: passed to ``jax.distributed.initialize`` (e.g. ``initialization_timeout``).
     """
-    from jax._src import xla_bridge
-
     if xla_bridge.backends_are_initialized():
         raise RuntimeError("sim.distributed.initialize must run before JAX's first computation")
     jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
@@ -90,9 +92,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     if (a.coordinator, a.num_processes, a.process_id) != (None, None, None):
         initialize(a.coordinator, a.num_processes, a.process_id)
 
-    from danceestim import sim
-    from danceestim import PAPER_SEQUENCES
-
     seqs = PAPER_SEQUENCES if a.sequences == "paper" else [s.split(",") for s in a.sequences.split(";")]
     ds = sim.simulate(a.subjects.split(","), seqs, a.trials, key=jax.random.key(a.seed), decimate=a.decimate,
                      chunk_size=a.chunk_size)
@@ -100,8 +99,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"process {rank}/{jax.process_count()}: {ds.n_rollouts} dances on {jax.device_count()} devices "
           f"({jax.local_device_count()} here)", flush=True)
     if a.out and (a.all_write or rank == 0):
-        import pathlib
-
         out = pathlib.Path(a.out)
         ds.save(out.with_suffix(f".{rank}{out.suffix}") if a.all_write else out)
     if jax.process_count() > 1:

@@ -69,14 +69,27 @@ from danceestim.knowledge import (
     successors,
 )
 from danceestim.shapes import ArrayLike
-from danceestim.validation import as_array, check_int, check_key
 from danceestim.sim._shapes import Scalar
 from danceestim.sim.model import Geometry
+from danceestim.validation import as_array, check_int, check_key
 
 __all__ = [
-    "Subject", "SUBJECTS", "sample_subjects", "TrialParams", "TrialNormals", "trial_normals",
-    "trials_from_normals", "draw_trial",
-    "leader_pose", "lead_in_pose", "lead_in_step", "LEAD_IN_MEASURES", "reference_pose", "lead_wrench", "hand_target",
+    "LEAD_IN_MEASURES",
+    "PARAMETERS",
+    "SUBJECTS",
+    "Subject",
+    "TrialNormals",
+    "TrialParams",
+    "draw_trial",
+    "hand_target",
+    "lead_in_pose",
+    "lead_in_step",
+    "lead_wrench",
+    "leader_pose",
+    "reference_pose",
+    "sample_subjects",
+    "trial_normals",
+    "trials_from_normals",
 ]
 
 
@@ -102,7 +115,7 @@ class Subject:
     stiffness: float = 1500.0
     damping: float = 120.0
 
-    def check(self) -> "Subject":
+    def check(self) -> Subject:
         for f in dataclasses.fields(self):
             if f.name == "name":
                 continue
@@ -118,7 +131,9 @@ class Subject:
         return self
 
 
-_FIELDS = [f.name for f in dataclasses.fields(Subject) if f.name != "name"]
+PARAMETERS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Subject) if f.name != "name")
+"""The numeric parameters of a :class:`Subject` (every field but its name), in field order."""
+_FIELDS = PARAMETERS  # the name experiments.calibrate imports
 
 SUBJECTS: dict[str, Subject] = {
     "A": Subject("A", lead_time=0.30, lead_gain=110.0, twist_gain=4.0, distinctness=1.0, amp_std=0.08,
@@ -158,11 +173,11 @@ def sample_subjects(
     if np.any(~np.isfinite(skill)) or np.any((skill < 0) | (skill > 1)):
         raise ValueError("skill must lie in [0, 1]")
     lo, hi = SUBJECTS["C"], SUBJECTS["A"]
-    jitter = np.asarray(jax.random.normal(k_var, (n, len(_FIELDS))))
+    jitter = np.asarray(jax.random.normal(k_var, (n, len(PARAMETERS))))
     out = []
     for i in range(n):
         vals = {}
-        for j, f in enumerate(_FIELDS):
+        for j, f in enumerate(PARAMETERS):
             a, b = getattr(lo, f), getattr(hi, f)
             v = a + skill[i] * (b - a)
             if f not in ("stiffness", "damping", "tempo_bpm"):
@@ -251,9 +266,8 @@ class TrialNormals(NamedTuple):
 def trial_normals(key: PRNGKeyArray, k_max: int) -> TrialNormals:
     """The random part of one trial: its key split five ways, one standard normal draw each
     (tempo, lag, then one per boundary for amplitude, direction and timing), and one per
-    boundary for the strength of the step's own (early) lead from ``fold_in(key, 5)`` (added
-    in issue 13: the five draws before it are unchanged). Traceable, so ``sim.plan_worlds``
-    draws every world in one ``jit(vmap)``."""
+    boundary for the strength of the step's own (early) lead, from ``fold_in(key, 5)``.
+    Traceable, so ``sim.plan_worlds`` draws every world in one jitted call."""
     k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
     shape = (k_max + 1,)
     return TrialNormals(
@@ -292,7 +306,7 @@ def trials_from_normals(
         ``python float * float32 array`` computes it, for the lead), broadcast over worlds.
     """
     z = TrialNormals(*(np.asarray(x) for x in z))
-    w_count, kp1 = z.amp.shape
+    _, kp1 = z.amp.shape
     k_max = kp1 - 1
     subject, sequence = np.asarray(subject), np.asarray(sequence)
 
@@ -369,12 +383,12 @@ def leader_pose(tp: TrialParams, t: Scalar) -> Float[Array, " 3"]:
     stands where it ended.
 
     The step index is clipped to the world's own last step (``n_steps - 1``), not to the
-    padded plan's: a world padded to a longer batch sequence used to take its padding entry
-    after its end, i.e. its last step once more from its end pose, a 0.3-0.45 m jump of the
-    hands ``lag`` before the end (hundreds of newtons in the tail; fixed with the closed loop,
-    whose peak force of the last step it polluted). Worlds that are not padded are unchanged
-    bit for bit."""
-    k = jnp.clip(jnp.searchsorted(tp.start_times, t, side="right") - 1, 0, jnp.minimum(tp.n_steps, tp.steps.shape[0]) - 1)
+    padded plan's: a world padded to a longer batch sequence would otherwise take its padding
+    entry after its end, i.e. its last step once more from its end pose, a 0.3-0.45 m jump of
+    the hands ``lag`` before the end (hundreds of newtons in the tail, and in the closed loop's
+    peak force of the last step)."""
+    last = jnp.minimum(tp.n_steps, tp.steps.shape[0]) - 1
+    k = jnp.clip(jnp.searchsorted(tp.start_times, t, side="right") - 1, 0, last)
     dur = jnp.maximum(tp.start_times[k + 1] - tp.start_times[k], 1e-6)
     phase = jnp.where(k < tp.n_steps, (t - tp.start_times[k]) / dur, 1.0)
     local = step_pose(tp.steps[k], jnp.clip(phase, 0.0, 1.0))

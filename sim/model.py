@@ -19,14 +19,14 @@ import sys
 import mujoco
 import numpy as np
 
-__all__ = ["ASSET", "Geometry", "geometry", "ids", "mj_model", "for_mjx", "mjx_model", "mjx"]
+__all__ = ["ASSET", "Geometry", "for_mjx", "geometry", "ids", "mj_model", "mjx", "mjx_model"]
 
 ASSET = "ms_dancer.xml"
 
 _ON_AXIS_TOL = 1e-9  # m: "on the base's x axis" / "on the yaw axis", up to float64 round-off
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def mjx():
     """``mujoco.mjx``, imported once with its optional-backend probe kept out of the user's output.
 
@@ -45,7 +45,7 @@ def mjx():
     return module
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def mj_model() -> mujoco.MjModel:
     """The native model (cached; treat as read-only)."""
     xml = importlib.resources.files("danceestim.sim").joinpath("assets", ASSET).read_text()
@@ -118,7 +118,7 @@ class Geometry:
         return cls(hold_offset=float(x), hold_height=float(hold[2]), upper_com_height=float(com[2]))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def geometry() -> Geometry:
     """The geometry of the packaged model (:func:`mj_model`), computed once."""
     return Geometry.from_model(mj_model())
@@ -141,7 +141,7 @@ def for_mjx(model: mujoco.MjModel) -> mujoco.MjModel:
     return m
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def mjx_model():
     """The packaged model on MJX (:func:`for_mjx` of :func:`mj_model`; cached)."""
     return mjx().put_model(for_mjx(mj_model()))

@@ -9,7 +9,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 # Implicit rank promotion is an error in our code (MJX's internals are traced with it allowed,
-# see sim.rollout._mjx_step). Dtype promotion stays "standard": the engine mixes Python
+# see sim.physics.mjx_step). Dtype promotion stays "standard": the engine mixes Python
 # scalars with float32/float64 arrays on purpose (weak types keep the input dtype).
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "standard")

@@ -30,7 +30,8 @@ def test_lead_forces_equal_a_direct_computation(rng):
     assert set(got["C"]) == {"CCR->CCL"}  # subject C never leads CCR->RT here: no entry
     fy = ds.forces[..., 1].astype(np.float64)
     # subject A, CCR->CCL: dance 0, boundary 140; CCR->RT: dance 1, boundary 120
-    for name, t, dances, b in (("A", "CCR->CCL", [0], [140]), ("A", "CCR->RT", [1], [120]), ("C", "CCR->CCL", [2], [160])):
+    cases = (("A", "CCR->CCL", [0], [140]), ("A", "CCR->RT", [1], [120]), ("C", "CCR->CCL", [2], [160]))
+    for name, t, dances, b in cases:
         e = got[name][t]
         inst = np.array([fy[r, bb - 2: bb].mean() for r, bb in zip(dances, b)])  # 20 ms before the boundary
         np.testing.assert_allclose(e["fy"], inst, rtol=1e-12)
@@ -52,7 +53,8 @@ def test_lead_forces_pool_trials_and_channels(rng):
     another channel (Fx) reads that channel."""
     ds = _dataset(rng)
     two = Dataset(forces=np.concatenate([ds.forces, ds.forces[:1] + 1.0]), n_samples=np.r_[ds.n_samples, 300],
-                  steps=np.concatenate([ds.steps, ds.steps[:1]]), boundaries=np.concatenate([ds.boundaries, ds.boundaries[:1]]),
+                  steps=np.concatenate([ds.steps, ds.steps[:1]]),
+                  boundaries=np.concatenate([ds.boundaries, ds.boundaries[:1]]),
                   subject=np.r_[ds.subject, 0].astype(np.int32), trial=np.r_[ds.trial, 2].astype(np.int32),
                   rate_hz=RATE, subject_names=ds.subject_names)
     got = lead_forces(two, [("CCR", "CCL")], channel=0, before=0.3, after=0.2, percentiles=(0.0, 100.0), values=True)

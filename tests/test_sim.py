@@ -1,7 +1,10 @@
-"""The MJX simulation against native MuJoCo, physics sanity, subjects and bad inputs."""
+"""The MJX simulation against native MuJoCo, physics sanity, subjects, the plan, the package's layout and bad
+inputs."""
 
+import ast
 import dataclasses
 import importlib.resources
+import pathlib
 
 import jax
 import mujoco
@@ -14,8 +17,9 @@ from danceestim import PAPER_SEQUENCES, Step
 from danceestim.data import Dataset
 from danceestim.features import extract_windows
 from danceestim.metrics import lead_forces
-from danceestim.knowledge import measure_duration, sequence_start_poses, step_pose, successors
-from danceestim.sim import controller, human, rollout
+from danceestim.knowledge import STEP_GEOMETRY, measure_duration, sequence_start_poses, step_pose, successors
+from danceestim.sim import closed_loop, controller, human, parallel, physics, rollout, simulation
+from danceestim.sim import plan as planning
 from danceestim.sim.model import ASSET, Geometry, for_mjx, geometry, ids, mj_model, mjx_model
 
 # MJX runs in float32, native MuJoCo in float64: on a ~300 N signal (the upper body's weight
@@ -34,7 +38,7 @@ SHORT = [["CCL", "NT"]]
 
 
 def test_one_mjx_step_matches_mj_step():
-    """``rollout._mjx_step`` (MJX's stages, on the rollout's model) is ``mujoco.mj_step``: qpos,
+    """``physics.mjx_step`` (MJX's stages, on the rollout's model) is ``mujoco.mj_step``: qpos,
     qvel and the F/T reading after one step from a random state, servo command and push."""
     m = mj_model()
     rng = np.random.default_rng(1)
@@ -43,7 +47,7 @@ def test_one_mjx_step_matches_mj_step():
     d.qvel[:] = rng.uniform(-0.5, 0.5, m.nv)
     d.ctrl[:] = rng.uniform(-0.3, 0.3, m.nu)  # velocity servo commands (some hit the force limit)
     d.xfrc_applied[ids(m)["upper"]] = rng.uniform(-30.0, 30.0, 6)  # N and N m on the upper body
-    after = jax.jit(rollout._mjx_step)(mjx_model(), mjx.put_data(for_mjx(m), d))
+    after = jax.jit(physics.mjx_step)(mjx_model(), mjx.put_data(for_mjx(m), d))
     mujoco.mj_step(m, d)
     assert np.abs(d.qvel).max() > 0.1 and np.abs(d.sensordata[:2]).max() > 5.0  # a non-trivial step
     for name in ("qpos", "qvel"):
@@ -156,7 +160,7 @@ def test_lead_forces_have_the_papers_magnitudes():
     lf = lead_forces(ds)
     ccl, rt = lf["C"]["CCR->CCL"], lf["C"]["CCR->RT"]
     assert ccl["n"] == rt["n"] == 12
-    for e in (ccl, rt):  # five to ten times the ~5-10 N before issue 13
+    for e in (ccl, rt):
         assert 30.0 <= e["fy_median"] <= 60.0, e["fy_range"]
         assert 20.0 <= e["fy_range"][0] and e["fy_range"][1] <= 75.0, e["fy_range"]
     assert ccl["fy_range"][0] < rt["fy_median"] < ccl["fy_range"][1]  # overlapping leads
@@ -174,7 +178,7 @@ def test_sample_subjects():
     assert len(pop) == 5
     lo, hi = sim.SUBJECTS["C"], sim.SUBJECTS["A"]
     for p, sk in zip(pop, skill):
-        for f in human._FIELDS:
+        for f in human.PARAMETERS:
             want = getattr(lo, f) + sk * (getattr(hi, f) - getattr(lo, f))
             got = getattr(p, f)
             if f in ("stiffness", "damping", "tempo_bpm"):
@@ -198,7 +202,7 @@ def test_every_dance_starts_with_a_lead_in():
     plan = sim.plan_worlds(["A"], seqs, 1, key=jax.random.key(4))
     ds = sim.simulate(["A"], seqs, 1, key=jax.random.key(4))
     assert ds.meta["lead_in"] == {"measures": 1, "steps": [int(Step.CCR), int(Step.CCL)]}
-    assert ds.meta["sim_version"] == rollout.SIM_VERSION
+    assert ds.meta["sim_version"] == sim.SIM_VERSION
     for w in range(2):
         lead_in, first = Step(int(plan.trials.lead_in[w])), Step(int(ds.steps[w, 0]))
         assert first in successors(lead_in)
@@ -220,7 +224,7 @@ def test_every_dance_starts_with_a_lead_in():
     tp = jax.tree.map(lambda x: x[0], plan.trials)
     n_blocks = ds.forces.shape[1]
     qvel = np.zeros((n_blocks * 10, 3))  # every 1 kHz physics step
-    rollout._rollout_native(tp, plan.noise_keys[0], n_blocks=n_blocks, decimate=10, qvel_out=qvel)
+    physics.rollout_native(tp, plan.noise_keys[0], n_blocks=n_blocks, decimate=10, qvel_out=qvel)
     speed = np.hypot(qvel[:, 0], qvel[:, 1])
     t0, t1 = (int(round(float(tp.start_times[k]) * 1000)) for k in (0, 1))
     assert speed[0] < 1e-3  # it starts from rest, one measure before the dance
@@ -298,7 +302,7 @@ def test_geometry_follows_the_mjcf():
     # xfrc_applied acts at the centre of mass: the hold-site force's moment about it
     np.testing.assert_allclose(w[3:], np.cross(hold - com, w[:3]) + [0.0, 0.0, tau_hands], atol=1e-9)
     # the rollout's control puts the centre of mass where MuJoCo has it
-    wrench, _ = rollout._control(np, g, hand_pose, hand_vel, pose, vel, pose, vel, np.zeros(6), k, c)
+    wrench, _ = physics.control(np, g, hand_pose, hand_vel, pose, vel, pose, vel, np.zeros(6), k, c)
     np.testing.assert_allclose(wrench, w, atol=1e-9)
 
 
@@ -311,11 +315,30 @@ def test_geometry_refuses_what_the_controller_cannot_model():
         Geometry.from_model(mujoco.MjModel.from_xml_string(no_site))
 
 
-def _old_draw_trial(key, s, steps, k_max):
-    """The per-world draw ``plan_worlds`` replaced (as of 9632b62), kept as the reference: one
-    trial at a time, with host syncs; since issue 13 with the lead-in measure (every start time
-    one measure later, the lead-in's own boundary led), the vague lead (the mean of the
-    candidates' leads) as a second part and the intent advance."""
+def _lead_tables():
+    """Per step, from the Knowledge: the direction a step starts moving in (its pose 5 % in),
+    its turn's sign, and the vague lead out of it (the mean over its candidate successors)."""
+    def start_dir(step):
+        p = np.asarray(step_pose(int(step), 0.05))[:2]
+        return p / np.linalg.norm(p) if np.linalg.norm(p) > 0 else np.array([1.0, 0.0])
+
+    init_dir = np.stack([start_dir(s) for s in Step]).astype(np.float32)
+    turn_sign = np.sign([STEP_GEOMETRY[s].turn for s in Step]).astype(np.float32)
+    cands = [[int(n) for n in successors(p)] for p in Step]
+    vague_dir = np.stack([init_dir[c].mean(0) for c in cands]).astype(np.float32)
+    vague_twist = np.array([turn_sign[c].mean() for c in cands], np.float32)
+    return init_dir, turn_sign, vague_dir, vague_twist
+
+
+def _reference_trial(key, s, steps, k_max):
+    """One trial's parameters computed on their own, one scalar draw at a time in NumPy (the
+    model of ``sim.human``'s docstring, written out a second time): the lead-in measure (every
+    start time one measure later, the lead-in's own boundary led), the step's own lead
+    (``distinctness`` of it, with its intent strength) and the vague lead (the mean of the
+    candidates' leads). ``human.draw_trial`` and ``plan_worlds`` share
+    ``human.trials_from_normals``; this pins that shared arithmetic (formulas, float64/float32
+    steps) to an independent statement of it."""
+    init_dir, turn_sign, vague_dirs, vague_twists = _lead_tables()
     n = len(steps)
     k_tempo, k_lag, k_amp, k_dir, k_jit = jax.random.split(key, 5)
     tempo = max(s.tempo_bpm + s.tempo_std * float(jax.random.normal(k_tempo)), 0.5 * s.tempo_bpm)
@@ -337,9 +360,10 @@ def _old_draw_trial(key, s, steps, k_max):
     def turned(v):
         return np.stack([c * v[:, 0] - sn * v[:, 1], sn * v[:, 0] + c * v[:, 1]], -1)
 
-    intent = np.maximum(0.0, 1.0 + s.intent_std * np.asarray(jax.random.normal(jax.random.fold_in(key, 5), (k_max + 1,))))
-    own_dir = turned(s.distinctness * human._INIT_DIR[nxt]) * intent[:, None]
-    vague_dir = turned((1 - s.distinctness) * human._VAGUE_DIR[prev])
+    intent_z = np.asarray(jax.random.normal(jax.random.fold_in(key, 5), (k_max + 1,)))
+    intent = np.maximum(0.0, 1.0 + s.intent_std * intent_z)
+    own_dir = turned(s.distinctness * init_dir[nxt]) * intent[:, None]
+    vague_dir = turned((1 - s.distinctness) * vague_dirs[prev])
     amp = np.maximum(0.0, 1.0 + s.amp_std * np.asarray(jax.random.normal(k_amp, (k_max + 1,))))
     valid_b = np.arange(k_max + 1) < n
     lead_amp = np.where(valid_b, s.lead_gain * amp, 0.0)
@@ -351,8 +375,8 @@ def _old_draw_trial(key, s, steps, k_max):
         steps=np.asarray(padded, np.int32), start_times=f32(starts), start_poses=f32(poses),
         lead_in=np.asarray(lead_in, np.int32), lead_in_pose=f32(start_pose),
         n_steps=np.asarray(n, np.int32), lag=f32(lag), lead_time=f32(s.lead_time), lead_amp=f32(lead_amp),
-        lead_dir=f32(own_dir), twist=f32(twist_amp * (s.distinctness * human._TURN_SIGN[nxt]) * intent),
-        vague_dir=f32(vague_dir), vague_twist=f32(twist_amp * ((1 - s.distinctness) * human._VAGUE_TWIST[prev])),
+        lead_dir=f32(own_dir), twist=f32(twist_amp * (s.distinctness * turn_sign[nxt]) * intent),
+        vague_dir=f32(vague_dir), vague_twist=f32(twist_amp * ((1 - s.distinctness) * vague_twists[prev])),
         intent_advance=f32(s.intent_advance), jitter=f32(jitter), stiffness=f32(s.stiffness),
         damping=f32(s.damping), sensor_noise=f32(s.sensor_noise),
     )
@@ -367,8 +391,10 @@ def _raw(key):
     ("population", [["CCL", "CCR", "CCL"], ["CCL", "NT"]], 2, jax.random.PRNGKey(5)),  # raw uint32 key
 ])
 def test_plan_is_the_per_world_draw(subjects, sequences, n_trials, key):
-    """The vectorised plan is, field by field and bit for bit, the per-world loop it replaced:
-    keys ``fold_in(subject, sequence, trial)`` split into trial and noise keys, one draw each."""
+    """The vectorised plan is, field by field and bit for bit, every world's own draw: keys
+    ``fold_in(subject, sequence, trial)`` split into trial and noise keys, world ``w`` is
+    ``human.draw_trial`` of its trial key (the per-world entry point) and both are the
+    independent per-trial computation (:func:`_reference_trial`)."""
     if subjects == "population":
         subjects = sim.sample_subjects(jax.random.key(2), 3)
     plan = sim.plan_worlds(subjects, sequences, n_trials, key=key)
@@ -378,19 +404,51 @@ def test_plan_is_the_per_world_draw(subjects, sequences, n_trials, key):
     for i, s in enumerate(plan.subjects):
         for j, seq in enumerate(seqs):
             for tr in range(n_trials):
-                k_trial, k_noise = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, i), j), tr))
-                want = _old_draw_trial(k_trial, s, seq, k_max)
+                world_key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, i), j), tr)
+                k_trial, k_noise = jax.random.split(world_key)
+                one = human.draw_trial(k_trial, s, seq, k_max)
+                want = _reference_trial(k_trial, s, seq, k_max)
                 for f in human.TrialParams._fields:
                     got = np.asarray(getattr(plan.trials, f)[w])
                     assert got.dtype == getattr(want, f).dtype, f
+                    np.testing.assert_array_equal(got, np.asarray(getattr(one, f)), err_msg=f"world {w}: {f}")
                     np.testing.assert_array_equal(got, getattr(want, f), err_msg=f"world {w}: {f}")
                 np.testing.assert_array_equal(np.asarray(_raw(plan.noise_keys[w])), np.asarray(_raw(k_noise)))
                 assert (plan.subject[w], plan.sequence[w], plan.trial[w]) == (i, j, tr)
                 w += 1
     assert plan.subject.shape == (w,) and plan.sequences == seqs
-    one = human.draw_trial(k_trial, s, seq, k_max)  # the single-world entry point draws the same
-    for f in human.TrialParams._fields:
-        np.testing.assert_array_equal(np.asarray(getattr(one, f)), getattr(want, f), err_msg=f)
+
+
+def test_rollout_is_a_facade_of_the_modules():
+    """``sim.rollout`` defines nothing: each name it exports is the object of the module of its
+    job (``SIM_VERSION``: the package's), and the package's lazy names are those objects too."""
+    homes = (planning, physics, closed_loop, parallel, simulation)
+    for name in rollout.__all__:
+        home = sim if name == "SIM_VERSION" else next(m for m in homes if name in m.__all__)
+        assert getattr(rollout, name) is getattr(home, name), name
+    for name in sim.__all__:
+        assert getattr(sim, name) is not None, name
+    assert sim.simulate is simulation.simulate and sim.plan_worlds is planning.plan_worlds
+    assert sim.WorldPlan is planning.WorldPlan and sim.SUBJECTS is human.SUBJECTS
+
+
+def test_sim_modules_say_what_they_are_and_import_the_project_at_the_top():
+    """Every module of ``sim`` opens with a docstring, and none imports the project inside a
+    function (the package's lazy names go through ``importlib`` in its ``__init__``)."""
+    folder = pathlib.Path(sim.__file__).parent
+    for path in sorted(folder.glob("*.py")):
+        tree = ast.parse(path.read_text())
+        assert ast.get_docstring(tree), path.name
+        functions = [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]
+        for fn in functions:
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom):
+                    project = node.level > 0 or (node.module or "").split(".")[0] == "danceestim"
+                elif isinstance(node, ast.Import):
+                    project = any(a.name.split(".")[0] == "danceestim" for a in node.names)
+                else:
+                    continue
+                assert not project, f"{path.name}: {fn.name} imports the project (line {node.lineno})"
 
 
 def test_importing_mjx_prints_nothing():

@@ -14,7 +14,8 @@ from danceestim.data import Dataset
 from danceestim.errors import FormatError
 from danceestim.estimator import StepEstimator
 from danceestim.knowledge import candidate_table, transition_index
-from danceestim.sim import rollout
+from danceestim.sim.closed_loop import DETECT_ARM_S
+from danceestim.sim.simulation import closed_loop_summary
 
 SEQS = list(PAPER_SEQUENCES.values())  # all 12 transitions: what the estimators train on
 SUBJECTS = ["A", "C"]
@@ -66,7 +67,7 @@ def test_closed_loop_equals_open_loop_until_the_first_error(setup):
     assert closed.decisions.shape == (4, 8) and closed.executed.shape == (4, 9) and closed.peak_force.shape == (4, 8)
     _check_consistent(opened, closed, est.predict(opened))
     np.testing.assert_array_equal(closed.boundaries, opened.boundaries)
-    s = rollout.closed_loop_summary(closed)
+    s = closed_loop_summary(closed)
     assert s["reached"] + s["never_reached"] == len(opened.transitions())
     assert s["success"] > 0 and closed.meta["closed_loop"]["on_error"] == "halt"
 
@@ -99,7 +100,7 @@ def test_halt_protocol_stop_and_mistake(setup):
     assert right.any()
     assert wrong.peak_force[right, 0].min() > 2 * closed.peak_force[right, 0].max(), (wrong.peak_force[:, 0],
                                                                                      closed.peak_force[:, 0])
-    s = rollout.closed_loop_summary(wrong)
+    s = closed_loop_summary(wrong)
     assert s["mistake"] == 4 and s["completed"] == 0 and s["never_reached"] == len(opened.transitions()) - 4
 
 
@@ -118,13 +119,13 @@ def test_recover_detects_a_forced_mistake_and_rejoins(setup):
     assert ds.meta["closed_loop"]["on_error"] == "recover"
     assert (ds.decisions[:, 0] == int(Step.RT)).all()  # the forced mistake
     delay = (ds.detected[:, 0] - ds.boundaries[:, 1]) / ds.rate_hz
-    assert (ds.detected[:, 0] >= 0).all() and (delay >= rollout.DETECT_ARM_S).all() and (delay < 1.5).all(), delay
+    assert (ds.detected[:, 0] >= 0).all() and (delay >= DETECT_ARM_S).all() and (delay < 1.5).all(), delay
     assert (ds.executed[:, 1] == int(Step.RT)).all()
     # switched in phase: the window before the next boundary is recorded while it dances the
     # leader's step, so it decides right from there on (measured: every later step, both
-    # dances; when it yielded instead, before issue 13, 3 of 6)
+    # dances)
     assert (ds.executed[:, 2:] == ds.steps[:, 2:]).all(), ds.executed
-    s = rollout.closed_loop_summary(ds)
+    s = closed_loop_summary(ds)
     assert s["detected"] == 2 and s["false_alarms"] == 0 and s["reached"] == 8 and s["never_reached"] == 0
     assert s["completed"] == 2 and s["peak_force_error"] > 1.5 * s["peak_force_correct"]
 
