@@ -34,7 +34,8 @@ from danceestim.experiments.configs import apply_overrides, default_sweep_config
 
 GRIDS = {
     "tiny": dict(kappa=(1.5, 2.0), n_last=(1, 2), n_mix=(2,), n_segments=(8,), t_effective=(0.3,)),
-    "small": dict(kappa=(1.0, 1.5, 2.0, 3.0, 10.0), n_last=(1, 2, 3, 4), n_mix=(1, 2), n_segments=(8,), t_effective=(0.3, 0.6)),
+    "small": dict(kappa=(1.0, 1.5, 2.0, 3.0, 10.0), n_last=(1, 2, 3, 4), n_mix=(1, 2), n_segments=(8,),
+                  t_effective=(0.3, 0.6)),
     "default": {},
     "large": dict(n_segments=(4, 6, 8, 10, 12), t_effective=(0.3, 0.45, 0.6)),
 }
@@ -65,15 +66,17 @@ def main(argv=None):
         wall = time.perf_counter() - t0
         compiles = summary["compiles"]
         rows.append(dict(grid=name, cells=summary["cells"], groups=summary["groups"], wall_s=wall,
-                         compiles=compiles["compiled"], compile_s=compiles["compile_s"], cells_per_s=summary["cells"] / wall,
+                         compiles=compiles["compiled"], compile_s=compiles["compile_s"],
+                         cells_per_s=summary["cells"] / wall,
                          dominant="compile" if compiles["compile_s"] > wall / 2 else "run"))
         print(rows[-1], flush=True)
     print(f"\nsimulation (train + test, {len(base.sim.subjects)} subjects, compile included): {sim_s:.1f} s "
           "(first run; cached after)")
-    print(f"{'grid':>8s} {'cells':>6s} {'T groups':>8s} {'wall s':>7s} {'compiles':>8s} {'compile s':>9s} {'cells/s':>8s} dominant")
+    print(f"{'grid':>8s} {'cells':>6s} {'T groups':>8s} {'wall s':>7s} {'compiles':>8s} {'compile s':>9s} "
+          f"{'cells/s':>8s} dominant")
     for r in rows:
-        print(f"{r['grid']:>8s} {r['cells']:6d} {r['groups']:8d} {r['wall_s']:7.1f} {r['compiles']:8d} {r['compile_s']:9.1f} "
-              f"{r['cells_per_s']:8.0f} {r['dominant']}")
+        print(f"{r['grid']:>8s} {r['cells']:6d} {r['groups']:8d} {r['wall_s']:7.1f} {r['compiles']:8d} "
+              f"{r['compile_s']:9.1f} {r['cells_per_s']:8.0f} {r['dominant']}")
     _common.write_json(args.out, dict(simulate_s=sim_s, rows=rows))
     shutil.rmtree(work, ignore_errors=True)
 

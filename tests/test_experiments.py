@@ -39,7 +39,8 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
             assert r["success"] + r["stop"] + r["mistake"] == 60
             assert r["sequences"] == 10
             assert 0 <= r["rate_method1"] <= 100 and abs(r["rate_method1"] - 100 * r["success"] / 60) < 1e-9
-    for f in ["table1.csv", "table1.md", "table2.csv", "table2.md", "config.json", "fig11_A.png", "fig11_C.png", "fig12_13_fy.png"]:
+    for f in ["table1.csv", "table1.md", "table2.csv", "table2.md", "config.json", "fig11_A.png", "fig11_C.png",
+              "fig12_13_fy.png"]:
         assert (out / f).stat().st_size > 0, f
     assert len(_rows(out / "table1.csv")) == 8
     for subj in ("A", "C"):  # Sec. V-C as a file: Fy at the boundary over the test trials
@@ -84,9 +85,9 @@ def test_bad_arguments(tmp_path, capsys):
         cli.main(["dance"])
 
 
-SWEEP = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=2", "--set", "hmm.n_iter=3",
-         "--set", "kappa=1,2", "--set", "n_last=1,2", "--set", "n_mix=1,2", "--set", "n_segments=4,5",
-         "--set", "t_effective=0.3", "--no-progress"]
+SWEEP = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=2",
+         "--set", "hmm.n_iter=3", "--set", "kappa=1,2", "--set", "n_last=1,2", "--set", "n_mix=1,2",
+         "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--no-progress"]
 
 
 @pytest.mark.slow
@@ -120,9 +121,9 @@ def test_sweep_resumes_without_loss_or_duplicates(tmp_path):
 def test_sweep_fixed_t_general_init(tmp_path):
     """N != T: T fixed at hmm.n_segments, N varied, init_left_to_right."""
     out = tmp_path / "sweep_n"
-    args = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=2", "--set", "hmm.n_iter=3",
-            "--set", "hmm.n_segments=6", "--set", "n_states=3,4", "--set", "kappa=1,2", "--set", "n_last=1,4",
-            "--set", "n_mix=1", "--set", "t_effective=0.3", "--no-progress"]
+    args = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=2",
+            "--set", "hmm.n_iter=3", "--set", "hmm.n_segments=6", "--set", "n_states=3,4", "--set", "kappa=1,2",
+            "--set", "n_last=1,4", "--set", "n_mix=1", "--set", "t_effective=0.3", "--no-progress"]
     assert cli.main(["sweep", "--out", str(out)] + args) == 0
     rows = _rows(out / "cells.csv")
     # L = 4 only exists for N = 4: (2 kappa x 1 L for N=3) + (2 kappa x 2 L for N=4)
@@ -137,9 +138,9 @@ def test_sweep_closed_loop_kappa_l(tmp_path):
     """``sweep --closed-loop``: one row per subject x kappa x L beside the offline decisions on
     the same dances; a rerun reuses every row; sharding it is refused."""
     out = tmp_path / "sweep"
-    args = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=1", "--set", "hmm.n_iter=3",
-            "--set", "kappa=1,1000", "--set", "n_last=1,2", "--set", "n_mix=1", "--set", "n_segments=4",
-            "--set", "t_effective=0.3", "--no-progress", "--closed-loop"]
+    args = ["--set", "sim.subjects=A", "--set", "sim.train_trials=3", "--set", "sim.test_trials=1",
+            "--set", "hmm.n_iter=3", "--set", "kappa=1,1000", "--set", "n_last=1,2", "--set", "n_mix=1",
+            "--set", "n_segments=4", "--set", "t_effective=0.3", "--no-progress", "--closed-loop"]
     assert cli.main(["sweep", "--out", str(out)] + args) == 0
     rows = _rows(out / "closed_loop.csv")
     assert [(r["kappa"], r["n_last"]) for r in rows] == [("1.0", "1"), ("1000.0", "1"), ("1.0", "2"), ("1000.0", "2")]

@@ -27,10 +27,10 @@ from helpers import assert_parquet_copies
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
-MINI = ["--set", "sim.subjects=A", "--set", "sim.train_trials=2", "--set", "sim.test_trials=1", "--set", "sim.chunk_size=2",
-        "--set", "hmm.n_iter=2", "--set", "kappa=1,2", "--set", "n_last=1,2", "--set", "n_mix=1",
-        "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--set", "nn.epochs=40", "--set", "nn.widths=8",
-        "--set", "nn.learning_rates=0.01", "--no-progress"]
+MINI = ["--set", "sim.subjects=A", "--set", "sim.train_trials=2", "--set", "sim.test_trials=1",
+        "--set", "sim.chunk_size=2", "--set", "hmm.n_iter=2", "--set", "kappa=1,2", "--set", "n_last=1,2",
+        "--set", "n_mix=1", "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--set", "nn.epochs=40",
+        "--set", "nn.widths=8", "--set", "nn.learning_rates=0.01", "--no-progress"]
 TIMEOUT = 600
 # The tests of the module-scoped reference run go to one pytest-xdist worker (``--dist
 # loadgroup``, pyproject), which then runs it once, not once per worker (~70 s each).
@@ -238,7 +238,8 @@ def test_changed_grid_keeps_shared_cells(env, reference, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cells"] == summary["cells_done"] == 4 and summary["cells_reused"] == 2
     rows = list(csv.DictReader((out / "cells.csv").read_text().splitlines()))
-    assert {(r["kappa"], r["n_last"], r["n_segments"]) for r in rows} == {(k, l_, "4") for k in ("1.0", "3.0") for l_ in "12"}
+    assert ({(r["kappa"], r["n_last"], r["n_segments"]) for r in rows}
+            == {(k, l_, "4") for k in ("1.0", "3.0") for l_ in "12"})
     shared = {line for line in _lines(reference / "cells.csv") if line.startswith("A,1.0,") and ",4,4,0.3," in line}
     assert len(shared) == 2 and shared <= set(_lines(out / "cells.csv"))  # kept as they were
     nn = list(csv.DictReader((out / "nn_tradeoff.csv").read_text().splitlines()))
@@ -252,8 +253,9 @@ def test_changed_grid_keeps_shared_cells(env, reference, tmp_path):
     copied.mkdir()
     for name in ("train.npz", "test.npz"):
         shutil.copy(reference / name, copied / name)
-    cfg = configs.apply_overrides(configs.default_sweep_config(), [grid[i + 1] for i, a in enumerate(grid) if a == "--set"])
-    arts = sweep._prepare(cfg, copied, str(copied), fresh=False)
+    cfg = configs.apply_overrides(configs.default_sweep_config(),
+                                  [grid[i + 1] for i, a in enumerate(grid) if a == "--set"])
+    arts = sweep.prepare(cfg, copied, str(copied), fresh=False)
     ds = runs.cached_dataset(copied, arts["train.npz"], lambda: pytest.fail("simulated again"))
     assert ds.meta["fingerprint"] == runs.dataset_fingerprint(reference / "train.npz")
 
@@ -394,7 +396,7 @@ def test_lock_stale_foreign_and_garbled(tmp_path):
         assert json.loads(path.read_text())["token"] != "x"
     assert not path.exists()
     # a live pid that now belongs to a younger process (pid reuse) is stale too
-    stat = runs._proc_stat(os.getpid())
+    stat = runs.proc_stat(os.getpid())
     if stat is not None:
         path.write_text(json.dumps({"pid": os.getpid(), "host": host, "start": stat[1] - 1, "token": "x"}))
         with runs.RunLock(tmp_path):
@@ -427,7 +429,8 @@ def test_exception_releases_lock(tmp_path):
     (["sweep", "--set", "sim.test_trials=0"], "sim.test_trials must be >= 1, got 0"),
     (["paper", "--set", "sim.test_trials=0"], "sim.test_trials must be >= 1, got 0"),
     (["sweep", "--set", "kappa=0.5,2"], "kappa must be >= 1, got 0.5"),
-    (["sweep", "--set", "sim.train_trials=2", "--set", "n_mix=1,3"], "sim.train_trials = 2 is fewer than the largest n_mix = 3"),
+    (["sweep", "--set", "sim.train_trials=2", "--set", "n_mix=1,3"],
+     "sim.train_trials = 2 is fewer than the largest n_mix = 3"),
     (["paper", "--set", "sim.train_trials=1", "--set", "hmm.n_mix=1"], "the NN baseline needs at least 2"),
     (["sweep", "--set", "n_last=0"], "n_last must be >= 1, got 0"),
     (["sweep", "--set", "n_last=1,11"], "n_last = 11 is larger than every N in the grid (the largest is 10)"),
@@ -470,7 +473,8 @@ def test_combination_of_several_overrides_is_valid():
     assert cfg.n_states == (3, 4) and cfg.hmm.n_states is None
 
 
-def test_run_functions_validate_first(tmp_path, user_errors):  # wrong types on purpose: our own checks, not the type checker
+def test_run_functions_validate_first(tmp_path, user_errors):
+    # wrong types on purpose: our own checks, not the type checker
     bad = dataclasses.replace(configs.default_sweep_config(), n_mix=("2",))
     with pytest.raises(ValueError, match=r"n_mix must be an integer, got str '2'"):
         sweep.run_sweep(bad, tmp_path / "s", progress=False)
@@ -515,7 +519,8 @@ def test_paper_folder_refuses_other_config_and_fresh_clears_it(tmp_path, capsys,
     assert _snapshot(out) == before
     # the same config resumes (runs again); --fresh with another one starts over
     seen = []
-    monkeypatch.setattr(paper, "_run", lambda c, folder, a, progress: seen.append(sorted(p.name for p in folder.iterdir())) or {})
+    monkeypatch.setattr(paper, "_run",
+                        lambda c, folder, a, progress: seen.append(sorted(p.name for p in folder.iterdir())) or {})
     monkeypatch.setattr(paper, "print_summary", lambda res: None)
     assert cli.main(["paper", "--out", str(out), "--seed", "3", "--no-progress"]) == 0
     assert "results.json" in seen[-1]

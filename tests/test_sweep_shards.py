@@ -1,7 +1,7 @@
 """Sharded sweeps (``danceestim sweep --shard I/N``) and their merge (``--merge``).
 
 The quick tests check the shard spec, the assignment of the work and every refusal of the
-merge on shard folders made without any computation (``sweep._prepare`` records them as a
+merge on shard folders made without any computation (``sweep.prepare`` records them as a
 shard run does; their rows are made up but carry the right fingerprints and digests): shards
 missing, overlapping, disagreeing, incomplete, edited, without digests or still being written,
 and an output that is a shard's folder. The end-to-end test
@@ -18,10 +18,10 @@ import pytest
 from danceestim import files
 from danceestim.experiments import cli, configs, runs, sweep
 
-TINY = ["--set", "sim.subjects=A,C", "--set", "sim.train_trials=2", "--set", "sim.test_trials=1", "--set", "sim.chunk_size=2",
-        "--set", "hmm.n_iter=2", "--set", "kappa=1,2", "--set", "n_last=1,2", "--set", "n_mix=1,2",
-        "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--set", "nn.epochs=40", "--set", "nn.widths=8",
-        "--set", "nn.learning_rates=0.01", "--no-progress"]
+TINY = ["--set", "sim.subjects=A,C", "--set", "sim.train_trials=2", "--set", "sim.test_trials=1",
+        "--set", "sim.chunk_size=2", "--set", "hmm.n_iter=2", "--set", "kappa=1,2", "--set", "n_last=1,2",
+        "--set", "n_mix=1,2", "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--set", "nn.epochs=40",
+        "--set", "nn.widths=8", "--set", "nn.learning_rates=0.01", "--no-progress"]
 
 
 def _rows(path):
@@ -30,7 +30,8 @@ def _rows(path):
 
 
 def _config(args=TINY):
-    return configs.apply_overrides(configs.default_sweep_config(), [args[i + 1] for i, a in enumerate(args) if a == "--set"])
+    return configs.apply_overrides(configs.default_sweep_config(),
+                                   [args[i + 1] for i, a in enumerate(args) if a == "--set"])
 
 
 def _error_line(capsys) -> str:
@@ -47,7 +48,8 @@ def _error_line(capsys) -> str:
     ("a/b", "bad --shard 'a/b': expected I/N"),
     ("2", "bad --shard '2': expected I/N"),
     ("1/0", "bad --shard '1/0': the number of shards N must be at least 1"),
-    ("1/5", "--shard 1/5: this sweep has only 4 units of work to share (2 groups (T, N), 2 NN trade-offs), fewer than 5"),
+    ("1/5", ("--shard 1/5: this sweep has only 4 units of work to share (2 groups (T, N), 2 NN trade-offs), "
+             "fewer than 5")),
 ])
 def test_bad_shard_spec(tmp_path, capsys, spec, message):
     out = tmp_path / "s"
@@ -92,7 +94,7 @@ def _fake_shard(root, cfg, shard, *, fingerprint_of=None):
     shard's fingerprints) with made-up numbers; no dances."""
     folder = root / shard.folder_name
     folder.mkdir(parents=True)
-    arts = sweep._prepare(cfg, folder, str(folder), False, shard=shard)
+    arts = sweep.prepare(cfg, folder, str(folder), False, shard=shard)
     fp_arts = arts if fingerprint_of is None else sweep.artefacts(cfg, fingerprint_of)
     share = sweep.share_of(cfg, shard)
     counts = dict(success=2, stop=1, mistake=1, transitions=4, sequences=1, successful_sequences=0, rate_method1=50.0,
@@ -132,9 +134,9 @@ def test_merge_of_made_up_shards(tmp_path, capsys, fake):
     assert _merge(capsys, out, *folders) is None
     rows = _rows(out / "cells.csv")
     order = sweep.cell_order(cfg)
-    assert [order[sweep._cell_key(r)] for r in rows] == list(range(len(order)))  # every cell, in the unsharded order
+    assert [order[sweep.cell_key(r)] for r in rows] == list(range(len(order)))  # every cell, in the unsharded order
     fp = sweep.artefacts(cfg)["cells.csv"].fingerprint
-    assert all(r["fingerprint"] == runs.row_fingerprint(fp, sweep._cell_key(r)) for r in rows)  # unsharded fingerprints
+    assert all(r["fingerprint"] == runs.row_fingerprint(fp, sweep.cell_key(r)) for r in rows)  # unsharded fingerprints
     assert [(r["subject"], r["kappa"]) for r in _rows(out / "nn_tradeoff.csv")] == [
         ("A", "1.0"), ("A", "2.0"), ("C", "1.0"), ("C", "2.0")]
     record = json.loads((out / "run.json").read_text())
@@ -157,7 +159,8 @@ def test_merge_refuses_missing_overlapping_disagreeing_or_incomplete_shards(tmp_
     out = tmp_path / "merged"
     # work units: groups (4, 4), (5, 5), NN of A, NN of C -> shard 1: (4, 4) + C, shard 2: (5, 5), shard 3: A
     assert "shard 2/3 missing (1 of 3 shards: 16 of 32 cells): pass every shard's folder" in _merge(capsys, out, s1, s3)
-    assert "shards 1/3, 3/3 missing (2 of 3 shards: 16 of 32 cells, the NN trade-off of C, A)" in _merge(capsys, out, s2)
+    assert ("shards 1/3, 3/3 missing (2 of 3 shards: 16 of 32 cells, the NN trade-off of C, A)"
+            in _merge(capsys, out, s2))
     copy = shutil.copytree(s2, tmp_path / "copy")
     assert f"the shards overlap: shard 2/3 is given twice ({s2} and {copy})" in _merge(capsys, out, s1, s2, copy, s3)
     assert "the shards overlap" in _merge(capsys, out, s1, s2, s3, s1)
@@ -167,16 +170,18 @@ def test_merge_refuses_missing_overlapping_disagreeing_or_incomplete_shards(tmp_
     two = _fake_shard(tmp_path / "two", cfg, sweep.Shard(2, 2))
     assert "the shards disagree on the number of shards" in _merge(capsys, out, s1, two, s3)
     wrong = _fake_shard(tmp_path / "wrong", cfg, sweep.Shard(2, 3), fingerprint_of=sweep.Shard(1, 3))
-    assert f"{wrong} (shard 2/3): cells.csv has rows without this shard's fingerprint" in _merge(capsys, out, s1, wrong, s3)
+    assert (f"{wrong} (shard 2/3): cells.csv has rows without this shard's fingerprint"
+            in _merge(capsys, out, s1, wrong, s3))
     lines = (s1 / "cells.csv").read_text().splitlines(keepends=True)
     (s1 / "cells.csv").write_text("".join(lines[:-1]))  # one cell lost
-    assert f"{s1} (shard 1/3) is incomplete: 1 of its 16 cells missing from cells.csv" in _merge(capsys, out, s1, s2, s3)
+    assert (f"{s1} (shard 1/3) is incomplete: 1 of its 16 cells missing from cells.csv"
+            in _merge(capsys, out, s1, s2, s3))
     (s1 / "cells.csv").write_text("".join(lines + lines[-1:]))  # one cell twice
     assert "holds cell ('C', 2.0, 2, 2, 4, 4, 0.3) twice" in _merge(capsys, out, s1, s2, s3)
     (s1 / "cells.csv").write_text("".join(lines))
     stray = dict(_rows(s1 / "cells.csv")[0], n_states=5, n_segments=5)  # a cell of shard 2, with shard 1's fingerprint
     stray["fingerprint"] = runs.row_fingerprint(sweep.artefacts(cfg, sweep.Shard(1, 3))["cells.csv"].fingerprint,
-                                                sweep._cell_key(stray))
+                                                sweep.cell_key(stray))
     files.write_csv(s1 / "cells.csv", _rows(s1 / "cells.csv") + sweep.sealed([stray], sweep.CELL_FIELDS),
                     sweep.CELL_FIELDS)
     assert "cells.csv holds cell ('A', 1.0, 1, 1, 5, 5, 0.3) outside the shard's share: the shards overlap" in _merge(
@@ -186,7 +191,7 @@ def test_merge_refuses_missing_overlapping_disagreeing_or_incomplete_shards(tmp_
     assert f"{s3} (shard 3/3) is incomplete: 2 of its 2 NN trade-off rows missing" in _merge(capsys, out, s1, s2, s3)
     unsharded = tmp_path / "unsharded"
     unsharded.mkdir()
-    sweep._prepare(cfg, unsharded, str(unsharded), False)
+    sweep.prepare(cfg, unsharded, str(unsharded), False)
     assert f"{unsharded} holds an unsharded sweep, not a shard" in _merge(capsys, out, s1, unsharded, s3)
     assert cli.main(["sweep", "--merge", str(s1), str(s2), str(s3), "--out", str(s1), "--no-progress"]) == 2
     assert f"--out {s1} is the folder of {s1} (shard 1/3): merge into another folder" in _error_line(capsys)
@@ -207,7 +212,7 @@ def test_merge_refuses_an_edited_row_naming_the_shard_and_the_row(tmp_path, caps
     out = tmp_path / "merged"
     original = {f: (f / n).read_bytes() for f in (s1, s2, s3) for n in ("cells.csv",)}
     row = _edit(s2 / "cells.csv", 7, "success", "3")  # one count of one cell, its fingerprint still right
-    key = sweep._cell_key(row)
+    key = sweep.cell_key(row)
     assert (f"{s2} (shard 2/3): cells.csv line 7 (cell {key}) was changed after the shard wrote it (its values do "
             f"not match its digest): rerun that shard with --fresh") in _merge(capsys, out, s1, s2, s3)
     (s2 / "cells.csv").write_bytes(original[s2])
@@ -230,7 +235,7 @@ def _lock(folder, **info):
     import os
     import socket
 
-    held = {"pid": os.getpid(), "host": socket.gethostname(), "start": runs._proc_stat(os.getpid())[1],
+    held = {"pid": os.getpid(), "host": socket.gethostname(), "start": runs.proc_stat(os.getpid())[1],
             "token": "t", "since": "2024-01-01T00:00:00", **info}
     (folder / runs.LOCK_NAME).write_text(json.dumps(held))
 
@@ -265,16 +270,16 @@ def test_resume_refuses_an_edited_cell(tmp_path, capsys):
     cfg = _config()
     folder = tmp_path / "sweep"
     folder.mkdir()
-    arts = sweep._prepare(cfg, folder, str(folder), False)
+    arts = sweep.prepare(cfg, folder, str(folder), False)
     fp = arts["cells.csv"].fingerprint
     counts = dict(success=2, stop=1, mistake=1, transitions=4, sequences=1, successful_sequences=0, rate_method1=50.0,
                   rate_method2=0.0)
     cells = [{**dict(zip(sweep.KEY_FIELDS, k), **counts), "fingerprint": runs.row_fingerprint(fp, k)}
              for k in sweep.grid_keys(cfg)[:3]]
     files.write_csv(folder / "cells.csv", sweep.sealed(cells, sweep.CELL_FIELDS), sweep.CELL_FIELDS)
-    assert sweep._rows_verify(folder / "cells.csv", sweep.CELL_FIELDS, fp, sweep._cell_key)
+    assert sweep.rows_verify(folder / "cells.csv", sweep.CELL_FIELDS, fp, sweep.cell_key)
     _edit(folder / "cells.csv", 3, "rate_method1", "75.0")
-    assert not sweep._rows_verify(folder / "cells.csv", sweep.CELL_FIELDS, fp, sweep._cell_key)
+    assert not sweep.rows_verify(folder / "cells.csv", sweep.CELL_FIELDS, fp, sweep.cell_key)
     before = (folder / "cells.csv").read_bytes()
     assert cli.main(["sweep", "--out", str(folder)] + TINY) == 2
     assert "holds results of another run or an older version (cells.csv" in _error_line(capsys)
