@@ -61,9 +61,9 @@ def __dir__() -> list[str]:
 
 
 # Every saved result carries this version (experiments.runs), so a rerun never mixes results of
-# another engine. Bump it when the numbers change, even by round-off. 0.1.1: the fit runs as
-# one shard_map program (80 of the default sweep's 2,160 cells moved by 1-2 decisions).
-__version__ = "0.1.1"
+# another engine or another file format. Bump it when the numbers or a file format change, even
+# by round-off.
+__version__ = "0.1.2"
 
 __all__ = [
     "hmm",
