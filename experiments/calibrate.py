@@ -1,5 +1,5 @@
-"""Calibrate the simulated novice C against the paper's evidence (issue 13), with the simulator
-and the estimators in the loop.
+"""Calibrate the simulated novice C against the paper's evidence, with the simulator and the
+estimators in the loop.
 
 Targets (paper Sec. V): C's instantaneous Fy at the boundary, CCR->CCL 40-60 N and CCR->RT
 30-50 N (read as the 5th-95th percentiles over the test trials, as ``danceestim paper`` writes
@@ -48,12 +48,16 @@ finished stage, other settings are refused unless ``fresh``), ``calibration.json
 parameters, the residuals, the checks, a ``sim.Subject`` literal to paste into
 ``sim/human.py``), ``residuals.csv`` and ``calibration.md``.
 
-Run: ``python -m danceestim.experiments.calibrate [--out results/calibration]``.
+Run: ``danceestim calibrate`` or ``python -m danceestim.experiments.calibrate [--out
+results/calibration]``; ``--set``, ``--show-config`` and ``--list-keys`` as for every command
+(the settings: :class:`experiments.calibrate_config.CalibrationConfig`).
+
+Imports: NumPy, ``danceestim.files`` and ``experiments.calibrate_config``; JAX, the simulator,
+the estimators and the other experiment modules inside the functions that run them.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -66,9 +70,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from danceestim import files
+from danceestim.experiments.calibrate_config import SIGMA_MAX, CalibrationConfig
 
-__all__ = ["PAPER_TARGETS", "SCALES", "SPACE", "CalibrationConfig", "CalibrationError", "run_calibration",
-           "evaluate_candidates", "score", "main"]
+__all__ = ["PAPER_TARGETS", "SCALES", "SPACE", "SIGMA_MAX", "CalibrationConfig", "CalibrationError",
+           "run_calibration", "evaluate_candidates", "score", "command", "main"]
 
 PAPER_TARGETS = {
     "fy_ccl_p5": 40.0, "fy_ccl_p95": 60.0, "fy_rt_p5": 30.0, "fy_rt_p95": 50.0,
@@ -84,8 +89,8 @@ SCALES = {"fy_ccl_p5": 3.0, "fy_ccl_p95": 3.0, "fy_rt_p5": 3.0, "fy_rt_p95": 3.0
 paper's trial counts (a 50 % rate has a sampling error of ~9 points in one run), method 1 180
 transitions (~2.3 points at 89 %), the Fy percentiles 15-30 test values each (~3 N); the
 finals average ``final_seeds x final_replicates`` runs, so these are tolerances of the expected
-run rather than of one run. The Fy targets weigh about as much as the rates (issue 13: the
-previous 4 N let the search trade a 1.7 times too wide range for a point of rate)."""
+run rather than of one run. The Fy targets weigh about as much as the rates (a looser Fy
+tolerance lets the search trade a much too wide range for a point of rate)."""
 
 SPACE: tuple[tuple[str, float, float], ...] = (
     ("lead_gain", 100.0, 260.0),  # N: rigid-equivalent push k * d (the hands 7-17 cm ahead at k = 1500 N/m)
@@ -98,88 +103,21 @@ SPACE: tuple[tuple[str, float, float], ...] = (
     ("jitter_std", 0.02, 0.08),  # s: timing error per boundary (at least the experienced A's)
     ("lead_time", 0.15, 0.40),  # s: how long the lead builds up
     ("lag_std", 0.02, 0.08),  # s: per-trial lag of the hands behind the music (at least A's)
-    ("tempo_std", 1.0, 4.0),  # bpm: per-trial tempo variation (A's 1 .. the previous C's 4)
+    ("tempo_std", 1.0, 4.0),  # bpm: per-trial tempo variation (A's 1 .. 4)
 )
-"""The searched parameters of subject C with their bounds: physical ranges, narrowed to where
-the previous, wider search (issue 13, first calibration) and its checks found the targets; a
-novice's timing (``jitter_std``, ``lag_std``) no better than the experienced A's (0.02 s),
-where the first search, unbounded, had settled on almost none."""
+"""The searched parameters of subject C with their bounds: physical ranges, narrowed to the
+region where a wider search of them found the targets; a novice's timing (``jitter_std``,
+``lag_std``) no better than the experienced A's (0.02 s)."""
 
-STATE_VERSION = 3  # 2: the paper run's protocol with replicates, the median gap target, SPACE with tempo_std;
-# 3: the NN committee (NNConfig.folds) in every evaluation, the incumbent among the finalists
+STATE_VERSION = 3
+"""The version of ``state.json`` (and ``calibration.json``): a folder holding another version's
+state is refused like one of other settings."""
 SMOOTH_K = 5  # candidates whose metrics are averaged to rank one (itself and its nearest neighbours)
 SMOOTH_RADIUS = 0.15  # ... within this distance in the unit cube (the coarse round's points are farther apart)
 LITERAL_DIGITS = 4  # decimals of the calibrated parameters (the sim.Subject literal and the report's C)
 PARENT_DIST = 0.1  # refinement parents are at least this far apart in the unit cube (several basins)
-SIGMA_MAX = 0.5
-"""Largest refinement perturbation (unit cube): a wider one is no longer a search around the
-parents (half its points would leave the cube on some axis and pile up on its faces when
-clipped), which the coarse Latin-hypercube round does better."""
-
-
 class CalibrationError(ValueError):
     """The output folder cannot take this calibration (another one's state, unreadable state)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class CalibrationConfig:
-    """Settings of a calibration run (the defaults are the recorded run's)."""
-
-    seed: int = 0  # calibration keys
-    report_seed: int = 1  # the report's paper-protocol run (not the paper run's seed 0 ...)
-    coarse: int = 110  # candidates of the Latin-hypercube round
-    refine: tuple[int, ...] = (45, 45, 45)  # candidates of each refinement round
-    refine_sigma: tuple[float, ...] = (0.08, 0.05, 0.03)  # their perturbation (unit cube), per round
-    parents: int = 8  # the best candidates (smoothed score) refinement perturbs
-    loop_train_trials: int = 15  # V in the loop (the paper's)
-    loop_test_trials: int = 15  # test trials per sequence in the loop (the paper's)
-    loop_replicates: int = 1  # paper runs per candidate in the loop (the smoothing averages neighbours)
-    final: int = 8  # the best candidates re-evaluated at the paper's counts
-    final_seeds: int = 2  # on this many fresh calibration keys
-    final_replicates: int = 4  # paper runs per finalist and key
-    train_trials: int = 15  # the paper's counts (final re-evaluation and report)
-    test_trials: int = 15
-    chunk_size: int = 256
-
-    def validate(self) -> "CalibrationConfig":
-        """Every setting's type and range, and the combinations the search needs, before any work:
-        a refinement round per sigma, sigma in (0, :data:`SIGMA_MAX`], no more parents than
-        candidates of the coarse round (the first refinement's parents are drawn from them), no
-        more finalists than candidates of the whole loop (they are the loop's best)."""
-        from danceestim.experiments.configs import check_seed
-        from danceestim.validation import check_int, check_real
-
-        check_seed("seed", self.seed)
-        check_seed("report_seed", self.report_seed)
-        if self.report_seed == self.seed:
-            raise ValueError("report_seed must differ from seed: the report is made on other dances than the fit")
-        check_int("coarse", self.coarse, lo=1)
-        if len(self.refine) != len(self.refine_sigma):
-            raise ValueError(f"refine and refine_sigma need one entry per round, got {self.refine} and {self.refine_sigma}")
-        for n in self.refine:
-            check_int("refine", n, lo=1)
-        for s in self.refine_sigma:
-            if check_real("refine_sigma", s, lo=0.0, lo_open=True) > SIGMA_MAX:
-                raise ValueError(f"refine_sigma = {s:g} is wider than {SIGMA_MAX:g} (the unit cube's half width): a "
-                                 f"refinement perturbs the best candidates locally; search widely with --coarse")
-        check_int("parents", self.parents, lo=1)
-        if self.refine and self.parents > self.coarse:
-            raise ValueError(f"parents = {self.parents} is more than the coarse round's {self.coarse} candidates, "
-                             f"which the first refinement round's parents are chosen from")
-        for name in ("loop_train_trials", "train_trials"):
-            check_int(name, getattr(self, name), lo=2)  # V >= M = 2 and the NN's validation folds
-        check_int("loop_test_trials", self.loop_test_trials, lo=1)
-        check_int("test_trials", self.test_trials, lo=1)
-        check_int("final", self.final, lo=1)
-        loop = self.coarse + sum(self.refine)
-        if self.final > loop:
-            raise ValueError(f"final = {self.final} is more than the loop's {loop} candidates (coarse + refine), "
-                             f"which the finalists are chosen from")
-        check_int("final_seeds", self.final_seeds, lo=1)
-        check_int("loop_replicates", self.loop_replicates, lo=1)
-        check_int("final_replicates", self.final_replicates, lo=1)
-        check_int("chunk_size", self.chunk_size, lo=1)
-        return self
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -236,7 +174,6 @@ def evaluate_candidates(subjects, key, *, train_trials: int, test_trials: int, c
     from danceestim.experiments.configs import PaperConfig
     from danceestim.experiments.paper import fit_subject_nn, split_keys
     from danceestim.metrics import lead_forces, summarize
-
     from danceestim.validation import check_int
 
     replicates = check_int("replicates", replicates, lo=1)
@@ -349,7 +286,8 @@ def _quadratic_features(u: np.ndarray, center: np.ndarray) -> np.ndarray:
 
 
 def _surrogate_points(rows: list[dict], n: int, rng: np.random.Generator, *, pool: int = 20000,
-                      ridge: float = 1e-2, spread: float = 0.02, min_dist: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+                      ridge: float = 1e-2, spread: float = 0.02,
+                      min_dist: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
     """The ``n`` points the response surface predicts best: per target metric a quadratic
     ridge regression on the unit-cube parameters of ``rows`` (the refinement rounds: a local
     region), minimised over ``pool`` points drawn around them (``spread`` in the unit cube; at
@@ -409,7 +347,8 @@ def _load_state(out: pathlib.Path, cfg: CalibrationConfig, fresh: bool) -> dict:
             raise CalibrationError(f"{path}: unreadable calibration state ({exc}); use fresh=True (--fresh) to start "
                                    "over") from None
         if state.get("version") != STATE_VERSION or state.get("config") != json.loads(json.dumps(want["config"])):
-            raise CalibrationError(f"{out} holds a calibration with other settings; use fresh=True (--fresh) or another folder")
+            raise CalibrationError(f"{out} holds a calibration with other settings; use fresh=True (--fresh) or "
+                                   "another folder")
         return state
     return {**want, "done": [], "rows": [], "features_md5": _features_md5()}
 
@@ -468,7 +407,8 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
         _save(out, state)
         best = _ranked(state["rows"])[0]
         _say(progress, f"calibrate: {tag} done in {state['timings_s'][tag]:.0f} s; best so far: smoothed score "
-                       f"{best['smoothed_score']:.2f}, own {best['score']:.2f} (round {best['round']} #{best['index']})")
+                       f"{best['smoothed_score']:.2f}, own {best['score']:.2f} "
+                       f"(round {best['round']} #{best['index']})")
 
     if "final" not in state["done"]:
         t0 = time.perf_counter()
@@ -483,7 +423,8 @@ def run_calibration(out="results/calibration", config: CalibrationConfig | None 
         params = _to_params(np.asarray(sur).reshape(-1, len(SPACE))) + [{n: row[n] for n, _, _ in SPACE} for row in top]
         params.append({n: float(getattr(base, n)) for n, _, _ in SPACE})  # the incumbent (see the module docstring)
         state["surrogate_predicted"] = [float(x) for x in sur_scores]
-        _say(progress, f"calibrate: final: the best {len(params) - 1} and the incumbent, {cfg.final_replicates} paper run(s) each on "
+        _say(progress, f"calibrate: final: the best {len(params) - 1} and the incumbent, {cfg.final_replicates} "
+                       f"paper run(s) each on "
                        f"{cfg.final_seeds} fresh key(s)")
         per_seed = []
         for j in range(cfg.final_seeds):
@@ -571,20 +512,22 @@ def _markdown(res: dict) -> str:
              f"{res['candidates']} candidates in the loop (calibration seed {res['config']['seed']}, each one paper "
              f"run per replicate: {res['config']['loop_replicates']}), the best {len(res['finalists']) - 1} re-run "
              f"{res['chosen']['runs']} times each on fresh calibration keys (with them the incumbent C, the one the "
-             f"search started from{': it won' if res['chosen'].get('incumbent') else ''}); report on seed {res['report_seed']} "
+             f"search started from{': it won' if res['chosen'].get('incumbent') else ''}); report on seed "
+             f"{res['report_seed']} "
              f"(exactly `danceestim paper --seed {res['report_seed']}`'s dances). features.py md5 "
              f"{res['features_md5']}.", "",
              "## Subject C: paper vs simulated", "",
              f"expected: the chosen C's mean over its {res['chosen']['runs']} final runs (sd: of one run); simulated: "
              f"the report seed's single run; residual: simulated - paper.", "",
-             format_table([{k: (round(v, 2) if isinstance(v, float) else v) for k, v in r.items()} for r in res["residuals"]],
+             format_table([{k: (round(v, 2) if isinstance(v, float) else v) for k, v in r.items()}
+                           for r in res["residuals"]],
                           ["target", "paper", "expected", "expected_sd", "simulated", "residual", "scale"]),
              "", f"Score (sum of squared scaled residuals): expected {res['chosen']['score']:.2f}, report seed "
              f"{res['report_score']:.2f}", "",
              "## Subjects A and B (checked, not fitted)", ""]
     rows = [{"subject": n, **{k: (round(v, 2) if isinstance(v, float) else v) for k, v in c.items()
                               if not isinstance(v, list)},
-             "fy_ccl": "%.1f..%.1f" % tuple(c["fy_ccl"]), "fy_rt": "%.1f..%.1f" % tuple(c["fy_rt"])}
+             "fy_ccl": "{:.1f}..{:.1f}".format(*c["fy_ccl"]), "fy_rt": "{:.1f}..{:.1f}".format(*c["fy_rt"])}
             for n, c in res["checks"].items()]
     lines.append(format_table(rows, list(rows[0])))
     lines += ["", "## Calibrated C", "", "```python", res["subject_literal"], "```", ""]
@@ -592,52 +535,6 @@ def _markdown(res: dict) -> str:
 
 
 # ----------------------------------------------------------------------------- command line
-
-
-_EPILOG = """\
-examples:
-  danceestim calibrate                          the recorded calibration (~12 min on 2 cores), results/calibration/
-  danceestim calibrate --out /tmp/cal           elsewhere; rerun the same command to resume after an interrupt
-  danceestim calibrate --coarse 8 --refine 4 --refine-sigma 0.1 --final 2 --final-seeds 1 --final-replicates 2
-                                                a small search (minutes)
-  danceestim calibrate --fresh                  start over in a folder holding another calibration
-
-Prints the residual table (C: paper vs simulated on --report-seed) and the calibrated
-sim.Subject literal (calibration.json "subject_literal"): paste it into sim/human.py's
-SUBJECTS to make it the default C.
-"""
-
-
-def _parser() -> argparse.ArgumentParser:
-    d = CalibrationConfig()
-    ap = argparse.ArgumentParser(prog="danceestim calibrate", description="Calibrate the simulated novice C "
-                                 "(simulator and estimators in the loop) against the paper's Fy ranges and rates.",
-                                 epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="results/calibration", help="output folder (default: %(default)s)")
-    ap.add_argument("--seed", type=int, default=d.seed, help="calibration seed (default: %(default)s)")
-    ap.add_argument("--report-seed", type=int, default=d.report_seed, help="seed of the report (default: %(default)s)")
-    ap.add_argument("--coarse", type=int, default=d.coarse, help="Latin-hypercube candidates (default: %(default)s)")
-    ap.add_argument("--refine", type=int, nargs="*", default=list(d.refine),
-                    help="candidates per refinement round (default: %(default)s)")
-    ap.add_argument("--refine-sigma", type=float, nargs="*", default=list(d.refine_sigma),
-                    help="their perturbation in the unit cube, per round (default: %(default)s)")
-    ap.add_argument("--parents", type=int, default=d.parents, help="best candidates refined (default: %(default)s)")
-    ap.add_argument("--loop-test-trials", type=int, default=d.loop_test_trials,
-                    help="test trials per sequence in the loop (default: %(default)s)")
-    ap.add_argument("--loop-train-trials", type=int, default=d.loop_train_trials,
-                    help="training trials per sequence in the loop (default: %(default)s)")
-    ap.add_argument("--loop-replicates", type=int, default=d.loop_replicates,
-                    help="paper runs per candidate in the loop (default: %(default)s)")
-    ap.add_argument("--final", type=int, default=d.final, help="finalists (default: %(default)s)")
-    ap.add_argument("--final-seeds", type=int, default=d.final_seeds, help="keys per finalist (default: %(default)s)")
-    ap.add_argument("--final-replicates", type=int, default=d.final_replicates,
-                    help="paper runs per finalist and key (default: %(default)s)")
-    ap.add_argument("--train-trials", type=int, default=d.train_trials, help="paper's training trials (default: %(default)s)")
-    ap.add_argument("--test-trials", type=int, default=d.test_trials, help="paper's test trials (default: %(default)s)")
-    ap.add_argument("--chunk-size", type=int, default=d.chunk_size, help="worlds per compiled call (default: %(default)s)")
-    ap.add_argument("--fresh", action="store_true", help="start over in --out")
-    ap.add_argument("--quiet", action="store_true", help="no progress output")
-    return ap
 
 
 def _error(msg) -> None:
@@ -655,22 +552,28 @@ def _check_out(out) -> None:
     runs.check_writable(path)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``danceestim calibrate`` / ``python -m danceestim.experiments.calibrate``: exit status 0;
-    2 with one line on stderr for bad settings (checked before any work), an ``--out`` that is
-    a file or cannot be written, or a folder holding another calibration; 1 with one line for a
-    file system failure during the run."""
-    args = _parser().parse_args(argv)
+def command(args) -> int:
+    """``danceestim calibrate`` for options parsed by :func:`experiments.parser.calibrate_parser`
+    (or the ``calibrate`` command of the CLI's parser): exit status 0; 2 with one line on
+    stderr for bad settings (checked before any work), an ``--out`` that is a file or cannot be
+    written, or a folder holding another calibration; 1 with one line for a file system failure
+    during the run. The settings: the defaults, then ``--set``, then the options that name a
+    setting (``--coarse 8`` is ``--set coarse=8``)."""
+    from danceestim.experiments import settings
+
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(CalibrationConfig)
+             if getattr(args, f.name, None) is not None}
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}
     try:
-        cfg = CalibrationConfig(
-            seed=args.seed, report_seed=args.report_seed, coarse=args.coarse, refine=tuple(args.refine),
-            refine_sigma=tuple(args.refine_sigma), parents=args.parents, loop_train_trials=args.loop_train_trials,
-            loop_test_trials=args.loop_test_trials, loop_replicates=args.loop_replicates, final=args.final,
-            final_seeds=args.final_seeds, final_replicates=args.final_replicates,
-            train_trials=args.train_trials, test_trials=args.test_trials, chunk_size=args.chunk_size).validate()
+        cfg = settings.apply_overrides(CalibrationConfig(), args.overrides, validate=False)
+        cfg = dataclasses.replace(cfg, **given).validate()
     except (TypeError, ValueError) as exc:
         _error(exc)
         return 2
+    if args.show_config:
+        return settings.print_config(cfg)
+    if args.list_keys:
+        return settings.print_keys("calibrate", cfg)
     try:
         res = run_calibration(args.out, cfg, progress=not args.quiet, fresh=args.fresh)
     except ValueError as exc:  # CalibrationError, RunError: the folder cannot take this calibration
@@ -684,11 +587,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m danceestim.experiments.calibrate ARGS`` (the same options and exit statuses
+    as ``danceestim calibrate``: :func:`command`)."""
+    from danceestim.experiments.parser import calibrate_parser
+
+    return command(calibrate_parser().parse_args(argv))
+
+
 if __name__ == "__main__":
     from danceestim.runtime import configure_xla
 
     configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # before JAX starts: the worlds split over the cores
-    from danceestim.experiments.cli import use_compile_cache
+    from danceestim.experiments.compile_cache import use_compile_cache
 
     use_compile_cache()
     sys.exit(main())

@@ -1,6 +1,9 @@
 """A small demo of the HMM engine on generated data: train 12 models at once, score windows.
 
-Run: ``python -m danceestim.experiments.demo [--out results/demo]``. Writes ``demo.json``.
+Run: ``python -m danceestim.experiments.demo [--out results/demo]`` (or ``danceestim demo``).
+Writes ``demo.json``.
+
+Imports: JAX, NumPy and the library (``danceestim``).
 """
 
 from __future__ import annotations

@@ -40,22 +40,19 @@ Inputs and outputs never meet (paths compared by identity: links followed):
   there, which no reader of recordings takes for recordings.
 
 Every error is a one-line ``ValueError`` (the CLI prints it and exits with status 2).
+
+Imports: NumPy, the library (``danceestim``), ``experiments.configs``, ``experiments.runs`` and
+``experiments.settings``; the simulator, the figures and ``experiments.paper`` inside the commands.
 """
 
 from __future__ import annotations
 
-import ast
-import contextlib
 import dataclasses
 import fnmatch
 import hashlib
-import inspect
-import io as _stdio
 import json
 import pathlib
 import sys
-import textwrap
-import tokenize
 from collections.abc import Mapping
 from typing import Any
 
@@ -64,14 +61,14 @@ import numpy as np
 from danceestim.estimator import EstimatorConfig
 from danceestim.experiments import configs, runs
 from danceestim.experiments.configs import SimConfig
+from danceestim.experiments.settings import check_fields, setting
+from danceestim.io import FORMATS
 
 __all__ = ["FORMATS", "SPLITS", "SimulateConfig", "FitConfig", "default_simulate_config", "default_fit_config",
-           "config_keys", "format_keys", "simulate", "read_data", "fit", "fit_line", "evaluate", "sequence_names",
+           "simulate", "read_data", "fit", "fit_line", "evaluate", "sequence_names",
            "read_sidecar", "sidecar_path", "saved_note", "print_evaluation",
            "EVALUATE_OUTPUTS", "SIDECAR_SUFFIX"]
 
-FORMATS = ("npz", "rosbag", "parquet", "csv")
-"""The formats of :func:`danceestim.io.write_dataset` (npz: one file; the others: a folder)."""
 SPLITS = ("train", "test")
 SIDECAR_SUFFIX = ".json"
 SIDECAR_VERSION = 2
@@ -93,19 +90,15 @@ ALL = "all"  # the row over every sequence (of a subject) or every subject
 class SimulateConfig:
     """What ``danceestim simulate`` simulates: ``danceestim paper``'s dances of one split."""
 
-    seed: int = configs.PaperConfig.seed
-    """The paper run's seed: its key splits into the training and the test dances' keys."""
-    split: str = "train"
-    """Which dances: "train" (each paper sequence sim.train_trials times, the training key) or "test"
-    (sim.test_trials times, the test key), bit for bit those of danceestim paper with this seed."""
-    sim: SimConfig = SimConfig()
+    seed: int = setting(configs.PaperConfig.seed, "the paper run's seed: its key splits into the training and the "
+                        "test dances' keys", seed=True)
+    split: str = setting("train", "which dances: train (each paper sequence sim.train_trials times, the training "
+                         "key) or test (sim.test_trials times, the test key), bit for bit those of danceestim paper "
+                         "with this seed", choices=SPLITS)
+    sim: SimConfig = setting(SimConfig(), "the simulated dances")
 
-    def validate(self) -> "SimulateConfig":
-        configs.check_seed("seed", self.seed)
-        if self.split not in SPLITS:
-            raise ValueError(f"split must be 'train' or 'test', got {self.split!r}")
-        self.sim.validate()
-        return self
+    def validate(self) -> SimulateConfig:
+        return check_fields(self)
 
     @property
     def n_trials(self) -> int:
@@ -116,12 +109,11 @@ class SimulateConfig:
 class FitConfig:
     """What ``danceestim fit`` trains: the paper's HMM estimator settings."""
 
-    hmm: EstimatorConfig = configs.PaperConfig().hmm
-    """The estimator's hyperparameters (the paper run's defaults)."""
+    hmm: EstimatorConfig = setting(configs.PaperConfig().hmm, "the estimator's hyperparameters (the paper run's "
+                                   "defaults)")
 
-    def validate(self) -> "FitConfig":
-        configs._checked("hmm", self.hmm)
-        return self
+    def validate(self) -> FitConfig:
+        return check_fields(self)
 
 
 def default_simulate_config() -> SimulateConfig:
@@ -132,109 +124,6 @@ def default_fit_config() -> FitConfig:
     return FitConfig()
 
 
-# ---------------------------------------------------------------------------- config keys
-def _field_notes(cls) -> dict[str, str]:
-    """One-line meanings of a dataclass's fields from its source: the comment on the field's
-    line, else the first sentence of the docstring right after it (classes without source:
-    none)."""
-    notes: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        if not dataclasses.is_dataclass(klass):
-            continue
-        try:
-            src = textwrap.dedent(inspect.getsource(klass))
-        except (OSError, TypeError):
-            continue
-        comments = {}
-        with contextlib.suppress(tokenize.TokenError, IndentationError):
-            for tok in tokenize.generate_tokens(_stdio.StringIO(src).readline):
-                if tok.type == tokenize.COMMENT:
-                    comments[tok.start[0]] = tok.string.lstrip("#").strip()
-        body = ast.parse(src).body[0].body
-        for i, node in enumerate(body):
-            if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
-                continue
-            note = comments.get(node.lineno, "")
-            nxt = body[i + 1] if i + 1 < len(body) else None
-            if not note and isinstance(nxt, ast.Expr) and isinstance(getattr(nxt, "value", None), ast.Constant) \
-                    and isinstance(nxt.value.value, str):
-                note = nxt.value.value
-            note = note or _MEANINGS.get((klass.__name__, node.target.id), "")
-            if note:
-                notes[node.target.id] = _short(note)
-    return notes
-
-
-_MEANINGS = {
-    # fields the sources leave without a comment or docstring (the listing's fallback)
-    ("PaperConfig", "seed"): "the run's seed: the training and test dances' keys (and so every result) derive from it",
-    ("SimConfig", "subjects"): "the simulated leaders (A, B experienced, C novice; sim.SUBJECTS)",
-    ("EstimatorConfig", "kappa"): "the Evaluator's threshold: STOP unless the best step is kappa times as likely as "
-                                  "the second",
-    ("EstimatorConfig", "cov_floor"): "floor on the Gaussians' covariance eigenvalues (scaled units)",
-    ("EstimatorConfig", "n_iter"): "Baum-Welch iterations",
-    ("EstimatorConfig", "discriminative_lr"): "learning rate of the MMI fine-tuning",
-    ("EstimatorConfig", "discriminative_gen_weight"): "weight of the generative term in the MMI fine-tuning loss",
-    ("NNConfig", "widths"): "hidden-layer widths tried (the best out-of-fold loss is kept)",
-    ("NNConfig", "learning_rates"): "learning rates tried (the best out-of-fold loss is kept)",
-    ("NNConfig", "folds"): "networks in the K-fold committee (1: one network on a val_fraction hold-out)",
-    ("NNConfig", "val_fraction"): "share of the training samples held out for validation (folds = 1 only)",
-    ("NNConfig", "kappa_grid"): "the STOP thresholds tried when kappa is none",
-    ("NNConfig", "t_instant"): "seconds of F/T averaged at the boundary: the NN's input",
-    ("NNConfig", "seed"): "initialisation seed (plus the subject's index)",
-    ("RulesConfig", "t_instant"): "seconds of F/T averaged at the boundary: the rules' input",
-    ("RulesConfig", "coverage"): "central quantile range of a candidate's training values a rule's interval spans",
-    ("SweepConfig", "kappa"): "grid: the Evaluator's thresholds kappa",
-    ("SweepConfig", "n_last"): "grid: L, the last states counted",
-    ("SweepConfig", "n_mix"): "grid: M, mixture components",
-    ("SweepConfig", "t_effective"): "grid: window lengths T_effective (s)",
-    ("SweepConfig", "population_trials"): "training and test trials of each sequence per population subject",
-}
-_NOTE_CHARS = 110
-
-
-def _short(text: str) -> str:
-    """One line of at most :data:`_NOTE_CHARS`: the first sentence, cut at a word if longer."""
-    text = " ".join(text.replace("``", "").split())
-    text = text.split(". ")[0].rstrip(".")
-    if len(text) > _NOTE_CHARS:
-        text = text[: _NOTE_CHARS - 3].rsplit(" ", 1)[0].rstrip(",;:(") + "..."
-    return text
-
-
-def _text(value) -> str:
-    """A value as ``--set`` takes it."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if value is None:
-        return "none"
-    if isinstance(value, (tuple, list)):
-        return ",".join(_text(v) for v in value) or "()"
-    return str(value)
-
-
-def config_keys(cfg, prefix: str = "") -> list[tuple[str, str, str]]:
-    """Every key ``--set`` takes for ``cfg``: ``(dotted key, current value as --set text,
-    one-line meaning or "")``, sections flattened in field order."""
-    notes = _field_notes(type(cfg))
-    out = []
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(value):
-            out += config_keys(value, f"{prefix}{f.name}.")
-        else:
-            out.append((f"{prefix}{f.name}", _text(value), notes.get(f.name, "")))
-    return out
-
-
-def format_keys(cfg) -> str:
-    """The ``--list-keys`` listing: ``key = default`` with its meaning, one key a line."""
-    rows = config_keys(cfg)
-    width = max(len(f"{k} = {v}") for k, v, _ in rows)
-    return "\n".join((f"{k} = {v}".ljust(width) + f"   # {n}") if n else f"{k} = {v}" for k, v, n in rows)
-
-
-# ---------------------------------------------------------------------------- progress
 # ---------------------------------------------------------------------------- paths
 def _check_file_target(out, what: str, example: str = "model.npz") -> pathlib.Path:
     """``out`` will be written as one file: not a folder, and its folder exists (or is created)
@@ -262,8 +151,8 @@ def _npz_header(path) -> dict | None:
 
 def _check_replaceable(out, kind: str, keys: tuple[str, ...], command: str) -> None:
     """An existing file at ``out`` is replaced only if it is a danceestim file of ``kind`` (an
-    earlier output of this command; a file of before kinds were stored: its header has ``keys``),
-    never another command's file (recordings, a model) or another program's."""
+    earlier output of this command; a header without a kind counts as one of ``kind`` if it has
+    ``keys``), never another command's file (recordings, a model) or another program's."""
     path = pathlib.Path(out)
     if not path.is_file():
         return

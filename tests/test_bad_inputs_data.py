@@ -1,5 +1,5 @@
 """Property-based bad input for files, datasets, the feature extractor, the baselines and the
-metrics (issue 8). The engine and the Step Estimator's own arguments are in ``test_bad_inputs.py``.
+metrics. The engine and the Step Estimator's own arguments are in ``test_bad_inputs.py``.
 
 Every generated bad input must end in a ``ValueError``/``TypeError`` (a ``FormatError`` for a
 file) raised by our own code, whose message names the argument (or the file) -- never a raw
@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from test_estimator import synthetic_dataset
 
 from danceestim import Step, successors
 from danceestim.baselines import NeuralNetwork, NNConfig, ThresholdRules
@@ -24,7 +25,6 @@ from danceestim.data import FORMAT_VERSION, Dataset, FormatError, MissingFileErr
 from danceestim.estimator import StepEstimator
 from danceestim.features import extract_instant, extract_windows, segment_edges, windows_for
 from danceestim.metrics import confusion, outcomes, summarize
-from test_estimator import synthetic_dataset
 
 pytestmark = pytest.mark.usefixtures("user_errors")  # the errors users see (conftest)
 
@@ -178,7 +178,8 @@ def files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("files")
     ds_path, est_path = folder / "data.npz", folder / "est.npz"
     BASE.save(ds_path)
-    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5).fit(synthetic_dataset(np.random.default_rng(0), n_trials=3))
+    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5).fit(
+        synthetic_dataset(np.random.default_rng(0), n_trials=3))
     est.save(est_path)
     return _Files((folder, {"dataset": ds_path.read_bytes(), "estimator": est_path.read_bytes()}))
 
@@ -319,7 +320,8 @@ def _is_json(text):
 
 @SET
 @given(st.sampled_from(sorted(LOADERS)),
-       st.one_of(st.sampled_from(["1", 1.5, 1.0, None, True, [1], {"v": 1}, 0, 2, -1]), st.integers(2, 10**9), st.text(max_size=3)))
+       st.one_of(st.sampled_from(["1", 1.5, 1.0, None, True, [1], {"v": 1}, 0, 2, -1]), st.integers(2, 10**9),
+                 st.text(max_size=3)))
 def test_header_bad_versions(files, kind, version):
     from danceestim import data, estimator
 
@@ -354,7 +356,8 @@ def test_wrong_kind_of_file(files, kind, how, data):
     h["kind"] = other if how == "other" else data.draw(st.sampled_from([1, None, ["dataset"], True]))
     if h["kind"] is None:
         h["kind"] = 0
-    _load_fails(folder, kind, _with_header(raw[other] if how == "other" else raw[kind], h), names=("kind",) if how == "type" else (other,))
+    _load_fails(folder, kind, _with_header(raw[other] if how == "other" else raw[kind], h),
+                names=("kind",) if how == "type" else (other,))
 
 
 @pytest.mark.parametrize("kind", sorted(LOADERS))
@@ -425,7 +428,8 @@ def test_dataset_file_with_invalid_arrays(files, how):
     folder, _ = files
     arrays = dict(forces=BASE.forces.copy(), n_samples=BASE.n_samples, steps=BASE.steps, boundaries=BASE.boundaries,
                   subject=BASE.subject.copy(), trial=BASE.trial)
-    field = {"nan_forces": "forces", "float_steps": "steps", "subject_range": "subject", "complex_forces": "forces"}[how]
+    field = {"nan_forces": "forces", "float_steps": "steps", "subject_range": "subject",
+             "complex_forces": "forces"}[how]
     if how == "nan_forces":
         arrays["forces"][1, 3, 2] = np.nan
     elif how == "float_steps":
@@ -481,7 +485,8 @@ def test_non_finite_or_non_numeric_geometry(name, value):
 
 
 @SET
-@given(st.one_of(st.floats(allow_nan=True), st.sampled_from(["2", True, False, None, [2], np.float64(3.0)]), st.integers(-100, 0)))
+@given(st.one_of(st.floats(allow_nan=True), st.sampled_from(["2", True, False, None, [2], np.float64(3.0)]),
+                 st.integers(-100, 0)))
 def test_bad_n_segments(n):
     _raises_naming(lambda: _windows(n_segments=n), "n_segments")
     _raises_naming(lambda: segment_edges(0.3, n, 100.0), "n_segments")

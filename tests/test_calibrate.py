@@ -2,6 +2,7 @@
 budget (files, resume, refusal of another calibration's folder)."""
 
 import csv
+import dataclasses
 import json
 import pathlib
 import re
@@ -22,7 +23,7 @@ def test_score_is_the_scaled_squared_residuals():
     row["hmm_rate_method1"] += 2 * cal.SCALES["hmm_rate_method1"]
     row["fy_rt_p5"] -= cal.SCALES["fy_rt_p5"]
     assert cal.score(row) == pytest.approx(5.0)
-    row["fy_gap_median"] += 0.5 * cal.SCALES["fy_gap_median"]  # CCL's median above RT's (issue 13)
+    row["fy_gap_median"] += 0.5 * cal.SCALES["fy_gap_median"]  # CCL's median above RT's
     assert cal.score(row) == pytest.approx(5.25)
     row["nn_rate_method2"] = float("nan")
     assert cal.score(row) == float("inf")
@@ -32,7 +33,8 @@ def test_targets_are_the_papers():
     """Sec. V-C and Table II for subject C; every target has a scale."""
     t = cal.PAPER_TARGETS
     assert (t["fy_ccl_p5"], t["fy_ccl_p95"], t["fy_rt_p5"], t["fy_rt_p95"]) == (40.0, 60.0, 30.0, 50.0)
-    assert t["fy_gap_median"] == pytest.approx(0.5 * (t["fy_ccl_p5"] + t["fy_ccl_p95"] - t["fy_rt_p5"] - t["fy_rt_p95"]))
+    assert t["fy_gap_median"] == pytest.approx(
+        0.5 * (t["fy_ccl_p5"] + t["fy_ccl_p95"] - t["fy_rt_p5"] - t["fy_rt_p95"]))
     assert (t["hmm_rate_method1"], t["hmm_rate_method2"], t["nn_rate_method1"], t["nn_rate_method2"]) == (
         89.29, 50.0, 71.28, 10.0)
     assert set(cal.SCALES) == set(t) and all(v > 0 for v in cal.SCALES.values())
@@ -124,6 +126,45 @@ def test_command_line_errors_are_one_line_before_any_work(tmp_path, capsys, monk
         cal.run_calibration(file, TINY, progress=False)
 
 
+def test_set_show_config_and_list_keys(tmp_path, capsys, monkeypatch):
+    """``danceestim calibrate`` takes --set, --show-config and --list-keys like every command: the
+    settings are the defaults, then --set, then the options that name a setting; nothing runs
+    and no folder is made."""
+    from danceestim.experiments import cli, settings
+
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["calibrate", "--set", "coarse=8", "--set", "refine=4,4", "--set", "refine_sigma=0.1,0.05",
+                     "--final-seeds", "3", "--show-config"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    want = settings.to_dict(cal.CalibrationConfig(coarse=8, refine=(4, 4), refine_sigma=(0.1, 0.05), final_seeds=3))
+    assert shown == want
+    # an option wins over --set (as --seed does for the other commands); the module's own parser agrees
+    for run in (lambda a: cli.main(["calibrate", *a]), cal.main):
+        assert run(["--set", "seed=5", "--seed", "7", "--refine", "--refine-sigma", "--show-config"]) == 0
+        shown = json.loads(capsys.readouterr().out)
+        assert (shown["seed"], shown["refine"], shown["refine_sigma"]) == (7, [], [])
+    assert cli.main(["calibrate", "--set", "final=3", "--list-keys"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("# danceestim calibrate: the keys of --set KEY=VALUE")
+    listed = {line.split(" = ")[0]: line for line in lines[1:]}
+    assert list(listed) == [f.name for f in dataclasses.fields(cal.CalibrationConfig)]
+    assert listed["final"].startswith("final = 3 ") and "# finalists: the loop's best candidates" in listed["final"]
+    assert listed["refine"].startswith("refine = 45,45,45 ")
+    for name, line in listed.items():
+        meaning = {f.name: f for f in dataclasses.fields(cal.CalibrationConfig)}[name].metadata["help"]
+        assert line.endswith(f"   # {meaning}"), line
+    for args, message in [
+        (["--set", "coarse=0"], "coarse must be >= 1, got 0"),
+        (["--set", "nope=1"], "unknown config key 'nope': CalibrationConfig has"),
+        (["--set", "refine_sigma=0.1,x"], "bad value for 'refine_sigma': expected a number, got 'x'"),
+        (["--set", "seed=1"], "report_seed must differ from seed"),
+        (["--set", "final_replicates", "--show-config"], "override 'final_replicates' is not of the form key=value"),
+    ]:
+        assert cli.main(["calibrate", *args, "--list-keys"]) == 2, args
+        assert message in _error_line(capsys), args
+    assert not any(tmp_path.iterdir())
+
+
 def cal_c(res):
     from danceestim import sim
     return sim.Subject(**res["subject_c"]).check()
@@ -135,6 +176,7 @@ def test_replicates_are_independent_paper_runs():
     their mean, the counts their sum. (One replicate, the plain run, is the loop's default:
     the end-to-end test below; one call here keeps this test to one set of programs.)"""
     import jax
+
     from danceestim import sim
 
     c = sim.SUBJECTS["C"]
@@ -192,7 +234,8 @@ def test_calibration_end_to_end_on_a_tiny_budget(tmp_path, capsys):
 
     # the report is the paper run's protocol: the same rows as evaluate_candidates of A, B, C
     import jax
-    again_rows = cal.evaluate_candidates([sim.SUBJECTS["A"], sim.SUBJECTS["B"], cal_c(res)], jax.random.key(TINY.report_seed),
+    again_rows = cal.evaluate_candidates([sim.SUBJECTS["A"], sim.SUBJECTS["B"], cal_c(res)],
+                                         jax.random.key(TINY.report_seed),
                                          train_trials=TINY.train_trials, test_trials=TINY.test_trials,
                                          chunk_size=TINY.chunk_size, progress=False)
     assert [r["nn_success"] for r in again_rows] == [r["nn_success"] for r in res["report"]]

@@ -14,21 +14,26 @@ import argparse
 import csv
 import dataclasses
 import json
+import os
 import pathlib
 import shutil
+import subprocess
+import sys
+import textwrap
 import types
 
 import jax
 import numpy as np
 import pytest
+from test_estimator import synthetic_dataset
 
 from danceestim import io
 from danceestim.data import Dataset
 from danceestim.estimator import EstimatorConfig, StepEstimator
-from danceestim.experiments import cli, configs, runs, userdata
+from danceestim.experiments import cli, configs, parser, runs, settings, userdata
+from danceestim.experiments.calibrate_config import CalibrationConfig
 from danceestim.knowledge import PAPER_SEQUENCES
 from danceestim.metrics import summarize
-from test_estimator import synthetic_dataset
 
 SIM = ["--set", "sim.subjects=C", "--set", "sim.train_trials=1", "--set", "sim.test_trials=1", "--no-progress"]
 HMM = {"n_mix": 1, "n_iter": 3}
@@ -236,13 +241,8 @@ def _subparsers(parser: argparse.ArgumentParser) -> tuple[dict, dict]:
 
 
 def test_every_option_of_every_command_has_help():
-    parser = cli._parser()
-    commands, summaries = _subparsers(parser)
+    commands, summaries = _subparsers(parser.build_parser())
     assert set(commands) == {"paper", "sweep", "simulate", "fit", "evaluate", "demo", "calibrate"}
-    from danceestim.experiments import calibrate  # its own parser (danceestim calibrate ARGS -> calibrate.main)
-
-    assert summaries["calibrate"].strip()
-    commands["calibrate"] = calibrate._parser()
     for name, sub in commands.items():
         assert summaries[name] and summaries[name].strip(), name
         assert sub.description and sub.description.strip(), name
@@ -251,7 +251,14 @@ def test_every_option_of_every_command_has_help():
             where = (name, action.option_strings)
             assert action.help and action.help.strip() and action.help != argparse.SUPPRESS, where
     assert "danceestim sweep --set kappa=1,2 --set n_last=1,4 --set sim.train_trials=5" in commands["sweep"].epilog
-    assert cli._FORMATS == io.FORMATS == userdata.FORMATS
+    # python -m danceestim.experiments.calibrate: the same options as danceestim calibrate
+    assert parser.calibrate_parser().format_help() == commands["calibrate"].format_help()
+    for name in ("paper", "sweep", "simulate", "fit", "calibrate"):  # every command that runs a config
+        options = {o for a in commands[name]._actions for o in a.option_strings}
+        assert {"--set", "--show-config", "--list-keys"} <= options, name
+    # --format lists danceestim.io's formats (read when the help shows them)
+    assert "--format {" + ",".join(io.FORMATS) + "}" in commands["simulate"].format_help()
+    assert userdata.FORMATS is io.FORMATS
 
 
 @pytest.mark.parametrize("command, base, key, value", [
@@ -265,9 +272,80 @@ def test_list_keys_names_every_key_with_its_value(capsys, command, base, key, va
     assert set(listed) == set(runs.flatten(configs.to_dict(base())))
     assert listed[key].startswith(f"{key} = {value}")
     if command == "simulate":
-        assert "# V: each paper sequence" in listed["sim.train_trials"] and "#" in listed["split"]  # from the source
+        assert "# V: each paper sequence" in listed["sim.train_trials"] and "#" in listed["split"]
     else:
-        assert "# T" in listed["hmm.n_segments"]
+        assert "# T" in listed["hmm.n_segments"]  # a library config's field: its source comment
+
+
+COMMAND_CONFIGS = {"paper": configs.PaperConfig, "sweep": configs.SweepConfig, "simulate": userdata.SimulateConfig,
+                   "fit": userdata.FitConfig, "calibrate": CalibrationConfig}
+
+
+def _setting_fields(cls):
+    """Every field of an experiment config and of its experiment sections (not the library's)."""
+    for f in dataclasses.fields(cls):
+        yield cls, f
+        if dataclasses.is_dataclass(f.default) and any(settings.is_setting(g) for g in dataclasses.fields(f.default)):
+            yield from _setting_fields(type(f.default))
+
+
+@pytest.mark.parametrize("command", sorted(COMMAND_CONFIGS))
+def test_every_key_has_its_whole_meaning(capsys, command):
+    """Each experiment config's field carries its help (field metadata); every key of every
+    command, library sections included, has a meaning, and --list-keys prints it whole."""
+    cls = COMMAND_CONFIGS[command]
+    for owner, f in _setting_fields(cls):
+        assert settings.is_setting(f) and f.metadata["help"].strip(), (owner.__name__, f.name)
+    rows = settings.config_keys(cls())
+    assert all(meaning.strip() for _, _, meaning in rows), [k for k, _, m in rows if not m.strip()]
+    assert cli.main([command, "--list-keys"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"# danceestim {command}: the keys of --set") and len(lines) == len(rows) + 1
+    for line, (key, value, meaning) in zip(lines[1:], rows):
+        assert line.startswith(f"{key} = {value} ") and line.endswith(f"   # {meaning}"), line
+        assert not meaning.endswith("...") and "\n" not in meaning
+
+
+def test_list_keys_prints_the_metadata_help_whole():
+    """A field's help (several sentences, longer than a line) is its listed meaning, word for word."""
+    by_name = {f.name: f for f in dataclasses.fields(configs.PaperConfig)}
+    meaning = by_name["hmm_mmi_steps"].metadata["help"]
+    assert ". " in meaning and len(meaning) > 200 and by_name["hmm_mmi_steps"].metadata["lo"] == 0
+    listed = {k: m for k, _, m in settings.config_keys(configs.PaperConfig())}
+    assert listed["hmm_mmi_steps"] == meaning
+    assert listed["hmm.kappa"] == settings.LIBRARY_HELP[("EstimatorConfig", "kappa")]  # no comment in the source
+
+
+def test_importing_the_cli_sets_nothing_up_and_help_loads_no_jax():
+    """``import danceestim.experiments.cli`` changes no signal handler and no XLA flag, even in
+    the ``danceestim`` program; ``--help`` answers before JAX (or NumPy) loads; a command run
+    as the program sets both up."""
+    script = textwrap.dedent("""
+        import os, signal, sys
+        sys.argv[0] = os.path.join(os.path.dirname(sys.executable), "danceestim")
+        state = lambda: (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM), sys.unraisablehook,
+                         os.environ.get("XLA_FLAGS"))
+        before = state()
+        import danceestim.experiments.cli as cli
+        assert state() == before, (state(), before)
+        assert "jax" not in sys.modules and "numpy" not in sys.modules
+        try:
+            cli.main(["paper", "--help"])
+        except SystemExit as exc:
+            assert exc.code == 0
+        assert "jax" not in sys.modules and "numpy" not in sys.modules and "XLA_FLAGS" not in os.environ
+        assert cli.main(["fit", "--show-config"]) == 0
+        assert "--xla_force_host_platform_device_count=" in os.environ["XLA_FLAGS"]
+        assert signal.getsignal(signal.SIGINT) != before[0]
+        print("OK")
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    r = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr
+    for module, args in (("cli", ["--help"]), ("cli", ["paper", "--help"]), ("calibrate", ["--help"])):
+        args = ["-m", f"danceestim.experiments.{module}", *args]
+        r = subprocess.run([sys.executable, *args], env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and r.stdout.startswith("usage: danceestim"), (args, r.stderr)
 
 
 # ---------------------------------------------------------------------------- inputs, outputs, sidecars
