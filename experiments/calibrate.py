@@ -508,7 +508,7 @@ def _result(cfg: CalibrationConfig, state: dict, calibrated_c) -> dict:
 def _markdown(res: dict) -> str:
     from danceestim.metrics import format_table
 
-    lines = ["# Calibration of subject C (issue 13)", "",
+    lines = ["# Calibration of subject C", "",
              f"{res['candidates']} candidates in the loop (calibration seed {res['config']['seed']}, each one paper "
              f"run per replicate: {res['config']['loop_replicates']}), the best {len(res['finalists']) - 1} re-run "
              f"{res['chosen']['runs']} times each on fresh calibration keys (with them the incumbent C, the one the "
