@@ -35,11 +35,8 @@ configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # as the CLI; the jitte
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import median_seconds, write_json  # noqa: E402  (from this folder)
 
-import _common  # noqa: E402  (from this folder)
-
-
-from _common import median_seconds, write_json  # noqa: E402
 from danceestim import hmm  # noqa: E402
 from danceestim.calculator import tails_for_windows  # noqa: E402
 
@@ -105,8 +102,9 @@ def main(argv=None):
     jax.block_until_ready(tails_for_windows(fitted, windows))  # host-level: compiles on its first call
     tails_first = time.perf_counter() - t0
     tails_run = median_seconds(lambda: tails_for_windows(fitted, windows), args.repeats)
-    res["danceestim"] = dict(fit_compile_s=fit_compile, fit_run_s=fit_run, score_compile_s=sc_compile, score_run_s=sc_run,
-                             tails_for_windows_first_call_s=tails_first, tails_for_windows_run_s=tails_run,
+    res["danceestim"] = dict(fit_compile_s=fit_compile, fit_run_s=fit_run, score_compile_s=sc_compile,
+                             score_run_s=sc_run, tails_for_windows_first_call_s=tails_first,
+                             tails_for_windows_run_s=tails_run,
                              fit_host_level_first_call_s=host_first, fit_host_level_run_s=host_run,
                              devices=len(jax.devices()))
     rows.append(("danceestim", fit_compile, fit_run, sc_compile, sc_run))
@@ -177,7 +175,8 @@ def main(argv=None):
                            fit_gflops=fit_f / fit_run / 1e9, score_gflops=score_f / sc_run / 1e9)
     for name in ("dynamax", "hmmlearn"):
         if name in res and "fit_run_s" in res[name]:
-            res[f"ratio_vs_{name}"] = dict(fit=res[name]["fit_run_s"] / fit_run, score=res[name]["score_run_s"] / sc_run)
+            res[f"ratio_vs_{name}"] = dict(fit=res[name]["fit_run_s"] / fit_run,
+                                           score=res[name]["score_run_s"] / sc_run)
 
     print(f"{'engine':22s} {'fit compile s':>13s} {'fit run s':>10s} {'score compile s':>15s} {'score run s':>11s}")
     for r in rows:
@@ -187,7 +186,8 @@ def main(argv=None):
             rr = res[f"ratio_vs_{name}"]
             print(f"speed-up vs {name}: fit {rr['fit']:.1f}x, score {rr['score']:.1f}x")
     rf = res["roofline"]
-    print(f"roofline: fit {rf['fit_gflop']:.3f} GFLOP at {rf['fit_gflops']:.1f} GFLOP/s, score {rf['score_gflop']:.2f} GFLOP "
+    print(f"roofline: fit {rf['fit_gflop']:.3f} GFLOP at {rf['fit_gflops']:.1f} GFLOP/s, "
+          f"score {rf['score_gflop']:.2f} GFLOP "
           f"at {rf['score_gflops']:.1f} GFLOP/s; float32 matmul peak {peak:.0f} GFLOP/s")
     write_json(args.out, res)
 

@@ -96,7 +96,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rate", type=float, default=1000.0, help="stream rate, Hz (MS DanceR's loop: 1 kHz)")
     ap.add_argument("--calls", type=int, default=10_000)
-    ap.add_argument("--async-dispatch", action="store_true", help="JAX's default CPU dispatch (a worker thread per call)")
+    ap.add_argument("--async-dispatch", action="store_true",
+                    help="JAX's default CPU dispatch (a worker thread per call)")
     ap.add_argument("--out", default="results/bench_online.json")
     args = ap.parse_args(argv)
     data = _training_data(args.rate)
@@ -105,9 +106,12 @@ def main(argv=None):
         rows[name] = r = bench(method, data, args.calls)
         print(f"{name:3s}: build {r['build_s']:.2f} s (window {r['window_samples']} samples at {args.rate:g} Hz)  "
               f"push p50 {r['push']['p50_us']:.1f} p99 {r['push']['p99_us']:.1f} max {r['push']['max_us']:.0f} us  "
-              f"decide p50 {r['decide']['p50_us']:.1f} p99 {r['decide']['p99_us']:.1f} max {r['decide']['max_us']:.0f} us")
-    _common.write_json(args.out, dict(rate_hz=args.rate, calls=args.calls, async_dispatch=ASYNC, rows=rows, goals=dict(decide_p99_us=100, push_p99_us=20),
-                                      machine=dict(platform=platform.platform(), jax=jax.__version__, cpus=os.cpu_count())))
+              f"decide p50 {r['decide']['p50_us']:.1f} p99 {r['decide']['p99_us']:.1f} "
+              f"max {r['decide']['max_us']:.0f} us")
+    _common.write_json(args.out, dict(rate_hz=args.rate, calls=args.calls, async_dispatch=ASYNC, rows=rows,
+                                      goals=dict(decide_p99_us=100, push_p99_us=20),
+                                      machine=dict(platform=platform.platform(), jax=jax.__version__,
+                                                   cpus=os.cpu_count())))
 
 
 if __name__ == "__main__":

@@ -36,15 +36,13 @@ from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes
 configure_xla(host_devices=os.cpu_count())
 
 import _common  # noqa: E402  (from this folder)
-
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from danceestim import sim  # noqa: E402
-from danceestim.sim import rollout  # noqa: E402
-from danceestim import PAPER_SEQUENCES, hmm  # noqa: E402
+from danceestim import PAPER_SEQUENCES, hmm, sim  # noqa: E402
 from danceestim.calculator import tails_for_windows  # noqa: E402
+from danceestim.sim import rollout  # noqa: E402
 
 K, N, M, D, T, V, ITERS = 12, 8, 2, 6, 8, 15, 20
 
@@ -78,7 +76,7 @@ def fit_rows(args, rng):
             t0 = time.perf_counter()
             jax.block_until_ready(fit(p0, obs))
             first = time.perf_counter() - t0
-            run = _common.median_seconds(lambda: fit(p0, obs), args.repeats)
+            run = _common.median_seconds(lambda: fit(p0, obs), args.repeats)  # noqa: B023  (median_seconds runs it now)
             row[name] = dict(compile_s=max(0.0, first - run), run_s=run, per_subject_ms=1e3 * run / s)
             print(f"fit    S={s:4d} {name:11s}: compile {first - run:6.2f} s  run {run:8.4f} s  "
                   f"({1e3 * run / s:6.1f} ms a subject)")
@@ -118,7 +116,8 @@ def score_rows(args, rng, model=None, dparams=None):
         subj = rng.integers(0, s, b)
         windows = (curve[subj, rng.integers(0, K, b), 0] + rng.normal(size=(b, T, D))).astype(np.float32)
         tails_for_windows(params, windows, subj)  # compile (one program per bucket)
-        run = _common.median_seconds(lambda: tails_for_windows(params, windows, subj), args.repeats)
+        run = _common.median_seconds(
+            lambda: tails_for_windows(params, windows, subj), args.repeats)  # noqa: B023  (median_seconds runs it now)
         rows[s] = dict(run_s=run, windows=b)
         print(f"score  S={s:4d}: {b} windows, each vs its own subject's 12 models: {run:8.4f} s")
     out = dict(own_subject=rows)
@@ -186,11 +185,14 @@ def sim_rows(args):
         t0 = time.perf_counter()
         jax.block_until_ready(rollout.run_worlds(batch, keys, n_blocks, 10))
         first = time.perf_counter() - t0
-        run = _common.median_seconds(lambda: rollout.run_worlds(batch, keys, n_blocks, 10), max(1, args.repeats // 2))
+        run = _common.median_seconds(
+            lambda: rollout.run_worlds(batch, keys, n_blocks, 10),  # noqa: B023  (median_seconds runs it now)
+            max(1, args.repeats // 2))
         steps = w * n_blocks * 10
         rows[n] = dict(worlds=w, plan_cold_s=cold, plan_warm_s=warm, compile_s=max(0.0, first - run), physics_s=run,
                        steps_per_s=steps / run)
-        print(f"sim    {w:6d} dances: plan cold {cold:6.2f} s warm {warm:6.2f} s, compile {max(0.0, first - run):5.1f} s, "
+        print(f"sim    {w:6d} dances: plan cold {cold:6.2f} s warm {warm:6.2f} s, "
+              f"compile {max(0.0, first - run):5.1f} s, "
               f"{args.physics_s:g} s of physics {run:6.2f} s = {steps / run / 1e6:.2f} M steps/s")
     return rows
 

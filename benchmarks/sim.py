@@ -33,19 +33,18 @@ from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes
 configure_xla(host_devices=os.cpu_count())
 
 import _common  # noqa: E402  (from this folder)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import rollout as mj_rollout  # noqa: E402
 
-import jax
-import jax.numpy as jnp
-import mujoco
-import numpy as np
-from mujoco import rollout as mj_rollout
-
-from danceestim import PAPER_SEQUENCES, sim
-from danceestim.estimator import StepEstimator
-from danceestim.sim.closed_loop import ClosedLoop, closed_batch_runner
-from danceestim.sim.model import geometry, mj_model, mjx_model
-from danceestim.sim.physics import batch_runner, rollout_native, run_worlds
-from danceestim.sim.plan import boundary_samples
+from danceestim import PAPER_SEQUENCES, sim  # noqa: E402
+from danceestim.estimator import StepEstimator  # noqa: E402
+from danceestim.sim.closed_loop import ClosedLoop, closed_batch_runner  # noqa: E402
+from danceestim.sim.model import geometry, mj_model, mjx_model  # noqa: E402
+from danceestim.sim.physics import batch_runner, rollout_native, run_worlds  # noqa: E402
+from danceestim.sim.plan import boundary_samples  # noqa: E402
 
 
 def _one_world():
@@ -229,7 +228,7 @@ def main(argv=None):
     native_phys_sps = args.steps / bench_native_physics(args.steps, args.repeats)
     for b in args.batches:
         t = bench_batch(b, args.steps, args.repeats)
-        sps = lambda sec: b * args.steps / sec  # noqa: E731
+        sps = lambda sec, b=b: b * args.steps / sec  # noqa: E731
         rows.append(dict(batch=b, **t, mjx_steps_per_s=sps(t["mjx_run_s"]),
                          mjx_1dev_steps_per_s=sps(t["mjx_1dev_run_s"]),
                          devices=jax.local_device_count(), rollout2_steps_per_s=sps(t["rollout2_run_s"]),

@@ -27,10 +27,8 @@ configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # as the CLI
 
 import _common  # noqa: E402  (from this folder, before it leaves the path)
 
-
 from danceestim.experiments import sweep  # noqa: E402
 from danceestim.experiments.configs import apply_overrides, default_sweep_config  # noqa: E402
-
 
 GRIDS = {
     "tiny": dict(kappa=(1.5, 2.0), n_last=(1, 2), n_mix=(2,), n_segments=(8,), t_effective=(0.3,)),

@@ -27,8 +27,8 @@ Both share :class:`~danceestim.estimator.StepEstimator`'s ``fit(dataset)`` / ``p
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +44,8 @@ from danceestim.knowledge import Step, candidate_table, successors
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int, check_real
 
-__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig", "NNState", "nn_inputs", "nn_log_probs", "nn_decide", "nn_core"]
+__all__ = ["ThresholdRules", "NeuralNetwork", "NNConfig", "NNState", "nn_inputs", "nn_log_probs", "nn_decide",
+           "nn_core"]
 
 
 def _check_dataset(name: str, dataset) -> Dataset:
@@ -249,7 +250,8 @@ def nn_inputs(instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batc
     return jnp.concatenate([instant, jax.nn.one_hot(jnp.asarray(prev), len(Step), dtype=instant.dtype)], -1)
 
 
-def nn_log_probs(state: NNState, instant: Float[ArrayLike, "*batch D"], prev: Int[ArrayLike, "*batch"]) -> Float[Array, "*batch K"]:
+def nn_log_probs(state: NNState, instant: Float[ArrayLike, "*batch D"],
+                 prev: Int[ArrayLike, "*batch"]) -> Float[Array, "*batch K"]:
     """Log-probabilities of ``prev``'s candidates (``-inf`` padding): the log of the mean of
     the committee's probabilities; pure and traceable."""
     _, next_step, valid = candidate_table()
@@ -363,7 +365,8 @@ class NeuralNetwork:
                         instant[f], table.prev[f], y[f]) for i, f in enumerate(folds)]
             best_k, best_rate = None, -1.0
             for k in sorted(c.kappa_grid):
-                hits = sum(int(np.sum(np.asarray(nn_decide(m, inst, prev, k)) == nxt)) for m, inst, prev, nxt in members)
+                hits = sum(int(np.sum(np.asarray(nn_decide(m, inst, prev, k)) == nxt))
+                           for m, inst, prev, nxt in members)
                 rate = hits / n_val
                 if rate >= best_rate:
                     best_k, best_rate = k, rate

@@ -38,7 +38,8 @@ from danceestim.hmm import HMMParams, _devices, _kernels, score_final_states
 from danceestim.knowledge import N_TRANSITIONS, candidate_table
 from danceestim.shapes import ArrayLike
 
-__all__ = ["tail_log_probs", "candidate_log_probs", "reference_log_probs", "tails_for_windows", "bucket_size", "SCORE_SPLIT"]
+__all__ = ["tail_log_probs", "candidate_log_probs", "reference_log_probs", "tails_for_windows", "bucket_size",
+           "SCORE_SPLIT"]
 
 
 def tail_log_probs(params: HMMParams, window: Float[Array, "T D"]) -> Float[Array, "*P N"]:
@@ -97,8 +98,8 @@ def bucket_size(n: int, minimum: int = 8, fine: int = 128, step: int = 1024) -> 
 @jax.jit
 def _tails_grouped(params: HMMParams, windows: jax.Array) -> jax.Array:
     """:func:`tail_log_probs` of each group's windows under its own models: ``params [S, *P]``,
-    ``windows [S, Bg, T, D]`` -> ``[S, *P, N, Bg]`` (windows minor; see :func:`_pick`). Computed batch-minor by the engine's
-    ``filter_many`` (vmapping ``tail_log_probs`` leaves the short state axis minor, where
+    ``windows [S, Bg, T, D]`` -> ``[S, *P, N, Bg]`` (windows minor; see :func:`_pick`). Computed batch-minor by the
+    engine's ``filter_many`` (vmapping ``tail_log_probs`` leaves the short state axis minor, where
     XLA:CPU does not vectorise the forward step's shifts); the same values (tested)."""
     batch = params.batch_shape
     flat = jax.tree.map(lambda x: x.reshape(batch[:1] + (-1,) + x.shape[len(batch):]), params)

@@ -453,7 +453,8 @@ class Dataset:
         for i in range(self.n_rollouts):
             seq = [int(s) for s in self.steps[i] if s >= 0]
             for k in range(len(seq) - 1):
-                rows.append((i, k, seq[k], seq[k + 1], int(self.boundaries[i][k + 1]), int(self.subject[i]), int(self.trial[i])))
+                rows.append((i, k, seq[k], seq[k + 1], int(self.boundaries[i][k + 1]), int(self.subject[i]),
+                             int(self.trial[i])))
         arr = np.asarray(rows, np.int64).reshape(-1, 7)
         return Transitions(*(arr[:, j].astype(np.int32) for j in range(7)))
 

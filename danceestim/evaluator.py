@@ -62,7 +62,8 @@ def evaluate(
     log_p = jnp.where(valid, log_p, -jnp.inf)
     order = jnp.argsort(-log_p, axis=-1)
     top = jnp.take_along_axis(log_p, order[..., :1], -1)[..., 0]
-    second = jnp.take_along_axis(log_p, order[..., 1:2], -1)[..., 0] if log_p.shape[-1] > 1 else jnp.full_like(top, -jnp.inf)
+    second = (jnp.take_along_axis(log_p, order[..., 1:2], -1)[..., 0] if log_p.shape[-1] > 1
+              else jnp.full_like(top, -jnp.inf))
     n_valid = jnp.sum(valid, axis=-1)
     finite_top = jnp.isfinite(top)
     # margin: +inf if the runner-up is impossible; guarded so -inf - -inf never appears.

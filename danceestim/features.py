@@ -35,8 +35,8 @@ from __future__ import annotations
 import numpy as np
 from jaxtyping import Float, Shaped
 
-from danceestim.shapes import ArrayLike
 from danceestim.data import Dataset, Transitions, check_table
+from danceestim.shapes import ArrayLike
 from danceestim.validation import as_array, check_float_dtype, check_int, check_real, int_ids
 
 __all__ = ["window_samples", "segment_edges", "segment_weights", "extract_windows", "extract_instant", "windows_for"]
@@ -94,8 +94,10 @@ def _grid(edges) -> tuple[int, np.ndarray, np.ndarray]:
     sample ``idx`` plus a fraction ``frac`` in ``[0, 1)``, counted from the first of them
     (the window end ``W`` is whole: ``idx[-1] = W``, ``frac[-1] = 0``)."""
     edges = np.asarray(edges, np.float64)
-    if edges.ndim != 1 or len(edges) < 2 or edges[0] != 0 or not np.all(np.isfinite(edges)) or np.any(np.diff(edges) <= 0):
-        raise ValueError(f"edges must be T + 1 >= 2 finite, increasing segment edges from 0 (segment_edges), got {edges}")
+    if (edges.ndim != 1 or len(edges) < 2 or edges[0] != 0 or not np.all(np.isfinite(edges))
+            or np.any(np.diff(edges) <= 0)):
+        raise ValueError("edges must be T + 1 >= 2 finite, increasing segment edges from 0 (segment_edges), "
+                         f"got {edges}")
     length = float(edges[-1])
     width = int(np.ceil(length))
     pos = _snap(edges + (width - length), length)  # width - length is exact (Sterbenz)
@@ -184,7 +186,8 @@ def extract_windows(
     finite = np.isfinite(forces[used]).all(axis=(1, 2))
     if not finite.all():
         raise ValueError(f"forces of dance {int(used[np.argmin(finite)])} contain NaN/inf values")
-    cs = np.concatenate([np.zeros(forces.shape[:1] + (1,) + forces.shape[2:]), np.cumsum(forces, axis=1, dtype=np.float64)], 1)
+    cs = np.concatenate([np.zeros(forces.shape[:1] + (1,) + forces.shape[2:]),
+                         np.cumsum(forces, axis=1, dtype=np.float64)], 1)
     at = first[:, None] + idx[None, :]  # [B, T + 1] whole samples of the edges
     c = cs[rollout[:, None], at]  # [B, T + 1, D]: C at the whole sample
     if np.any(frac):  # plus the cut sample's part: C(x) = cumsum[floor x] + frac(x) f[floor x]

@@ -24,8 +24,8 @@ import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import IO, Any
 
-__all__ = ["atomic_open", "remove_stale_temps", "write_text", "write_bytes", "write_json", "write_csv", "write_parquet", "typed_columns",
-           "fsync_dir"]
+__all__ = ["atomic_open", "remove_stale_temps", "write_text", "write_bytes", "write_json", "write_csv", "write_parquet",
+           "typed_columns", "fsync_dir"]
 
 
 def fsync_dir(folder: os.PathLike | str) -> None:
@@ -186,7 +186,8 @@ def _typed(values: list) -> list:
 
     for kind in (bool, int, float):
         try:
-            return [None if v is None or v == "" else parse(kind, v) for v in values] if present else [None] * len(values)
+            return ([None if v is None or v == "" else parse(kind, v) for v in values] if present
+                    else [None] * len(values))
         except (KeyError, ValueError, TypeError, OverflowError):
             continue
     return [None if v is None else str(v) for v in values]

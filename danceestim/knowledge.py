@@ -172,7 +172,7 @@ def transition_index(prev: Step | str | int, nxt: Step | str | int) -> int:
         ) from None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def candidate_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Padded per-step candidate tables for batched evaluation.
 

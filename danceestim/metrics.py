@@ -7,8 +7,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from danceestim.data import Dataset, Transitions, check_table
-from danceestim.validation import check_int, check_real, int_ids
 from danceestim.knowledge import STOP, Outcome, Step, Transition, transition_index
+from danceestim.validation import check_int, check_real, int_ids
 
 __all__ = ["Outcome", "outcomes", "summarize", "summarize_closed_loop", "confusion", "format_table", "lead_forces",
            "LEAD_TRANSITIONS"]
@@ -104,7 +104,8 @@ def summarize_closed_loop(decisions, table: Transitions, peak_force=None) -> dic
     }
     if peak_force is not None:
         f = np.asarray(peak_force, np.float64)[table.rollout, table.index]
-        for name, sel in (("success", o == Outcome.SUCCESS), ("mistake", o == Outcome.MISTAKE), ("stop", o == Outcome.STOP)):
+        for name, sel in (("success", o == Outcome.SUCCESS), ("mistake", o == Outcome.MISTAKE),
+                          ("stop", o == Outcome.STOP)):
             out[f"peak_force_{name}_n"] = float(np.mean(f[sel])) if sel.any() else float("nan")
     return out
 
@@ -200,7 +201,8 @@ def lead_forces(
             if not len(rows):
                 continue
             if np.any(bounds < n_inst):
-                raise ValueError(f"a {pair} boundary of subject {name} lies less than t_instant after its dance's start")
+                raise ValueError(f"a {pair} boundary of subject {name} lies less than t_instant after its "
+                                 "dance's start")
             inst = np.array([f[r, b - n_inst: b].mean() for r, b in zip(rows, bounds)])
             idx = bounds[:, None] + offsets[None, :]  # [n, L]
             inside = (idx >= 0) & (idx < dataset.n_samples[rows][:, None])

@@ -38,7 +38,8 @@ from jax.scipy.special import logsumexp
 
 from danceestim.data import load_npz, save_npz
 from danceestim.errors import FormatError
-from danceestim.evaluator import check_kappa, check_l, decide as evaluator_decide
+from danceestim.evaluator import check_kappa, check_l
+from danceestim.evaluator import decide as evaluator_decide
 from danceestim.features import segment_edges, segment_weights
 from danceestim.hmm import check_obs_values, filtering
 from danceestim.hmm._stats import lse_leading
@@ -475,7 +476,8 @@ def load_decider(path) -> LoadedDecider:
     except Exception as exc:  # noqa: BLE001 -- flatbuffers/StableHLO errors of a program that cannot be read
         raise FormatError(f"{path}: the decider's program cannot be read ({type(exc).__name__}: {exc})") from None
     dt = np.dtype(header["dtype"])
-    want = [((), np.dtype(np.int32)), ((header["length"], header["n_features"]), dt), ((), dt), ((), np.dtype(np.int32))]
+    want = [((), np.dtype(np.int32)), ((header["length"], header["n_features"]), dt), ((), dt),
+            ((), np.dtype(np.int32))]
     got = [(tuple(a.shape), np.dtype(a.dtype)) for a in exported.in_avals]
     out = [(tuple(a.shape), np.dtype(a.dtype)) for a in exported.out_avals]
     if got != want or len(out) != 1 or out[0][0] != () or out[0][1].kind not in "iu":

@@ -30,11 +30,9 @@ kernels that run under ``jit`` take ``jax.Array``.
 
 from __future__ import annotations
 
-from typing import Union
-
 import jax
 import numpy as np
 
 __all__ = ["ArrayLike"]
 
-ArrayLike = Union[jax.Array, np.ndarray]
+ArrayLike = jax.Array | np.ndarray

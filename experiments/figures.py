@@ -30,9 +30,9 @@ from danceestim.knowledge import PAPER_SEQUENCES, Outcome, Step
 from danceestim.metrics import outcomes
 
 __all__ = ["METHOD_NAMES", "CHANNELS", "method_label", "sequence_label", "relative_luminance", "contrast_ratio",
-           "text_color", "color_limits", "kappa_label", "heatmap_figure", "heatmap", "outcome_grid_figure", "outcome_grid",
-           "fy_overlay_figure", "fy_overlay", "tradeoff_figure", "tradeoff", "skill_figure", "skill_curve",
-           "closed_loop_figure", "closed_loop_curves", "save"]
+           "text_color", "color_limits", "kappa_label", "heatmap_figure", "heatmap", "outcome_grid_figure",
+           "outcome_grid", "fy_overlay_figure", "fy_overlay", "tradeoff_figure", "tradeoff", "skill_figure",
+           "skill_curve", "closed_loop_figure", "closed_loop_curves", "save"]
 
 _COLORS = {Outcome.SUCCESS: "#2a9d3a", Outcome.STOP: "#e9a21b", Outcome.MISTAKE: "#d62828"}
 _MARKS = {Outcome.SUCCESS: "o", Outcome.STOP: "s", Outcome.MISTAKE: "x"}
@@ -295,7 +295,8 @@ def fy_overlay_figure(data: Mapping[str, Dataset], *, before: float = 1.0, after
                 inside = sel & (tab.boundary - lo >= 0) & (tab.boundary + hi <= ds.n_samples[tab.rollout])
                 if not inside.any():
                     continue
-                traces = np.stack([ds.forces[r, b - lo: b + hi, ch] for r, b in zip(tab.rollout[inside], tab.boundary[inside])])
+                traces = np.stack([ds.forces[r, b - lo: b + hi, ch]
+                                   for r, b in zip(tab.rollout[inside], tab.boundary[inside])])
                 mu, sd = traces.mean(0), traces.std(0)
                 ax.plot(t, mu, color=color, lw=1.4)
                 ax.fill_between(t, mu - sd, mu + sd, color=color, alpha=0.2, lw=0)
@@ -312,7 +313,8 @@ def fy_overlay_figure(data: Mapping[str, Dataset], *, before: float = 1.0, after
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="best")
     band = patches.Patch(color="0.35", alpha=0.25, lw=0, label="band: ±1 SD over trials")
-    window = patches.Patch(color=_WINDOW, alpha=0.55, lw=0, label=f"T_effective = {t_effective:g} s: the estimator's window")
+    window = patches.Patch(color=_WINDOW, alpha=0.55, lw=0,
+                           label=f"T_effective = {t_effective:g} s: the estimator's window")
     fig.legend(handles=[band, window], loc="outside lower center", ncol=2, fontsize=8)
     what = "/".join(CHANNELS[c] for c in chans) if len(chans) < len(CHANNELS) else "F/T"
     fig.suptitle(f"{what} around the {prev.name} boundary: mean ± 1 SD over trials, per next step", fontsize=10)
@@ -459,8 +461,10 @@ def skill_figure(skill, rates: Mapping[str, Any], *, ylabel: str = "success rate
     ax = fig.add_subplot()
     skill = np.asarray(skill, np.float64)
     order = np.argsort(skill)
-    for (label, r), (marker, style) in zip(rates.items(), [_METHOD_STYLE.get(str(k).lower(), ("o", "-")) for k in rates]):
-        ax.plot(skill[order], np.asarray(r, np.float64)[order], marker=marker, linestyle=style, label=method_label(label))
+    for (label, r), (marker, style) in zip(rates.items(),
+                                           [_METHOD_STYLE.get(str(k).lower(), ("o", "-")) for k in rates]):
+        ax.plot(skill[order], np.asarray(r, np.float64)[order], marker=marker, linestyle=style,
+                label=method_label(label))
     ax.set_xlabel("leader skill (0 = novice like C, 1 = expert like A)")
     ax.set_ylabel(ylabel)
     ax.set_xlim(-0.03, 1.03)

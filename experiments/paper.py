@@ -51,9 +51,9 @@ from danceestim import files
 from danceestim.baselines import NeuralNetwork, NNConfig, ThresholdRules
 from danceestim.data import Dataset, Transitions
 from danceestim.estimator import StepEstimator
-from danceestim.metrics import confusion, format_table, lead_forces, summarize
 from danceestim.experiments import figures, runs
 from danceestim.experiments.configs import PaperConfig, to_dict
+from danceestim.metrics import confusion, format_table, lead_forces, summarize
 
 RESULTS_VERSION = 1
 METHOD_ORDER = ("hmm", "hmm_mmi", "nn", "rules")
@@ -90,7 +90,8 @@ def _results_fingerprint(paths, art) -> bool:
 
 
 def _verifiers():
-    return {"train.npz": runs.carries_fingerprint, "test.npz": runs.carries_fingerprint, "results": _results_fingerprint}
+    return {"train.npz": runs.carries_fingerprint, "test.npz": runs.carries_fingerprint,
+            "results": _results_fingerprint}
 
 
 def split_keys(key) -> tuple:
@@ -165,7 +166,8 @@ def _run(cfg: PaperConfig, out: pathlib.Path, arts: dict, progress: bool) -> dic
     nn_selected = {name: {"width": nn.width, "learning_rate": nn.learning_rate, "val_loss": nn.val_loss}
                    for name, nn in zip(train.subject_names, methods.nn)}
     res = {"version": RESULTS_VERSION, "config": to_dict(cfg), "seeds": seeds, "results": results,
-           "confusion": conf, "lead_forces": lead_forces(test), "nn_selected": nn_selected, "timings_s": stages.timings, "figures": figs,
+           "confusion": conf, "lead_forces": lead_forces(test), "nn_selected": nn_selected,
+           "timings_s": stages.timings, "figures": figs,
            "compiles": compiles.so_far(), "fingerprint": arts["results"].fingerprint, "parquet": parquet}
     if closed is not None:
         res["closed_loop"] = closed
@@ -189,8 +191,10 @@ def train_methods(cfg: PaperConfig, train: Dataset, *, progress: bool) -> Method
     hmm = StepEstimator(cfg.hmm).fit(train, by_subject=True)
     mmi = None if cfg.mmi is None else StepEstimator(cfg.mmi).fit(train, by_subject=True)
     subjects = range(len(train.subject_names))
-    nns = [fit_subject_nn(cfg.nn, train, s) for s in tqdm(subjects, desc="baselines", disable=not progress, leave=False)]
-    rules = [ThresholdRules(t_instant=cfg.rules.t_instant, coverage=cfg.rules.coverage).fit(train.select(train.subject == s))
+    nns = [fit_subject_nn(cfg.nn, train, s)
+           for s in tqdm(subjects, desc="baselines", disable=not progress, leave=False)]
+    rules = [ThresholdRules(t_instant=cfg.rules.t_instant, coverage=cfg.rules.coverage)
+             .fit(train.select(train.subject == s))
              for s in subjects]
     return Methods(hmm, mmi, nns, rules)
 
@@ -276,7 +280,8 @@ def write_closed_loop_tables(out: pathlib.Path, closed: dict, offline: dict) -> 
             for m, r in by_m.items():
                 off = offline.get(subj, {}).get(m, {})
                 rows.append({"subject": subj, "method": m, **{k: r.get(k) for k in CLOSED_LOOP_COLUMNS},
-                             "offline_rate_method1": off.get("rate_method1"), "offline_rate_method2": off.get("rate_method2")})
+                             "offline_rate_method1": off.get("rate_method1"),
+                             "offline_rate_method2": off.get("rate_method2")})
         files.write_csv(out / f"closed_loop_{mode}.csv", rows)
         title = ("Closed loop, halt (the paper's protocol: a dance ends at its first STOP or mistake)" if mode == "halt"
                  else "Closed loop, recover (the robot detects a wrong step, stops and rejoins at the next boundary)")

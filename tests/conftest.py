@@ -1,5 +1,3 @@
-import os
-
 from danceestim.runtime import configure_xla  # noqa: E402
 
 configure_xla()  # the deadlock precaution; one host device (the tests' timings don't matter)

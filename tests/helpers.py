@@ -95,5 +95,6 @@ def assert_parquet_copies(folder, names):
                 elif isinstance(got, str):
                     assert got == text, (name, f)
                 else:  # typed: the number (or bool) the CSV text spells
-                    assert not isinstance(got, str) and (str(got) == text or float(got) == float(text)), (name, f, got, text)
+                    assert not isinstance(got, str) and (str(got) == text or float(got) == float(text)), (
+                        name, f, got, text)
         assert any(not isinstance(v, str) for f in cols for v in cols[f] if v is not None), f"{name}: no typed column"

@@ -10,14 +10,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import random_model
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_estimator import synthetic_dataset
 
 from danceestim import Step, hmm
 from danceestim.data import FormatError, save_npz
 from danceestim.estimator import EstimatorConfig, StepEstimator, decide, evaluate
-from helpers import random_model
-from test_estimator import synthetic_dataset
 
 pytestmark = pytest.mark.usefixtures("user_errors")  # the errors users see (conftest)
 
@@ -313,7 +313,8 @@ def test_replaced_params_are_checked(fitted, kind):
         "weights_shift": lambda: good.replace(log_weights=good.log_weights + 5.0),
         "eleven": lambda: good[:, :11],
         "pooled_shape": lambda: good[0],
-        "wrong_n": lambda: good.replace(**{k: getattr(good, k)[:, :, :4] for k in ("log_init", "log_weights", "means", "chol")},
+        "wrong_n": lambda: good.replace(**{k: getattr(good, k)[:, :, :4]
+                                           for k in ("log_init", "log_weights", "means", "chol")},
                                         log_trans=good.log_trans[:, :, :4, :4]),
         "not_params": lambda: {"means": good.means},
     }[kind]()
@@ -337,7 +338,7 @@ def test_loaded_estimator_with_bad_models_is_a_format_error(fitted, tmp_path):
         "eleven models": {k: v[:, :11] for k, v in leaves.items()},
         "unnormalised": dict(leaves, log_weights=leaves["log_weights"] + 5.0),
     }
-    for what, arrays in cases.items():
+    for _what, arrays in cases.items():
         save_npz(path, header, arrays, kind="estimator")
         with pytest.raises(FormatError, match=str(path)):
             StepEstimator.load(path)

@@ -5,10 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import LL_RTOL, X64_ATOL, brute_force, random_model
 
 from danceestim import hmm
 from danceestim.calculator import tail_log_probs, tails_for_windows
-from helpers import LL_RTOL, X64_ATOL, brute_force, random_model
 
 
 def _models(rng, k, n, m, d, jump, offset=0.0, dtype=jnp.float32):

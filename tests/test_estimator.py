@@ -2,9 +2,9 @@
 
 import dataclasses
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from danceestim import PAPER_SEQUENCES, STOP, WALTZ, Step, hmm, transition_index
@@ -29,7 +29,7 @@ def synthetic_dataset(rng, n_trials=6, noise=1.0, n_subjects=1):
     steps = -np.ones((len(dances), k_max), np.int32)
     bounds = -np.ones((len(dances), k_max + 1), np.int32)
     ramp = np.clip((np.arange(STEP_SAMPLES) - 60) / 90.0, 0, 1)
-    for r, (seq, sub, tr) in enumerate(dances):
+    for r, (seq, _sub, _tr) in enumerate(dances):
         steps[r, : len(seq)] = [int(s) for s in seq]
         bounds[r, : len(seq) + 1] = np.arange(len(seq) + 1) * STEP_SAMPLES
         for k in range(len(seq) - 1):
@@ -80,9 +80,11 @@ def test_feature_extractor_against_loop(rng):
             want = (part[:, None] * forces[r, i]).sum(0) / (hi - lo)
             np.testing.assert_allclose(got[b, t], want, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="does not fit"):
-        extract_windows(forces, np.array([500] * 3), np.array([0]), np.array([10]), t_effective=0.37, n_segments=7, rate_hz=RATE)
+        extract_windows(forces, np.array([500] * 3), np.array([0]), np.array([10]), t_effective=0.37, n_segments=7,
+                        rate_hz=RATE)
     with pytest.raises(ValueError, match="window too short"):
-        extract_windows(forces, np.array([500] * 3), np.array([0]), np.array([400]), t_effective=0.03, n_segments=7, rate_hz=RATE)
+        extract_windows(forces, np.array([500] * 3), np.array([0]), np.array([400]), t_effective=0.03, n_segments=7,
+                        rate_hz=RATE)
 
 
 @pytest.fixture(scope="module")
@@ -243,7 +245,8 @@ def test_discriminative_fine_tuning_improves_its_objective(tmp_path):
     assert loss[-1] < loss[0]
     a = np.asarray(hmm.to_probs(est.params)[1])
     assert np.all(a[:, ~hmm.band_mask(5, 2)] == 0)
-    assert np.all(np.isfinite(est.reference_log_probs(train.transitions().prev, est.windows(train, train.transitions()))[:, :2]))
+    assert np.all(np.isfinite(
+        est.reference_log_probs(train.transitions().prev, est.windows(train, train.transitions()))[:, :2]))
 
 
 @pytest.mark.slow
@@ -255,7 +258,8 @@ def test_methods_by_name_share_the_interface():
     test = synthetic_dataset(rng, n_trials=2)
     table = test.transitions()
     for name, cls in METHODS.items():
-        kw = {"n_segments": 5, "n_mix": 1, "t_effective": 0.5} if name == "hmm" else ({"epochs": 50} if name == "nn" else {})
+        kw = ({"n_segments": 5, "n_mix": 1, "t_effective": 0.5} if name == "hmm"
+              else ({"epochs": 50} if name == "nn" else {}))
         m = cls(**kw).fit(train)
         assert m.name == name
         dec = m.predict(test, table)
@@ -287,7 +291,8 @@ def test_summarize_closed_loop_counts_never_reached():
 
     table = Transitions(rollout=np.array([0, 0, 0, 1, 1, 1]), index=np.array([0, 1, 2, 0, 1, 2]),
                         prev=np.array([0, 2, 1, 0, 2, 1]), next=np.array([2, 1, 3, 2, 1, 3]),
-                        boundary=np.array([10, 20, 30, 10, 20, 30]), subject=np.zeros(6, int), trial=np.array([0, 0, 0, 1, 1, 1]))
+                        boundary=np.array([10, 20, 30, 10, 20, 30]), subject=np.zeros(6, int),
+                        trial=np.array([0, 0, 0, 1, 1, 1]))
     decisions = np.array([[2, 1, 3], [2, -1, -2]])  # dance 1 stops at its second transition
     peak = np.array([[10.0, 12.0, 11.0], [10.0, 30.0, 0.0]])
     r = summarize_closed_loop(decisions, table, peak)

@@ -7,9 +7,9 @@ import csv
 import json
 
 import pytest
+from helpers import assert_parquet_copies
 
 from danceestim.experiments import cli
-from helpers import assert_parquet_copies
 
 
 def _rows(path):
@@ -31,9 +31,9 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
                      "--set", "sim.test_trials=5"] + TINY) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["version"] == 1 and set(res["results"]) == {"A", "C"}
-    for subj, by_method in res["results"].items():
+    for _subj, by_method in res["results"].items():
         assert set(by_method) == {"hmm", "hmm_mmi", "nn", "rules"}
-        for m, r in by_method.items():
+        for _m, r in by_method.items():
             # 5 trials x 8 transitions (sequence 1) + 5 x 4 (sequence 2); 10 dances
             assert r["transitions"] == 5 * 8 + 5 * 4 == 60
             assert r["success"] + r["stop"] + r["mistake"] == 60
@@ -60,7 +60,7 @@ def test_paper_cli_end_to_end(tmp_path, capsys):
     for mode in ("halt",):
         by_subject = res["closed_loop"][mode]
         assert set(by_subject) == {"A", "C"}
-        for subj, by_m in by_subject.items():
+        for _subj, by_m in by_subject.items():
             assert set(by_m) == {"hmm", "hmm_mmi", "nn"}
             for r in by_m.values():
                 assert r["success"] + r["stop"] + r["mistake"] + r["not_reached"] == 60

@@ -6,12 +6,18 @@ References are written naively here: the integral of the piecewise-constant sign
 
 import numpy as np
 import pytest
+from test_estimator import synthetic_dataset
 
 from danceestim import online
 from danceestim.estimator import EstimatorConfig
-from danceestim.features import (extract_instant, extract_windows, segment_edges, segment_weights, window_samples,
-                                 windows_for)
-from test_estimator import synthetic_dataset
+from danceestim.features import (
+    extract_instant,
+    extract_windows,
+    segment_edges,
+    segment_weights,
+    window_samples,
+    windows_for,
+)
 
 R, S, D = 3, 240, 6
 

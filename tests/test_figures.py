@@ -274,7 +274,8 @@ def test_skill_and_closed_loop(tmp_path, rng):
                                                                               "nn": rng.uniform(40, 100, 6)})
     _png(tmp_path / "skill.png")
     ax = fig.axes[0]
-    assert ax.get_xlabel().startswith("leader skill") and [t.get_text() for t in ax.get_legend().get_texts()] == ["HMM", "NN"]
+    assert (ax.get_xlabel().startswith("leader skill")
+            and [t.get_text() for t in ax.get_legend().get_texts()] == ["HMM", "NN"])
     xs = ax.lines[0].get_xdata()
     assert np.all(np.diff(xs) >= 0)  # drawn in order of skill
     k = np.array([1.0, 2.0, 10.0])

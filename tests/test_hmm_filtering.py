@@ -9,12 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_estimator import synthetic_dataset
 
 from danceestim import hmm, online
 from danceestim.calculator import tails_for_windows
 from danceestim.estimator import StepEstimator
 from danceestim.hmm import filtering
-from test_estimator import synthetic_dataset
 
 
 def _chain(rng, n, max_jump):

@@ -4,10 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import LL_RTOL, POST_ATOL, brute_force, brute_force_counts, random_model
 from hmmlearn.hmm import GMMHMM
 
 from danceestim import hmm
-from helpers import LL_RTOL, POST_ATOL, brute_force, brute_force_counts, random_model
 
 SHAPES = [  # (N, M, D, T, max_jump)
     (3, 1, 2, 4, 2),
@@ -108,7 +108,8 @@ def test_indexing_the_batch(rng):
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *[hmm.from_probs(*random_model(rng, 3, 2, 2)) for _ in range(4)])
     for i in (0, 3, -1, np.int64(2)):
         got, want = stacked[i], jax.tree.map(lambda x: x[i], stacked)
-        assert got.batch_shape == () and all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)))
+        assert got.batch_shape == () and all(np.array_equal(a, b)
+                                             for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)))
     before = hparams._first_axis._cache_size()
     stacked[1]
     assert hparams._first_axis._cache_size() == before

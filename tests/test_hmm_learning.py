@@ -6,15 +6,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import PARAM_ATOL, X64_ATOL, emission_probs, random_model
 from hmmlearn.hmm import GMMHMM
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from danceestim import hmm
+from danceestim.hmm import _kernels, learning
 from danceestim.hmm import init as hinit
-from danceestim.hmm import learning
-from danceestim.hmm import _kernels
-from helpers import PARAM_ATOL, X64_ATOL, emission_probs, random_model
 
 TINY_FLOOR = 1e-7  # a floor that never binds on the well-conditioned data below
 
@@ -372,7 +371,8 @@ def test_padded_mixtures_are_the_same_model(rng):
         got, ll = hmm.baum_welch(padded, obs, n_iter=10)
         assert np.all(np.asarray(got.log_weights)[..., m:] == -np.inf)
         np.testing.assert_allclose(ll, ll_ref, rtol=1e-5)
-        np.testing.assert_allclose(hmm.log_likelihood(got, windows), hmm.log_likelihood(ref, windows), rtol=1e-5, atol=1.5e-3)
+        np.testing.assert_allclose(hmm.log_likelihood(got, windows), hmm.log_likelihood(ref, windows),
+                                   rtol=1e-5, atol=1.5e-3)
 
 
 def _alone(part, obs, n_iter):

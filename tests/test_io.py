@@ -20,15 +20,16 @@ pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
+from rosbags.rosbag2 import StoragePlugin  # noqa: E402
+from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
+from test_estimator import synthetic_dataset  # noqa: E402
 
 from danceestim import PAPER_SEQUENCES, Step  # noqa: E402
 from danceestim import io as dio  # noqa: E402
 from danceestim.data import Dataset  # noqa: E402
 from danceestim.errors import FormatError, MissingFileError  # noqa: E402
 from danceestim.estimator import EstimatorConfig, StepEstimator  # noqa: E402
-from test_estimator import synthetic_dataset  # noqa: E402
 
 KINDS = ("mcap", "sqlite3", "ros1")
 T0 = 1_700_000_000 * 10**9  # the test bags' first header stamp (ns)
@@ -55,7 +56,8 @@ def write_test_bag(path, kind, *, stamps=None, values=None, steps=(), latency_ns
     if ros1:
         writer = Writer1(path)
     else:
-        writer = Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3)
+        writer = Writer2(path, version=9,
+                         storage_plugin=StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3)
     with writer:
         msgs = []
         if stamps is not None:
@@ -188,7 +190,8 @@ def test_read_1khz_bag_block_averages_to_100hz(tmp_path, kind):
     # stamps jitter by up to 0.2 ms (a fifth of a period) and arrive 7 ms late: boundaries come
     # from the first header stamp, the steps from their receive times
     stamps, values, steps = recording(rng, jitter_ns=200_000)
-    bag = write_test_bag(bag_path(tmp_path, kind), kind, stamps=stamps, values=values, steps=steps, latency_ns=7_000_000)
+    bag = write_test_bag(bag_path(tmp_path, kind), kind, stamps=stamps, values=values, steps=steps,
+                         latency_ns=7_000_000)
     got = dio.read_rosbag(bag, rate_hz=100.0)
     want = expected_forces(values, 10)
     assert got.forces.shape == (1, 250, 6) and got.n_samples.tolist() == [250]
@@ -315,7 +318,8 @@ def test_simulated_dances_round_trip_through_a_bag(tmp_path):
 
     sim_ds = sim.simulate(["A"], {"s": ["CCL", "NT", "CCR"]}, 1, key=jax.random.key(0))
     for version in (1, 2):
-        back = dio.read_rosbag(dio.write_rosbag(sim_ds, tmp_path / f"v{version}", version=version, sensor_rate_hz=1000.0))
+        back = dio.read_rosbag(dio.write_rosbag(sim_ds, tmp_path / f"v{version}", version=version,
+                                                sensor_rate_hz=1000.0))
         assert_same_dances(back, sim_ds)
 
 
@@ -407,15 +411,18 @@ def test_bag_errors_name_bag_and_topic(tmp_path, kind):
         "missing step": (dict(steps=None), r"no topic '/dance/step'"),
         "wrong type": (dict(wrench_type=STRING), r"topic '/ft_sensor/wrench' carries std_msgs/msg/String, "
                                                  r"expected geometry_msgs/msg/WrenchStamped"),
-        "wrong step type": (dict(step_type="geometry_msgs/msg/Vector3"), r"'/dance/step' carries geometry_msgs/msg/Vector3"),
+        "wrong step type": (dict(step_type="geometry_msgs/msg/Vector3"),
+                            r"'/dance/step' carries geometry_msgs/msg/Vector3"),
         "unknown step": (dict(steps=_steps((0.0, "CCL"), (0.8, "FOXTROT"), (2.4, "END"))), r"unknown step 'FOXTROT'"),
         "no end": (dict(steps=_steps(*GOOD_STEPS[:3])), r"'/dance/step': no END message"),
         "after end": (dict(steps=_steps(*GOOD_STEPS, (2.45, "CCL"))), r"comes after END"),
-        "waltz": (dict(steps=_steps((0.0, "CCL"), (0.8, "RT"), (2.4, "END"))), r"'/dance/step': transition CCL->RT breaks"),
+        "waltz": (dict(steps=_steps((0.0, "CCL"), (0.8, "RT"), (2.4, "END"))),
+                  r"'/dance/step': transition CCL->RT breaks"),
         "one step": (dict(steps=_steps((0.0, "CCL"), (2.4, "END"))), r"needs at least 2 steps"),
         "outside": (dict(steps=_steps(*GOOD_STEPS[:3], (2.6, "END"))), r"END at t = 2.600000 s lies outside the "
                                                                       r"recorded span of '/ft_sensor/wrench'"),
-        "before": (dict(steps=_steps((-0.5, "CCL"), *GOOD_STEPS[1:])), r"step 0 \(CCL\) at t = -0.500000 s lies outside"),
+        "before": (dict(steps=_steps((-0.5, "CCL"), *GOOD_STEPS[1:])),
+                   r"step 0 \(CCL\) at t = -0.500000 s lies outside"),
         "same sample": (dict(steps=_steps((0.0, "CCL"), (0.801, "NT"), (0.803, "CCR"), (2.4, "END"))),
                         r"CCR \(message 2\) starts at sample 80, not after NT"),
     }
@@ -613,7 +620,8 @@ def test_user_written_csv_with_string_ids_and_no_subject_columns(tmp_path):
     rows = [[d, repr(j / 50.0), *x[i, j].tolist()] for i, d in enumerate(["walk-b", "walk-a"]) for j in range(40)]
     samples = _csv(tmp_path / "s.csv", dio.SAMPLE_COLUMNS, rows)
     steps = _csv(tmp_path / "k.csv", ["dance", "step", "start", "end"],
-                 [["walk-a", "NT", 0, 12], ["walk-a", "ST", 12, 30], ["walk-b", "ccl", 3, 20], ["walk-b", "CCR", 20, 40]])
+                 [["walk-a", "NT", 0, 12], ["walk-a", "ST", 12, 30], ["walk-b", "ccl", 3, 20],
+                  ["walk-b", "CCR", 20, 40]])
     got = dio.read_table(samples, steps)
     assert got.rate_hz == 50.0 and got.n_samples.tolist() == [40, 40]
     np.testing.assert_array_equal(got.forces, x.astype(np.float32))  # dances in samples order

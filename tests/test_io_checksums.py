@@ -17,12 +17,13 @@ pytest.importorskip("rosbags")
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
+from test_io import assert_same_dances, small_dataset, write_test_bag  # noqa: E402
+
 import danceestim  # noqa: E402
 from danceestim import Step  # noqa: E402
 from danceestim import io as dio  # noqa: E402
 from danceestim.data import Dataset  # noqa: E402
 from danceestim.errors import FormatError  # noqa: E402
-from test_io import assert_same_dances, small_dataset, write_test_bag  # noqa: E402
 
 BAGS = {"mcap": dict(version=2, storage="mcap"), "sqlite3": dict(version=2, storage="sqlite3"), "ros1": dict(version=1)}
 KINDS = (*BAGS, "parquet")

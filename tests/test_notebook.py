@@ -42,7 +42,8 @@ def test_notebook_runs():
     assert not [o for o in outputs if o.get("output_type") == "error"]
     images = [o for o in outputs if "image/png" in o.get("data", {})]
     assert len(images) >= 5, len(images)
-    printed = "".join(o.get("text", "") for o in outputs if o.get("output_type") == "stream" and o.get("name") == "stdout")
+    printed = "".join(o.get("text", "") for o in outputs
+                      if o.get("output_type") == "stream" and o.get("name") == "stdout")
 
     # every cell that prints a study also shows its figure
     for c in code:
@@ -63,7 +64,8 @@ def test_notebook_runs():
 
     # M x N and T_effective: complete grids in range, the T_effective grid over all 2 + 6 leaders
     mn = _tagged(printed, "M x N")
-    assert {k.split()[0] for k in mn} == {"A", "C"} and len(mn) >= 4 and all(_in_range(v) and len(v) >= 2 for v in mn.values())
+    assert ({k.split()[0] for k in mn} == {"A", "C"} and len(mn) >= 4
+            and all(_in_range(v) and len(v) >= 2 for v in mn.values()))
     te = _tagged(printed, "T_eff")
     assert len(te) >= 3 and all(_in_range(v) and len(v) == 8 for v in te.values()), te
     assert np.ptp(np.array(list(te.values()))) >= 5.0  # leaders (and windows) differ
@@ -72,7 +74,8 @@ def test_notebook_runs():
     to = _tagged(printed, "trade-off")
     for subj in ("A", "C"):
         for method in ("HMM", "NN"):
-            kappa, stop, mistake = (np.array(to[f"{subj} {method} {what}"]) for what in ("kappa", "STOP %", "mistake %"))
+            kappa, stop, mistake = (np.array(to[f"{subj} {method} {what}"])
+                                    for what in ("kappa", "STOP %", "mistake %"))
             assert kappa[0] == 1.0 and kappa[-1] > 1.0 and np.all(np.diff(kappa) >= 0)  # printed rounded
             assert len(kappa) == len(stop) == len(mistake) >= 3
             assert _in_range(stop) and _in_range(mistake) and np.all(stop + mistake <= 100.0 + 1e-9)

@@ -9,12 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_estimator import synthetic_dataset
 
 from danceestim import STOP, online
 from danceestim.baselines import NeuralNetwork
 from danceestim.errors import FormatError
 from danceestim.estimator import EstimatorConfig, StepEstimator
-from test_estimator import synthetic_dataset
 
 # every test shares the module fixture: one pytest-xdist worker runs them all and the fixture once
 # (``--dist loadgroup``, pyproject)
@@ -102,7 +102,8 @@ def test_pure_core_in_a_scan_vmapped_over_dances(fitted):
                 stream, k = carry
                 x, t = inputs
                 stream = online.push(core.spec, stream, x)
-                at = (t + 1 == bnd[k + 1]) & (k + 1 < bnd.shape[0] - 1) & (stp[jnp.minimum(k + 1, stp.shape[0] - 1)] >= 0)
+                at = ((t + 1 == bnd[k + 1]) & (k + 1 < bnd.shape[0] - 1)
+                      & (stp[jnp.minimum(k + 1, stp.shape[0] - 1)] >= 0))
                 dec = online.core_decide(core, stream, stp[k])
                 return (stream, jnp.where(t + 1 == bnd[k + 1], k + 1, k)), jnp.where(at, dec, -9)
 

@@ -21,9 +21,9 @@ import time
 
 import numpy as np
 import pytest
+from helpers import assert_parquet_copies
 
 from danceestim.experiments import cli, configs, paper, runs, sweep
-from helpers import assert_parquet_copies
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 

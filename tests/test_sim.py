@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from danceestim import sim
-from danceestim import PAPER_SEQUENCES, Step
+from danceestim import PAPER_SEQUENCES, Step, sim
 from danceestim.data import Dataset
 from danceestim.features import extract_windows
-from danceestim.metrics import lead_forces
 from danceestim.knowledge import STEP_GEOMETRY, measure_duration, sequence_start_poses, step_pose, successors
+from danceestim.metrics import lead_forces
 from danceestim.sim import closed_loop, controller, human, parallel, physics, rollout, simulation
 from danceestim.sim import plan as planning
 from danceestim.sim.model import ASSET, Geometry, for_mjx, geometry, ids, mj_model, mjx_model

@@ -7,8 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from danceestim import sim
-from danceestim import PAPER_SEQUENCES, Step
+from danceestim import PAPER_SEQUENCES, Step, sim
 from danceestim.baselines import NeuralNetwork
 from danceestim.data import Dataset
 from danceestim.errors import FormatError

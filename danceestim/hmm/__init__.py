@@ -29,8 +29,15 @@ devices: the fit's chunks, the Calculator's window slices), ``_smallla``.
 
 from danceestim.hmm._checks import check_obs_values, check_params, check_scores_finite
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, channel_scale, floor_covariance
-from danceestim.hmm.filtering import ScaledPosteriors, band_into, band_of, banded_forward, filter, scaled_forward_backward
-from danceestim.hmm.params import HMMParams, band_mask, from_probs, pad_mixtures, to_probs
+from danceestim.hmm.filtering import (
+    ScaledPosteriors,
+    band_into,
+    band_of,
+    banded_forward,
+    filter,
+    scaled_forward_backward,
+)
+from danceestim.hmm.gradient import Unconstrained, fit_gradient, from_unconstrained, to_unconstrained
 from danceestim.hmm.inference import (
     Posteriors,
     final_state_log_posterior,
@@ -39,9 +46,9 @@ from danceestim.hmm.inference import (
     posteriors,
     score_final_states,
 )
-from danceestim.hmm.learning import baum_welch
 from danceestim.hmm.init import equal_size_clusters, init_left_to_right, init_paper
-from danceestim.hmm.gradient import Unconstrained, fit_gradient, from_unconstrained, to_unconstrained
+from danceestim.hmm.learning import baum_welch
+from danceestim.hmm.params import HMMParams, band_mask, from_probs, pad_mixtures, to_probs
 
 __all__ = [
     "HMMParams",

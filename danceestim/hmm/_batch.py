@@ -62,7 +62,7 @@ def broadcast_apply(fn: Callable, args: Sequence[Any], ranks: Sequence[Any]):
         )
     for lvl in mapped_levels:
         axes = []
-        for k, i in enumerate(idx):
+        for k, _i in enumerate(idx):
             shp = (1,) * (nb - len(shapes[k])) + tuple(shapes[k])
             axes.append(0 if shp[lvl] != 1 else None)
         in_axes_per_level.append(axes)

@@ -11,7 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from danceestim.validation import as_array, check_finite_array, check_float_dtype, check_int, check_int_array, is_concrete
+from danceestim.validation import (
+    as_array,
+    check_finite_array,
+    check_float_dtype,
+    check_int,
+    check_int_array,
+    is_concrete,
+)
 
 PROB_ATOL = 1e-4  # float32 probabilities summed over ~10 entries: a few ulps, with margin
 LOGPROB_ATOL = 1e-4  # |log sum p - 0| for normalised log-probability rows, same margin
@@ -112,7 +119,8 @@ def check_params(params, what: str = "params") -> None:
     max_jump = check_int(f"{what}.max_jump", params.max_jump, lo=0)
     dtypes = {name: check_float_dtype(f"{what}.{name}", getattr(params, name)) for name in EVENT_SHAPES}
     if len(set(dtypes.values())) != 1:
-        raise TypeError(f"{what} leaves must share one float dtype, got " + ", ".join(f"{k}: {v}" for k, v in dtypes.items()))
+        raise TypeError(f"{what} leaves must share one float dtype, got "
+                        + ", ".join(f"{k}: {v}" for k, v in dtypes.items()))
     if np.ndim(params.means) < 3:
         raise ValueError(f"{what}.means must have shape [..., N, M, D], got {np.shape(params.means)}")
     if params.n_states < 1 or params.n_mix < 1 or params.n_features < 1:

@@ -26,7 +26,7 @@ def distinct(devices: Sequence[jax.Device]) -> list[jax.Device]:
     return list(dict.fromkeys(devices))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def mesh(devices: tuple[jax.Device, ...]) -> Mesh:
     """A one-axis mesh (axis ``"d"``) over ``devices`` (distinct). One ``shard_map`` program
     runs on all of them at once and compiles once; one program a device compiles once a device

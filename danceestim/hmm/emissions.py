@@ -37,7 +37,8 @@ class Prepared(NamedTuple):
 
 
 log_trans_band = band_of
-"""Diagonals of a ``[N, N]`` log transition matrix: ``[N, max_jump + 1]`` (:func:`~danceestim.hmm.filtering.band_of`)."""
+"""Diagonals of a ``[N, N]`` log transition matrix: ``[N, max_jump + 1]``
+(:func:`~danceestim.hmm.filtering.band_of`)."""
 
 
 def prepare(params: HMMParams) -> Prepared:

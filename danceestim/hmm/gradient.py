@@ -19,15 +19,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax import lax
-
 from jaxtyping import Array, Float, Shaped
 
-from danceestim.hmm import _checks
-from danceestim.shapes import ArrayLike
-from danceestim.hmm import _kernels
+from danceestim.hmm import _checks, _kernels
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR
-from danceestim.validation import check_int, check_real
 from danceestim.hmm.params import HMMParams
+from danceestim.shapes import ArrayLike
+from danceestim.validation import check_int, check_real
 
 __all__ = ["fit_gradient", "Unconstrained", "to_unconstrained", "from_unconstrained"]
 
@@ -42,7 +40,8 @@ class Unconstrained(NamedTuple):
     chol_raw: jax.Array
 
 
-def to_unconstrained(params: HMMParams, scale: Float[Array, " D"], cov_floor: Float[ArrayLike, ""] | float) -> Unconstrained:
+def to_unconstrained(params: HMMParams, scale: Float[Array, " D"],
+                     cov_floor: Float[ArrayLike, ""] | float) -> Unconstrained:
     """Map one model (traceable) to the unconstrained parameters; inverse of
     :func:`from_unconstrained` for covariances above the floor ``cov_floor * diag(scale^2)``.
 
@@ -61,7 +60,8 @@ def to_unconstrained(params: HMMParams, scale: Float[Array, " D"], cov_floor: Fl
     tiny = jnp.finfo(cov.dtype).tiny ** 0.5
     ok = jnp.all(jnp.isfinite(exact), axis=(-1, -2)) & jnp.all(jnp.diagonal(exact, axis1=-2, axis2=-1) > tiny, axis=-1)
     chol = jnp.where(ok[..., None, None], exact, half)
-    ok_half = jnp.all(jnp.isfinite(chol), axis=(-1, -2)) & jnp.all(jnp.diagonal(chol, axis1=-2, axis2=-1) > tiny, axis=-1)
+    ok_half = (jnp.all(jnp.isfinite(chol), axis=(-1, -2))
+               & jnp.all(jnp.diagonal(chol, axis1=-2, axis2=-1) > tiny, axis=-1))
     chol = jnp.where(ok_half[..., None, None], chol, params.chol)
     diag = jnp.diagonal(chol, axis1=-2, axis2=-1)
     raw = jnp.tril(chol, -1) + jnp.einsum("...i,ij->...ij", jnp.log(diag), jnp.eye(d, dtype=chol.dtype))
@@ -123,7 +123,8 @@ def _fit_one(params: HMMParams, obs, lengths, n_steps: int, learning_rate, cov_f
 
 @partial(jax.jit, static_argnames=("n_steps",))
 def _fit_gradient_jit(params, obs, lengths, n_steps, learning_rate, cov_floor):
-    return _kernels.apply(lambda p, o, l: _fit_one(p, o, l, n_steps, learning_rate, cov_floor), params, obs, lengths, seq_rank=3)
+    return _kernels.apply(lambda p, o, l: _fit_one(p, o, l, n_steps, learning_rate, cov_floor),
+                          params, obs, lengths, seq_rank=3)
 
 
 def fit_gradient(

@@ -22,13 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-
 from jaxtyping import Array, Float, Int, Key, Shaped, UInt32
 
 from danceestim.hmm import _checks
-from danceestim.shapes import ArrayLike
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, channel_scale, floor_covariance, safe_log
 from danceestim.hmm.params import HMMParams, band_mask
+from danceestim.shapes import ArrayLike
 from danceestim.validation import check_float_dtype, check_int, check_real
 
 __all__ = ["init_paper", "init_left_to_right", "equal_size_clusters", "cluster_cost"]
@@ -274,7 +273,8 @@ def init_left_to_right(
     """
     _check_common(obs, n_mix, max_jump, cov_floor)
     check_int("n_states (N)", n_states, lo=1)
-    if not (hasattr(key, "dtype") and (jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) or key.dtype == jnp.uint32)):
+    if not (hasattr(key, "dtype")
+            and (jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) or key.dtype == jnp.uint32)):
         raise TypeError(f"key must be a JAX PRNG key (jax.random.key(seed)), got {type(key).__name__}")
     shape = tuple(np.shape(obs))
     _checks.check_lengths(lengths, shape)

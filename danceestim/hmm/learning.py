@@ -33,17 +33,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.sharding import NamedSharding, PartitionSpec
-
-from danceestim.hmm import _checks
-from danceestim.validation import check_int, check_real
-
 from jaxtyping import Array, Float, Shaped
 
-from danceestim.hmm import _devices, _kernels, _smallla
+from danceestim.hmm import _checks, _devices, _kernels, _smallla
 from danceestim.hmm._batch import broadcast_shape
-from danceestim.shapes import ArrayLike
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, floor_covariance, safe_log
 from danceestim.hmm.params import EVENT_DIMS, HMMParams
+from danceestim.shapes import ArrayLike
+from danceestim.validation import check_int, check_real
 
 __all__ = ["baum_welch"]
 
@@ -144,7 +141,8 @@ def _two_pass_cov(obs, mask, mixture, means, alive):
     denom = jnp.where(alive, jnp.sum(mixture, axis=(0, 1)), 1.0)
     diff = obs[:, :, None, None, :] - means[None, None]  # [V, T, N, M, D]
     diff = jnp.where(mask[:, :, None, None, None], diff, 0.0)
-    return jnp.einsum("vtnm,vtnmi,vtnmj->nmij", mixture, diff, diff, precision=lax.Precision.HIGHEST) / denom[..., None, None]
+    return (jnp.einsum("vtnm,vtnmi,vtnmj->nmij", mixture, diff, diff, precision=lax.Precision.HIGHEST)
+            / denom[..., None, None])
 
 
 def _floored_cholesky(cov, scale, cov_floor, basis=None):
@@ -252,8 +250,9 @@ def _flatten(params, obs, lengths, full):
     and in an SPMD one (measured), and the fit must give the same numbers on any devices."""
     v, t, d = obs.shape[-3:]
     flat = int(np.prod(full, dtype=np.int64))
-    p = jax.tree.map(lambda x, r: jnp.broadcast_to(x, full + x.shape[x.ndim - r:]).reshape((flat,) + x.shape[x.ndim - r:]),
-                     params, params.replace(**EVENT_DIMS))
+    p = jax.tree.map(
+        lambda x, r: jnp.broadcast_to(x, full + x.shape[x.ndim - r:]).reshape((flat,) + x.shape[x.ndim - r:]),
+        params, params.replace(**EVENT_DIMS))
     o = jnp.broadcast_to(obs, full + (v, t, d)).reshape((flat, v, t, d))
     if lengths is None:
         lens = jnp.full((flat, v), t, jnp.int32)

@@ -22,13 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-
 from jaxtyping import Array, Float, Shaped
 
 from danceestim.hmm import _checks
-from danceestim.shapes import ArrayLike
 from danceestim.hmm._checks import band_mask
 from danceestim.hmm._stats import safe_log
+from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int
 
 __all__ = ["HMMParams", "from_probs", "to_probs", "pad_mixtures", "band_mask", "EVENT_DIMS"]
@@ -144,7 +143,8 @@ def from_probs(
 
 
 def to_probs(params: HMMParams) -> tuple[
-    Float[Array, "*P N"], Float[Array, "*P N N"], Float[Array, "*P N M"], Float[Array, "*P N M D"], Float[Array, "*P N M D D"]
+    Float[Array, "*P N"], Float[Array, "*P N N"], Float[Array, "*P N M"], Float[Array, "*P N M D"],
+    Float[Array, "*P N M D D"]
 ]:
     """Inverse of :func:`from_probs`: ``(pi, A, weights, means, covs)`` as probabilities."""
     _checks.check_params(params)
