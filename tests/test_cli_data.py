@@ -322,6 +322,8 @@ def test_importing_the_cli_sets_nothing_up_and_help_loads_no_jax():
     as the program sets both up."""
     script = textwrap.dedent("""
         import os, signal, sys
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a shell's background job starts with SIGINT
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # ignored, which the CLI respects: start from the defaults
         sys.argv[0] = os.path.join(os.path.dirname(sys.executable), "danceestim")
         state = lambda: (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM), sys.unraisablehook,
                          os.environ.get("XLA_FLAGS"))
