@@ -12,9 +12,8 @@ import pytest
 from test_estimator import synthetic_dataset
 
 from danceestim import hmm, online
-from danceestim.calculator import tails_for_windows
 from danceestim.estimator import StepEstimator
-from danceestim.hmm import filtering
+from danceestim.hmm import _kernels, filtering
 
 
 def _chain(rng, n, max_jump):
@@ -111,21 +110,22 @@ def test_online_and_offline_decisions_run_through_the_same_recursion(monkeypatch
         return real(log_init, into, log_lik, mask, **kw)
 
     monkeypatch.setattr(filtering, "banded_forward", counted)
-    jax.clear_caches()  # retrace: the counter sees every caller's trace
-    offline = np.asarray(tails_for_windows(est.params, windows))
+    # traced, not compiled (make_jaxpr runs the Python every time): the Calculator's kernel over
+    # all windows at once, and the online core's scores of one decision
+    grouped = jax.tree.map(lambda x: x[None], est.params)  # [G = 1, 12]
+    jax.make_jaxpr(_kernels.filter_many)(grouped, jnp.asarray(windows)[None])
     assert layouts and all(len(shape) > 2 for shape, _ in layouts)  # batch-minor [T, N, *B]
     layouts.clear()
-    on = est.online(ds.rate_hz)
+    core = est.online_core(ds.rate_hz)
     r, b, p = int(table.rollout[0]), int(table.boundary[0]), int(table.prev[0])
-    on.push(ds.forces[r, :b])
-    decision = on.decide(p)
+    stream = core.init_stream()
+    for x in ds.forces[r, b - core.spec.length: b]:
+        stream = online.push(core.spec, stream, jnp.asarray(x))
+    jax.make_jaxpr(lambda c, s: online.core_scores(c, s, p))(core, stream)
     assert layouts and all(unroll for _, unroll in layouts)  # per candidate, unrolled over T
-    assert decision == est.estimate(table.prev[:1], windows[:1])[0]
-    stream = on.core.init_stream()
-    for x in ds.forces[r, b - on.spec.length: b]:
-        stream = online.push(on.spec, stream, jnp.asarray(x))
-    scores = np.asarray(online.core_scores(on.core, stream, p))
+    monkeypatch.undo()
+    scores = np.asarray(online.core_scores(core, stream, p))
     ok = np.isfinite(scores)
     ref = est.reference_log_probs(table.prev[:1], windows[:1])[0]
     np.testing.assert_allclose(scores[ok], ref[ok], rtol=1e-5)
-    assert offline.shape[0] == len(windows)
+    assert int(online.core_decide(core, stream, p)) == est.estimate(table.prev[:1], windows[:1])[0]
