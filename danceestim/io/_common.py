@@ -142,13 +142,13 @@ def count_steps(dataset: Dataset, i: int) -> int:
     return int(np.sum(np.asarray(dataset.steps[i]) >= 0))
 
 
-def path_arg(name: str, value) -> pathlib.Path:
+def path_arg(name: str, value, what: str = "a path (a str or os.PathLike)") -> pathlib.Path:
     """``value`` (a ``str`` or ``os.PathLike``) as a path; anything else is a TypeError or
-    ValueError naming the argument ``name``."""
+    ValueError naming the argument ``name`` (``what``: what the TypeError says it must be)."""
     if isinstance(value, os.PathLike):
         value = os.fspath(value)
     if not isinstance(value, str):
-        raise TypeError(f"{name} must be a path (a str or os.PathLike), got {type(value).__name__}: {value!r:.80}")
+        raise TypeError(f"{name} must be {what}, got {type(value).__name__}: {value!r:.80}")
     if not value:
         raise ValueError(f"{name} must be a path, got an empty string")
     if "\0" in value:

@@ -12,7 +12,6 @@ Imports: the standard library, ``danceestim.data``, ``errors`` and this package'
 
 from __future__ import annotations
 
-import os
 import pathlib
 from collections.abc import Sequence
 
@@ -56,10 +55,7 @@ def read_dataset(path, **kw) -> Dataset:
     if isinstance(path, (list, tuple)):
         _only_options(kw, _BAG_OPTIONS, "ROS bags")
         return read_rosbag(path, **kw)
-    if not isinstance(path, (str, os.PathLike)):
-        raise TypeError(f"path must be a dataset file or folder path (a str or os.PathLike) or a list of ROS bag "
-                        f"paths, got {type(path).__name__}: {path!r:.80}")
-    p = path_arg("path", path)
+    p = path_arg("path", path, "a dataset file or folder path (a str or os.PathLike) or a list of ROS bag paths")
     if not p.exists():
         raise MissingFileError(f"{p}: no such dataset file or folder", p)
     if p.is_file():

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pathlib
 from collections.abc import Sequence
 
@@ -114,10 +113,7 @@ def _bag_paths(path) -> list:
         if dup:
             raise ValueError(f"path: bags listed twice: {', '.join(dup)}")
         return bags
-    if not isinstance(path, (str, os.PathLike)):
-        raise TypeError(f"path must be a bag or folder path (a str or os.PathLike) or a list of bag paths, "
-                        f"got {type(path).__name__}: {path!r:.80}")
-    p = path_arg("path", path)
+    p = path_arg("path", path, "a bag or folder path (a str or os.PathLike) or a list of bag paths")
     if not p.exists():
         raise MissingFileError(f"{p}: no such ROS bag or folder", p)
     if is_bag(p):
