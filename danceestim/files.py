@@ -24,8 +24,8 @@ import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import IO, Any
 
-__all__ = ["atomic_open", "remove_stale_temps", "write_text", "write_bytes", "write_json", "write_csv", "write_parquet",
-           "typed_columns", "fsync_dir"]
+__all__ = ["atomic_open", "remove_stale_temps", "temp_owner", "writer_gone", "write_text", "write_bytes",
+           "write_json", "write_csv", "write_parquet", "typed_columns", "fsync_dir"]
 
 
 def fsync_dir(folder: os.PathLike | str) -> None:
@@ -45,18 +45,25 @@ def fsync_dir(folder: os.PathLike | str) -> None:
 _STARTED = time.time()  # this process's start (as far as this module knows): older temp files are not its own
 
 
-def _temp_pattern(name: str) -> re.Pattern:
-    return re.compile(rf"\.{re.escape(name)}\.(\d+)\.[0-9a-f]{{8}}\.tmp")
+_TEMP_NAME = re.compile(r"\.(?P<name>.+)\.(?P<pid>\d+)\.[0-9a-f]{8}\.tmp")
 
 
-def _pid_alive(pid: int) -> bool:
+def temp_owner(filename: str) -> tuple[str, int] | None:
+    """``(target name, writer pid)`` of a temp file named as :func:`atomic_open` names them,
+    else None."""
+    m = _TEMP_NAME.fullmatch(filename)
+    return None if m is None else (m["name"], int(m["pid"]))
+
+
+def writer_gone(pid: int) -> bool:
+    """No process ``pid`` runs on this machine (a process we may not signal counts as running)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
-        return False
+        return True
     except (PermissionError, OverflowError, OSError):
-        return True  # someone else's live process, or not ours to judge: keep its file
-    return True
+        return False  # someone else's live process, or not ours to judge: keep its file
+    return False
 
 
 def remove_stale_temps(path: os.PathLike | str) -> list[pathlib.Path]:
@@ -64,20 +71,19 @@ def remove_stale_temps(path: os.PathLike | str) -> list[pathlib.Path]:
     :func:`atomic_open`'s naming, older than this process and of a writer that is no longer
     running. Returns what was removed; a file that cannot be removed is left alone."""
     path = pathlib.Path(path)
-    pat = _temp_pattern(path.name)
     removed = []
     try:
         entries = list(os.scandir(path.parent))
     except OSError:
         return removed
     for e in entries:
-        m = pat.fullmatch(e.name)
-        if not m or int(m.group(1)) == os.getpid():
+        owner = temp_owner(e.name)
+        if owner is None or owner[0] != path.name or owner[1] == os.getpid():
             continue
         try:
             if e.stat(follow_symlinks=False).st_mtime >= _STARTED or not e.is_file(follow_symlinks=False):
                 continue
-            if _pid_alive(int(m.group(1))):
+            if not writer_gone(owner[1]):
                 continue
             os.unlink(e.path)
             removed.append(pathlib.Path(e.path))

@@ -108,3 +108,15 @@ def test_write_errors_name_the_target_not_the_temp_file(tmp_path):
         files.write_json(unwritable, {"a": 1})
     assert str(unwritable) in str(info.value) and ".tmp" not in str(info.value)
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_run_folder_loses_the_temp_files_and_probes_of_dead_writers_only(tmp_path):
+    dead, live = _dead_pid(), os.getppid()
+    names = {f".results.json.{dead}.0123abcd.tmp": False, f".results.json.{live}.0123abcd.tmp": True,
+             f".probe.{dead}.ab12": False, f".probe.{live}.ab12": True, f".other.txt.{dead}.0123abcd.tmp": True}
+    for n in names:
+        (tmp_path / n).write_text("x")
+    runs.clean_temp_files(tmp_path, ["results.json"])
+    assert {n: (tmp_path / n).exists() for n in names} == names
+    assert files.temp_owner(f".a.b.npz.{dead}.0123abcd.tmp") == ("a.b.npz", dead)
+    assert files.temp_owner("a.npz") is None and files.writer_gone(dead) and not files.writer_gone(live)

@@ -203,7 +203,6 @@ def check_idle(folder, *, display: str | None = None, what: str = "read it") -> 
 
 
 # ---------------------------------------------------------------------------- leftovers of dead writers
-_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[0-9a-f]+\.tmp$")
 _PROBE = re.compile(r"^\.(?P<name>probe)\.(?P<pid>\d+)\.[0-9a-f]+$")
 
 
@@ -211,11 +210,11 @@ def clean_temp_files(folder: pathlib.Path, patterns: Iterable[str]) -> None:
     """Remove temp files (``danceestim.files`` naming) of our outputs, and write probes, whose
     writer is gone (killed mid-write)."""
     patterns = tuple(patterns) + ("probe",)
-    host = socket.gethostname()
     for n in os.listdir(folder):
-        m = _TEMP.match(n) or _PROBE.match(n)
-        if m and any(fnmatch.fnmatchcase(m["name"], p) for p in patterns):
-            pid = int(m["pid"])
-            if pid != os.getpid() and _alive({"pid": pid, "host": host}) is False:
+        m = _PROBE.match(n)
+        owner = files.temp_owner(n) or (None if m is None else (m["name"], int(m["pid"])))
+        if owner and any(fnmatch.fnmatchcase(owner[0], p) for p in patterns):
+            pid = owner[1]
+            if pid != os.getpid() and files.writer_gone(pid):
                 with contextlib.suppress(OSError):
                     (folder / n).unlink()
