@@ -431,14 +431,13 @@ def _model_subjects(est, ds, model) -> np.ndarray | None:
         raise ValueError(f"the model {model} was fitted per subject but its file names no leaders (only subject ids "
                          f"{fitted}), so the data's leaders cannot be matched to its models: refit it with "
                          f"danceestim fit --by-subject, which stores the leaders' names in the model file")
-    by_name = {names[i]: i for i in fitted}
-    missing = [n for n in ds.subject_names if n not in by_name and np.any(ds.subject == ds.subject_names.index(n))]
+    ids = est.model_subjects(ds)  # by name; -1: a leader the model has no models for
+    missing = [n for i, n in enumerate(ds.subject_names) if ids[i] < 0 and np.any(ds.subject == i)]
     if missing:
         have = ", ".join(names[i] for i in fitted)
         raise ValueError(f"the model {model} was fitted per subject ({have}) and has no models for subject(s) "
                          f"{', '.join(missing)} of the data: fit a pooled model (danceestim fit without "
                          f"--by-subject) to estimate leaders it has not seen")
-    ids = np.asarray([by_name.get(n, -1) for n in ds.subject_names], np.int64)
     return ids[ds.subject]
 
 
