@@ -1,9 +1,11 @@
 """Online CAST: the streaming estimator equals the offline one; the export round trip."""
 
 import dataclasses
+import struct
 import subprocess
 import sys
 import textwrap
+import zipfile
 
 import jax
 import jax.numpy as jnp
@@ -207,21 +209,31 @@ def test_decider_file_is_exactly_what_was_exported_or_refused(fitted, tmp_path, 
     x = test.forces[r, b - dec.header["length"]: b]
     want = dec(p, x)
     raw = path.read_bytes()
-    # one flipped bit anywhere (every 97th byte: header, zip records, the program) is refused,
-    # or lands where the zip format keeps nothing that is read (a timestamp): the same decider
-    loaded = []
+    # the bytes the decider is made of: each zip member's data (the .npy header and array)
+    with zipfile.ZipFile(path) as zf:
+        members = []
+        for info in zf.infolist():
+            name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26: info.header_offset + 30])
+            start = info.header_offset + 30 + name_len + extra_len
+            members.append(range(start, start + info.compress_size))
+    # one flipped bit (every 97th byte) in a member's data is always refused; one in the zip's own
+    # bookkeeping (versions, timestamps, attributes, extra fields: records the reader skips) is
+    # refused or loads the identical decider
+    flipped_data = 0
     for pos in range(0, len(raw), 97):
         flipped = bytearray(raw)
         flipped[pos] ^= 0x01
         (tmp_path / "flip.npz").write_bytes(bytes(flipped))
+        in_data = any(pos in m for m in members)
+        flipped_data += in_data
         try:
             same = online.load_decider(tmp_path / "flip.npz")
         except FormatError as exc:
             assert "flip.npz" in str(exc)
             continue
+        assert not in_data, f"a flipped bit at byte {pos} of the decider's data loaded"
         assert same.header == dec.header and same._exp.mlir_module_serialized == dec._exp.mlir_module_serialized
-        loaded.append(pos)
-    assert len(loaded) <= 2, loaded
+    assert flipped_data > 0.9 * len(range(0, len(raw), 97))
     with np.load(other) as z:  # another decider's program under this header: the digest differs
         _rewrite_decider(path, tmp_path / "swap.npz", program=z["exported"], sign=False)
     with pytest.raises(FormatError, match="digest"):
