@@ -7,6 +7,9 @@ folder, so two writers never share one), is flushed and fsynced, then renamed ov
 before the rename, the temp file is removed and the target is untouched. A writer killed
 outright (SIGKILL, power cut) cannot clean up: the next write of the same target removes what
 it left (:func:`remove_stale_temps`). Errors name the target, never the temp file.
+
+The digests written into files (model sidecars, decider headers, bag and Parquet content,
+run fingerprints) hash JSON in one canonical form: :func:`canonical_json`, :func:`json_digest`.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import errno
+import hashlib
 import io
 import json
 import os
@@ -25,7 +29,8 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import IO, Any
 
 __all__ = ["atomic_open", "remove_stale_temps", "temp_owner", "writer_gone", "write_text", "write_bytes",
-           "write_json", "write_csv", "write_parquet", "typed_columns", "fsync_dir"]
+           "write_json", "write_csv", "write_parquet", "typed_columns", "fsync_dir", "canonical_json",
+           "json_digest"]
 
 
 def fsync_dir(folder: os.PathLike | str) -> None:
@@ -154,6 +159,25 @@ def write_json(path, obj: Any, *, indent: int | None = 2) -> None:
     """Serialise first (a non-JSON value fails before any file is touched), then write."""
     text = json.dumps(obj, indent=indent, allow_nan=True)
     write_text(path, text + "\n")
+
+
+def canonical_json(obj: Any, *, compact: bool = True, default=None) -> bytes:
+    """``obj`` as the JSON text a digest hashes: keys sorted, ASCII only (``\\u`` escapes), NaN
+    and infinities as ``NaN``/``Infinity``; no spaces (``compact=False``: ``json.dumps``' default
+    ``", "`` and ``": "``, the form of the decider files' headers). ``default`` as in
+    ``json.dumps`` (``None``: a value JSON has no form for raises ``TypeError``)."""
+    separators = (",", ":") if compact else (", ", ": ")
+    return json.dumps(obj, sort_keys=True, separators=separators, default=default).encode()
+
+
+def json_digest(obj: Any, *blobs: bytes, compact: bool = True) -> str:
+    """The SHA-256 (64 lowercase hex digits) of :func:`canonical_json` of ``obj``, followed by
+    each of ``blobs`` after a NUL byte."""
+    h = hashlib.sha256(canonical_json(obj, compact=compact))
+    for blob in blobs:
+        h.update(b"\0")
+        h.update(blob)
+    return h.hexdigest()
 
 
 def write_csv(path, rows: Iterable[Mapping[str, Any]], fieldnames: Sequence[str] | None = None) -> None:

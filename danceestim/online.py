@@ -26,8 +26,6 @@ decision time (a decision is rare: once a step), so no running sum drifts over a
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from collections.abc import Callable
 from typing import Any
 
@@ -41,6 +39,7 @@ from danceestim.errors import FormatError
 from danceestim.evaluator import check_kappa, check_l
 from danceestim.evaluator import decide as evaluator_decide
 from danceestim.features import segment_edges, segment_weights
+from danceestim.files import json_digest
 from danceestim.hmm import check_obs_values, filtering
 from danceestim.hmm._stats import lse_leading
 from danceestim.hmm.emissions import component_log_probs, prepare
@@ -370,11 +369,9 @@ def _check_prev(prev) -> int:
 
 
 def _decider_digest(header: dict, program: bytes) -> str:
-    """SHA-256 over the header (canonical JSON, without its own ``sha256``) and the program."""
-    h = hashlib.sha256(json.dumps({k: v for k, v in header.items() if k != "sha256"}, sort_keys=True).encode())
-    h.update(b"\0")
-    h.update(program)
-    return h.hexdigest()
+    """SHA-256 over the header (canonical JSON with ``json.dumps``' default separators, without its
+    own ``sha256``) and the program (``files.json_digest``)."""
+    return json_digest({k: v for k, v in header.items() if k != "sha256"}, program, compact=False)
 
 
 def export_decider(core: OnlineCore, path, *, subject: int | None = None, n_features: int = 6) -> None:

@@ -62,6 +62,7 @@ from danceestim.estimator import EstimatorConfig
 from danceestim.experiments import configs, runs
 from danceestim.experiments.configs import SimConfig
 from danceestim.experiments.settings import check_fields, setting
+from danceestim.files import json_digest
 from danceestim.io import FORMATS
 
 __all__ = ["FORMATS", "SPLITS", "SimulateConfig", "FitConfig", "default_simulate_config", "default_fit_config",
@@ -327,8 +328,7 @@ def _digest(path) -> str:
 
 def _sidecar_digest(side: Mapping[str, Any]) -> str:
     """The SHA-256 of a sidecar's content: every field but :data:`SIDECAR_DIGEST`, as canonical JSON."""
-    body = {k: v for k, v in side.items() if k != SIDECAR_DIGEST}
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=True).encode()).hexdigest()
+    return json_digest({k: v for k, v in side.items() if k != SIDECAR_DIGEST})
 
 
 def fit(cfg: FitConfig, data, out, *, by_subject: bool = False, progress: bool = True, **read_kw) -> dict:

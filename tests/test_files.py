@@ -120,3 +120,18 @@ def test_a_run_folder_loses_the_temp_files_and_probes_of_dead_writers_only(tmp_p
     assert {n: (tmp_path / n).exists() for n in names} == names
     assert files.temp_owner(f".a.b.npz.{dead}.0123abcd.tmp") == ("a.b.npz", dead)
     assert files.temp_owner("a.npz") is None and files.writer_gone(dead) and not files.writer_gone(live)
+
+
+def test_json_digest_is_the_form_written_files_carry():
+    """The canonical JSON and its SHA-256 are pinned: sidecars, decider headers, bag/Parquet digests and run
+    fingerprints written by earlier versions must still verify."""
+    obj = {"b": 1, "a": [1, 2.5, None, True], "c": {"z": "é ü 日本", "y": float("nan"), "x": float("inf")}}
+    assert files.canonical_json(obj) == (
+        b'{"a":[1,2.5,null,true],"b":1,"c":{"x":Infinity,"y":NaN,"z":"\\u00e9 \\u00fc \\u65e5\\u672c"}}')
+    assert files.canonical_json(obj, compact=False).startswith(b'{"a": [1, 2.5, null, true], "b": 1,')
+    assert files.json_digest(obj) == "1aa9dd233b6be5e60ad3ca18d9111abfcceab01658a0a3d3312d0754254cd0a6"
+    assert files.json_digest(obj, b"\x00\x01\x02program", compact=False) == (
+        "879ce8d28a9192e77de9d7c2d2d4e8c083b366ab82c7c2632ff107b6c9012d5a")
+    with pytest.raises(TypeError):
+        files.json_digest({"x": object()})
+    assert files.canonical_json({"x": object}, default=lambda v: "obj") == b'{"x":"obj"}'

@@ -5,18 +5,18 @@ A written bag and a written Parquet file carry a digest of their content under
 :func:`digest_parts` hashes a list of named parts; which parts a format's digest covers is
 that format's module's business (``rosbag._bag_parts``, ``tables._table_parts``).
 
-Imports: numpy, the standard library and ``danceestim.errors``.
+Imports: numpy, the standard library, ``danceestim.errors`` and ``danceestim.files``.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 from collections.abc import Sequence
 
 import numpy as np
 
 from danceestim.errors import FormatError
+from danceestim.files import canonical_json
 
 __all__ = ["DIGEST_KEY", "check_digest", "digest_parts", "stored_digest", "without_digest"]
 
@@ -36,7 +36,7 @@ def digest_parts(parts: Sequence[tuple[str, object]]) -> str:
                 a = a.astype(a.dtype.newbyteorder("<"))
             head, body = f"{name}|{a.dtype.str}|{a.shape}", a.tobytes()
         else:
-            head, body = f"{name}|json", json.dumps(value, sort_keys=True, separators=(",", ":"), default=repr).encode()
+            head, body = f"{name}|json", canonical_json(value, default=repr)
         for b in (head.encode(), body):
             h.update(len(b).to_bytes(8, "little"))
             h.update(b)

@@ -7,13 +7,13 @@ its fingerprint matches the current run's. A result row carries :func:`row_finge
 artefact's plus its grid coordinates) and :func:`row_digest` of its own values, so an edited
 row is told from a written one.
 
-Imports the standard library, ``danceestim`` (its version) and :mod:`experiments.runs.folders` only.
+Imports the standard library, ``danceestim`` (its version and :mod:`danceestim.files`) and
+:mod:`experiments.runs.folders` only.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import pathlib
 from collections.abc import Iterable, Mapping
@@ -21,6 +21,7 @@ from typing import Any
 
 import danceestim
 from danceestim.experiments.runs.folders import matching
+from danceestim.files import json_digest
 
 RUN_FORMAT = 2  # of run.json, the fingerprints and the result files' layout (rows with a value digest)
 
@@ -30,9 +31,9 @@ def package_version() -> str:
 
 
 def digest(obj: Any) -> str:
-    """A short stable hash of a JSON-serialisable object (keys sorted)."""
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    """A short stable hash of a JSON-serialisable object: the first 16 hex digits of
+    ``files.json_digest`` (canonical JSON, keys sorted)."""
+    return json_digest(obj)[:16]
 
 
 def flatten(d: Mapping, *, prefix: str = "") -> dict[str, Any]:
