@@ -32,9 +32,9 @@ import pathlib
 from collections.abc import Sequence
 
 import jax
-from jax._src import xla_bridge
 
 from danceestim import PAPER_SEQUENCES, sim
+from danceestim.runtime import backends_started
 
 __all__ = ["initialize", "main", "shutdown"]
 
@@ -56,7 +56,8 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
         cpu_collectives: cross-process collectives on CPU ("gloo", over TCP, or "mpi").
         **kwargs: passed to ``jax.distributed.initialize`` (e.g. ``initialization_timeout``).
     """
-    if xla_bridge.backends_are_initialized():
+    # None (this JAX cannot tell): jax.distributed.initialize still refuses a started backend, with its own RuntimeError
+    if backends_started():
         raise RuntimeError("sim.distributed.initialize must run before JAX's first computation")
     jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
     if local_devices is not None:

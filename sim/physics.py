@@ -121,7 +121,7 @@ def mjx_step(m, d):
     """
     mjx = load_mjx()
 
-    if d._impl.efc_J.shape[0] or m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
+    if _constraint_rows(d) or m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
         raise ValueError("the MJX step is built for models without constraint rows, integrated with Euler")
     needs = {int(x) for x in np.asarray(m.sensor_needstage)}
     stages = [mjx.fwd_position, mjx.sensor_pos, mjx.fwd_velocity, mjx.sensor_vel, mjx.fwd_actuation,
@@ -135,6 +135,23 @@ def mjx_step(m, d):
             with jax.named_scope(stage.__name__):  # names the stage's ops in jax.profiler traces
                 d = stage(m, d)
     return d
+
+
+def _constraint_rows(d) -> int:
+    """How many constraint rows MJX made room for in ``d`` (static: the first dimension of the
+    constraint Jacobian ``efc_J``, ``[nefc, nv]``).
+
+    MJX's public ``Data`` has no field for it: the constraint arrays live in the
+    implementation's part, ``d._impl`` (``DataJAX``), where MJX's own deprecation warning for
+    ``Data.efc_J`` sends its readers (checked with mujoco and mujoco-mjx 4.1.0). Data of
+    another implementation (``d.impl``: C++, Warp), or of a version that moved the field, is
+    refused with a ``TypeError`` that says so.
+    """
+    efc_j = getattr(getattr(d, "_impl", None), "efc_J", None)
+    if efc_j is None:
+        raise TypeError(f"the MJX step needs MJX Data of the JAX implementation, with its constraint Jacobian "
+                        f"in Data._impl.efc_J (got {type(d).__name__} of implementation {getattr(d, 'impl', None)})")
+    return efc_j.shape[0]
 
 
 def _qacc_smooth(m, d):
