@@ -9,8 +9,8 @@ float32 matmul peak. danceestim is timed through its public functions as a user 
 ``jax.jit(partial(hmm.baum_welch, n_iter=...))`` and ``jax.jit(hmm.final_state_log_posterior)``
 (compiled with ``.lower(...).compile()``, so compile and run are timed apart), and the
 estimator's host-level scoring ``calculator.tails_for_windows`` (eq. 13 tails of every window),
-and the host-level ``hmm.baum_welch`` call the estimator makes (the process has one host device
-per core, as the CLI sets up; ``FIT_SPLIT`` runs the 12 models as two chunks, one a device; the
+and the host-level ``hmm.baum_welch(devices="local")`` call the estimator makes (the process has
+one host device per core, as the CLI sets up; ``FIT_SPLIT`` runs the 12 models as two chunks, one a device; the
 jitted programs run on the first device). Each peer gets its strongest honest setup: dynamax as
 ``jax.jit(jax.vmap(fit_em))`` over the 12 models; hmmlearn fitted with ``lengths``; hmmlearn's
 scoring is timed on a subset of windows (one ``score`` call per window and model) and scaled.
@@ -92,9 +92,9 @@ def main(argv=None):
     fitted, _ = fit_c(p0, trj)
     # host-level, as the estimator calls it: FIT_SPLIT cuts the 12 models into two chunks, one a device
     t0 = time.perf_counter()
-    jax.block_until_ready(hmm.baum_welch(p0, trj, n_iter=ITERS))
+    jax.block_until_ready(hmm.baum_welch(p0, trj, n_iter=ITERS, devices="local"))
     host_first = time.perf_counter() - t0
-    host_run = median_seconds(lambda: hmm.baum_welch(p0, trj, n_iter=ITERS), args.repeats)
+    host_run = median_seconds(lambda: hmm.baum_welch(p0, trj, n_iter=ITERS, devices="local"), args.repeats)
     wj = jnp.asarray(windows)[:, None]  # [W, 1, T, D] against the 12 models
     sc_c, sc_compile = _compile(jax.jit(hmm.final_state_log_posterior), fitted, wj)
     sc_run = median_seconds(lambda: sc_c(fitted, wj), args.repeats)

@@ -2,8 +2,8 @@
 and thousands of dances planned and simulated.
 
 * fit: ``hmm.baum_welch`` on ``[S, 12]`` models (N = T = 8, M = 2, D = 6, V = 15, 20 EM
-  iterations: the estimator's defaults) for S in ``--subjects``, on every host device (its
-  default) and on one; dynamax
+  iterations: the estimator's defaults) for S in ``--subjects``, host-level on every host
+  device (``devices="local"``, as the estimator calls it) and on one; dynamax
   ``jax.jit(jax.vmap(fit_em))`` on the same S = 16 models in the same process;
 * score: ``calculator.tails_for_windows`` for B windows, each against its own subject's 12
   models (S in ``--subjects``), and 10,000 windows x 12 models with dynamax's
@@ -63,7 +63,7 @@ def fit_rows(args, rng):
     spread over the devices); compile = first call - warm median. Each S on every device and,
     for the ratio against dynamax's one-device program, on the first device only."""
     rows = {}
-    placements = {"all_devices": None, "one_device": [jax.devices()[0]]}
+    placements = {"all_devices": "local", "one_device": [jax.devices()[0]]}
     for s in args.subjects:
         train, _ = _data(rng, s)
         p0 = hmm.init_paper(train, M)
@@ -156,8 +156,8 @@ def profile_fit(models=48):
     train, _ = _data(rng, 1)
     train = np.concatenate([train[0]] * (-(-models // K)))[:models]
     p0 = hmm.init_paper(train, M)
-    p, frames = learning._flatten(p0, jnp.asarray(train), None, (models,))
-    compiled = jax.jit(lambda p, frames: learning._em_frames(p, *frames, ITERS, None, 1e-2)).lower(p, frames).compile()
+    p, frames = learning.training_batch(p0, jnp.asarray(train), None, (models,))
+    compiled = jax.jit(lambda p, frames: learning.em_steps(p, *frames, ITERS, None, 1e-2)).lower(p, frames).compile()
     jax.block_until_ready(compiled(p, frames))
 
     def phase(op_name):

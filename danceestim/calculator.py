@@ -16,10 +16,12 @@ Kernels (pure, traceable, for one window; ``vmap`` them, use them under ``jit`` 
   candidates in their fixed order (``-inf`` for padding columns), ``L`` given as data;
 * :func:`reference_log_probs`: the two composed, for one subject's 12 models.
 
-Batch entry point (host, one ``jit``): :func:`tails_for_windows` scores many windows, each
-against *its own* subject's models only (windows are grouped by subject and padded to a
-bucketed size, so the cost is windows, not windows x subjects, and a new B within a bucket
-does not recompile).
+Batch entry point (host level): :func:`tails_for_windows` scores many windows, each against
+*its own* subject's models only (windows are grouped by subject and padded to a bucketed size,
+so the cost is windows, not windows x subjects, and a new B within a bucket does not
+recompile). Its program is pure (:func:`_tails_grouped`); where it runs is
+:func:`danceestim.parallel.map_slices`' business (the windows sliced over the local devices
+from :data:`SCORE_SPLIT` on; ``calculator.SCORE_SPLIT`` is the one it passes, read at each call).
 """
 
 from __future__ import annotations
@@ -31,11 +33,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.sharding import NamedSharding, PartitionSpec
 from jaxtyping import Array, Float, Int
 
-from danceestim.hmm import HMMParams, _devices, _kernels, score_final_states
+from danceestim import parallel
+from danceestim.hmm import HMMParams, score_final_states, score_final_states_many
 from danceestim.knowledge import N_TRANSITIONS, candidate_table
+from danceestim.parallel import SCORE_SPLIT
 from danceestim.shapes import ArrayLike
 
 __all__ = ["tail_log_probs", "candidate_log_probs", "reference_log_probs", "tails_for_windows", "bucket_size",
@@ -98,12 +101,13 @@ def bucket_size(n: int, minimum: int = 8, fine: int = 128, step: int = 1024) -> 
 @jax.jit
 def _tails_grouped(params: HMMParams, windows: jax.Array) -> jax.Array:
     """:func:`tail_log_probs` of each group's windows under its own models: ``params [S, *P]``,
-    ``windows [S, Bg, T, D]`` -> ``[S, *P, N, Bg]`` (windows minor; see :func:`_pick`). Computed batch-minor by the
-    engine's ``filter_many`` (vmapping ``tail_log_probs`` leaves the short state axis minor, where
-    XLA:CPU does not vectorise the forward step's shifts); the same values (tested)."""
+    ``windows [S, Bg, T, D]`` -> ``[S, *P, N, Bg]`` (windows minor; see :func:`_pick`). Computed
+    batch-minor by the engine's :func:`~danceestim.hmm.score_final_states_many` (vmapping
+    ``tail_log_probs`` leaves the short state axis minor, where XLA:CPU does not vectorise the
+    forward step's shifts); the same values (tested)."""
     batch = params.batch_shape
     flat = jax.tree.map(lambda x: x.reshape(batch[:1] + (-1,) + x.shape[len(batch):]), params)
-    ll, log_post = _kernels.filter_many(flat, windows)  # [S, P, B], [N, S, P, B]
+    ll, log_post = score_final_states_many(flat, windows)  # [S, P, B], [N, S, P, B]
     n = log_post.shape[0]
     # Running log-sum of the last l posteriors, l = 1..N (not differentiated here;
     # tail_log_probs keeps the gradient-safe masked form). A scan over states, not a Python
@@ -128,44 +132,6 @@ def _pick(tails: jax.Array, group: jax.Array, slot: jax.Array) -> jax.Array:
     return tails[group, ..., slot]
 
 
-SCORE_SPLIT = 1024
-"""Padded windows a subject from which :func:`tails_for_windows` splits the windows over the
-local devices (the host's cores under the CLI's ``--xla_force_host_platform_device_count``, as
-the fit's chunks do): the windows are the minor axis of every op, so each device scores a
-slice with the same arithmetic. Measured on 2 cores: 10,000 windows x 12 models 0.074 s on one
-device; below ~1,000 windows one program's few milliseconds are not worth a second dispatch."""
-
-
-def _scored_on(devices, params, grouped):
-    """:func:`_tails_grouped` with the windows axis (``grouped [S, W, T, D]``) cut into one
-    equal slice per device (the last padded with copies of a window; one device below
-    :data:`SCORE_SPLIT` padded windows a subject), as one program over the devices
-    (:func:`_tails_on_mesh`), gathered on the first device."""
-    width = grouped.shape[1]
-    use = _devices.distinct(devices)[: 1 if width < SCORE_SPLIT else None]
-    n = len(use)
-    size = -(-width // n)
-    if n * size > width:
-        grouped = np.concatenate([grouped, np.repeat(grouped[:, -1:], n * size - width, axis=1)], axis=1)
-    mesh = _devices.mesh(tuple(use))
-    params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
-    grouped = jax.device_put(grouped, NamedSharding(mesh, PartitionSpec(None, "d")))
-    return _first_windows(jax.device_put(_tails_on_mesh(params, grouped, mesh=mesh), devices[0]), width)
-
-
-@partial(jax.jit, static_argnames=("mesh",))
-def _tails_on_mesh(params: HMMParams, grouped: jax.Array, *, mesh) -> jax.Array:
-    """:func:`_tails_grouped` on a slice of the windows a device (``grouped [S, W, T, D]`` split
-    on ``W`` over ``mesh``), one program compiled once for all the devices. Every host-level
-    call runs this program, one device or several: the windows are the minor axis of every op,
-    so each slice has the same arithmetic, and the numbers are the same bit for bit on any
-    number of devices (tested); an SPMD program does not always round like the same
-    arithmetic compiled as a plain program."""
-    out = PartitionSpec(*([None] * (len(params.batch_shape) + 1)), "d")  # [S, *P, N, W]
-    return jax.shard_map(_tails_grouped, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec(None, "d")), out_specs=out,
-                         check_vma=False)(params, grouped)
-
-
 @partial(jax.jit, static_argnames=("axis",))
 def _groups_first(params: HMMParams, axis: int | None) -> HMMParams:
     """The subjects' batch axis ``axis`` moved first (``None``: a new group axis of 1), in one
@@ -175,17 +141,12 @@ def _groups_first(params: HMMParams, axis: int | None) -> HMMParams:
     return jax.tree.map(lambda x: jnp.moveaxis(x, axis, 0), params)
 
 
-@partial(jax.jit, static_argnames=("width",))
-def _first_windows(tails, width: int):
-    return tails[..., :width]
-
-
 def tails_for_windows(
     params: HMMParams,
     windows: Float[ArrayLike, "B T D"],
     subject_pos: Int[ArrayLike, " B"] | None = None,
     *,
-    devices: Sequence[jax.Device] | None = None,
+    devices: Sequence[jax.Device] | str | None = None,
 ) -> Float[Array, "B *Q 12 N"]:
     """Eq. 13 tails of many windows, each against its own subject's models: ``[B, *Q, 12, N]``.
 
@@ -195,9 +156,10 @@ def tails_for_windows(
             (e.g. the sweep's grid of M), scored together.
         windows: ``[B, T, D]`` observation sequences.
         subject_pos: ``[B]`` position of each window's subject on the ``S`` axis.
-        devices: where the windows are scored, an equal slice each, from
-            :data:`SCORE_SPLIT` padded windows a subject on (default: every local device).
-            The same numbers on any devices of one platform; the result lands on the first.
+        devices: where the windows are scored (:func:`danceestim.parallel.map_slices`), an
+            equal slice each, from :data:`SCORE_SPLIT` padded windows a subject on (default:
+            every local device; ``"local"`` says the same). The same numbers on any devices of
+            one platform; the result lands on the first.
 
     Inputs are not validated here (the estimator validates them once per call).
     """
@@ -223,5 +185,7 @@ def tails_for_windows(
     grid[:] = order[0] if b else 0
     grid[subject_pos, slot] = np.arange(b)
     grouped = windows[grid] if b else np.zeros((n_groups, width) + windows.shape[1:], windows.dtype)
-    out = _scored_on(_devices.local(devices), params, grouped)  # [S, *Q, 12, N, width]
+    # The windows are the minor axis of every op of _tails_grouped: sliced over the devices.
+    out = parallel.map_slices(_tails_grouped, params, grouped, axis=1, devices=devices,
+                              split=SCORE_SPLIT)  # [S, *Q, 12, N, width]
     return _pick(out, jnp.asarray(subject_pos), jnp.asarray(slot))

@@ -183,7 +183,8 @@ def fit(config: EstimatorConfig, windows: Float[ArrayLike, "*S 12 V T D"], *,
         p0 = hmm.init_paper(train, c.n_mix, cov_floor=c.cov_floor)
     else:
         p0 = hmm.init_left_to_right(train, None, c.states, c.n_mix, key=jax.random.key(c.seed), cov_floor=c.cov_floor)
-    params, ll = hmm.baum_welch(p0, train, n_iter=c.n_iter, cov_floor=c.cov_floor)
+    # host level: the models split over every local device (the same numbers on any of them)
+    params, ll = hmm.baum_welch(p0, train, n_iter=c.n_iter, cov_floor=c.cov_floor, devices="local")
     loss = None
     if c.discriminative_steps > 0:
         params, loss = fine_tune(params, train, n_last=c.n_last, n_steps=c.discriminative_steps,

@@ -8,10 +8,12 @@ take from here:
 * :func:`splits` and :func:`shard_worlds`: whether a batch is split over every device
   (``jax.devices()``: the host's, ``--xla_force_host_platform_device_count``, and after
   ``jax.distributed.initialize`` every process's, :mod:`sim.distributed`) and the
-  ``shard_map`` that does it, :data:`LOCAL_BATCH` worlds vmapped at a time inside a device;
+  ``shard_map`` that does it (over :func:`danceestim.parallel.mesh`), :data:`LOCAL_BATCH`
+  worlds vmapped at a time inside a device (the constant lives in :mod:`danceestim.parallel`
+  with its measurement; re-exported here);
 * :func:`device_model`: the MJX model on a device this process can read.
 
-Imports: JAX, NumPy and :mod:`sim.model`; nothing about the dances.
+Imports: JAX, NumPy, :mod:`danceestim.parallel` and :mod:`sim.model`; nothing about the dances.
 """
 
 from __future__ import annotations
@@ -23,9 +25,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.experimental import multihost_utils
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from danceestim.parallel import LOCAL_BATCH, mesh
 from danceestim.sim.model import for_mjx, mj_model, mjx_model
 from danceestim.sim.model import mjx as load_mjx
 
@@ -37,10 +40,6 @@ __all__ = ["LOCAL_BATCH", "XLA_CPU_OPTIONS", "compiler_options", "device_model",
 # * the legacy elemental emitters instead of the fusion emitters: 20-30 % faster on the
 #   hundreds of small fusions of a step (float32 round-off differs, ~1e-5 N on the F/T).
 XLA_CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False}
-
-LOCAL_BATCH = 256  # worlds per vmapped group inside a device (lax.map): measured at 1,024 worlds on 2
-# host devices, 256 and 512 ran ~10 % faster than 128 and 64 (the per-op cost is shared by more worlds)
-
 
 @functools.cache
 def compiler_options() -> dict:
@@ -70,14 +69,14 @@ def shard_worlds(one, local_batch: int):
     (``lax.map``); ``rep`` is replicated (the model, an estimator), ``world`` a pytree with ``W``
     leading. Under ``jax.distributed`` every process passes all worlds, simulates its own
     devices' share and gets all of them back (an all-gather)."""
-    mesh = Mesh(np.array(jax.devices()), ("w",))
+    on = mesh(tuple(jax.devices()), "w")
 
     def local(rep, world):
         return lax.map(lambda a: one(rep, a), world, batch_size=local_batch)
 
-    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(), P("w")), out_specs=P("w"), check_vma=False),
+    fn = jax.jit(jax.shard_map(local, mesh=on, in_specs=(P(), P("w")), out_specs=P("w"), check_vma=False),
                  compiler_options=compiler_options())
-    rep_s, part = NamedSharding(mesh, P()), NamedSharding(mesh, P("w"))
+    rep_s, part = NamedSharding(on, P()), NamedSharding(on, P("w"))
     if jax.process_count() == 1:
         return lambda rep, world: fn(jax.device_put(rep, rep_s), jax.device_put(world, part))
 

@@ -101,6 +101,9 @@ PARAM_KINDS = ["nan", "unnormalised", "outside_band", "upper_chol", "bad_diag", 
        value=st.floats(0.01, 10.0), entry=st.sampled_from(sorted(ENTRY_POINTS) + ["to_probs"]))
 def test_bad_params_everywhere(kind, i, j, value, entry):
     bad, leaf = _edit_param(kind, i, j, value)
+    # NumPy leaves, as a user loads them: values on the host are checked. A jax.Array is not
+    # copied back to be checked (tests/test_hmm_boundary.py).
+    bad = jax.tree.map(np.asarray, bad)
     if entry == "to_probs":
         _raises_naming(lambda: hmm.to_probs(bad), [leaf, "params"])
     else:

@@ -17,7 +17,7 @@ import sys
 from danceestim.runtime import configure_xla
 configure_xla(host_devices=3)
 import jax, numpy as np
-from danceestim import calculator, hmm
+from danceestim import calculator, hmm, parallel
 from danceestim.hmm import learning
 learning.FIT_CHUNK = 4
 calculator.SCORE_SPLIT = 16
@@ -34,11 +34,11 @@ for k in (1, 2, 3):
     assert tails.sharding.device_set == {devs[0]}, tails.sharding
     out[f"tails{k}"] = np.asarray(tails)
 # One compiled program a device count (the mesh), not one a device.
-out["fit_programs"] = learning._em_on_mesh._cache_size()
-out["score_programs"] = calculator._tails_on_mesh._cache_size()
+out["fit_programs"] = parallel._chunks_on_mesh._cache_size()
+out["score_programs"] = parallel._slices_on_mesh._cache_size()
 # Below SCORE_SPLIT padded windows a subject: one device, whichever devices are given.
 few = [np.asarray(calculator.tails_for_windows(new, windows[:6], devices=devs[:k])) for k in (1, 3)]
-assert calculator._tails_on_mesh._cache_size() == out["score_programs"] + 1
+assert parallel._slices_on_mesh._cache_size() == out["score_programs"] + 1
 out["few1"], out["few3"] = few
 np.savez(sys.argv[2], **out)
 """
@@ -58,7 +58,7 @@ def test_fit_and_scores_on_three_devices_equal_one_device(tmp_path, monkeypatch)
     assert len(jax.devices()) == 1
     monkeypatch.setattr(learning, "FIT_CHUNK", 4)
     monkeypatch.setattr(calculator, "SCORE_SPLIT", 16)
-    new, ll = hmm.baum_welch(hmm.init_paper(obs, 2), obs, n_iter=5)
+    new, ll = hmm.baum_welch(hmm.init_paper(obs, 2), obs, n_iter=5, devices="local")
     here = {"ll": ll, "chol": new.chol, "means": new.means,
             "tails": calculator.tails_for_windows(new, windows)}
     few = np.asarray(calculator.tails_for_windows(new, windows[:6]))

@@ -11,7 +11,7 @@ from hmmlearn.hmm import GMMHMM
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from danceestim import hmm
+from danceestim import hmm, parallel
 from danceestim.hmm import _kernels, learning
 from danceestim.hmm import init as hinit
 
@@ -249,10 +249,12 @@ def test_baum_welch_no_recompile(rng):
     obs = rng.normal(size=(4, 6, 5, 2))
     p0 = hmm.init_paper(obs, 2)
     hmm.baum_welch(p0, obs, n_iter=3)
-    before = learning._em_on_mesh._cache_size()
+    hmm.baum_welch(p0, obs, n_iter=3, devices="local")
+    before = learning._fit._cache_size(), parallel._chunks_on_mesh._cache_size()
     p1 = hmm.init_paper(obs + 1.0, 2)
     hmm.baum_welch(p1, obs + 1.0, n_iter=3, cov_floor=0.01)
-    assert learning._em_on_mesh._cache_size() == before
+    hmm.baum_welch(p1, obs + 1.0, n_iter=3, cov_floor=0.01, devices="local")
+    assert (learning._fit._cache_size(), parallel._chunks_on_mesh._cache_size()) == before
 
 
 def test_tol_freezes_converged_models(rng):
@@ -378,8 +380,7 @@ def test_padded_mixtures_are_the_same_model(rng):
 def _alone(part, obs, n_iter):
     """A batch fitted alone through the host-level path on one device (one chunk when it is
     below FIT_SPLIT and at most FIT_CHUNK models, as the tests call it)."""
-    p, frames = learning._flatten(part, obs, None, (obs.shape[0],))
-    return learning._fit_chunks(p, frames, n_iter, None, hmm.DEFAULT_COV_FLOOR, jax.devices()[:1])
+    return hmm.baum_welch(part, obs, n_iter=n_iter, devices=jax.devices()[:1])
 
 
 def _chunk_problem(rng, b=10):
@@ -394,7 +395,7 @@ def test_large_batches_run_in_fixed_chunks(rng, monkeypatch):
     p0, obs = _chunk_problem(rng)
     whole, ll_whole = hmm.baum_welch(p0, obs, n_iter=6)  # 10 <= FIT_CHUNK: one program
     monkeypatch.setattr(learning, "FIT_CHUNK", 4)  # 10 models -> 3 chunks of 4, 2 of them padding
-    got, ll = hmm.baum_welch(p0, obs, n_iter=6)
+    got, ll = hmm.baum_welch(p0, obs, n_iter=6, devices="local")
     assert ll.shape == (10, 6) and got.means.shape == whole.means.shape
     flat_obs = jnp.asarray(obs, jnp.float32)
     for lo in (0, 4, 8):
@@ -414,12 +415,12 @@ def test_batches_from_fit_split_run_as_two_chunks(rng, monkeypatch):
     p0, obs = _chunk_problem(rng, b=5)
     monkeypatch.setattr(learning, "FIT_SPLIT", 5)  # 5 models -> 2 chunks of 3 (one padding copy)
     sizes = []
-    jitted = learning._em_on_mesh
-    record = lambda p, *a, **k: sizes.append((p.means.shape[0], k["size"])) or jitted(p, *a, **k)  # noqa: E731
-    monkeypatch.setattr(learning, "_em_on_mesh", record)
-    got, ll = hmm.baum_welch(p0, obs, n_iter=4)
+    jitted = parallel._chunks_on_mesh
+    record = lambda b, *a, **k: sizes.append((b[0].means.shape[0], k["size"])) or jitted(b, *a, **k)  # noqa: E731
+    monkeypatch.setattr(parallel, "_chunks_on_mesh", record)
+    got, ll = hmm.baum_welch(p0, obs, n_iter=4, devices="local")
     assert sizes == [(6, 3)]  # one call: two chunks of 3 (ROUND_CHUNKS a device)
-    monkeypatch.setattr(learning, "_em_on_mesh", jitted)
+    monkeypatch.setattr(parallel, "_chunks_on_mesh", jitted)
     flat_obs = jnp.asarray(obs, jnp.float32)
     for lo, idx in ((0, [0, 1, 2]), (3, [3, 4, 4])):
         part = jax.tree.map(lambda x: x[np.asarray(idx)], p0)
@@ -429,8 +430,8 @@ def test_batches_from_fit_split_run_as_two_chunks(rng, monkeypatch):
         np.testing.assert_array_equal(np.asarray(got.chol[lo:lo + 3]), np.asarray(ref.chol[keep]))
     monkeypatch.setattr(learning, "FIT_SPLIT", 6)  # below it: the whole batch is one chunk
     sizes.clear()
-    monkeypatch.setattr(learning, "_em_on_mesh", record)
-    hmm.baum_welch(p0, obs, n_iter=4)
+    monkeypatch.setattr(parallel, "_chunks_on_mesh", record)
+    hmm.baum_welch(p0, obs, n_iter=4, devices="local")
     assert sizes == [(10, 5)]  # one chunk of 5 (and a free slot)
 
 
@@ -440,7 +441,7 @@ def test_split_batches_keep_float64(rng):
     p0, obs = _chunk_problem(rng, b=learning.FIT_SPLIT)
     with jax.enable_x64(True):
         p64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), p0)
-        got, ll = hmm.baum_welch(p64, np.asarray(obs, np.float64), n_iter=3)
+        got, ll = hmm.baum_welch(p64, np.asarray(obs, np.float64), n_iter=3, devices="local")
         assert ll.dtype == jnp.float64 and got.means.dtype == jnp.float64 and got.chol.dtype == jnp.float64
         plain = jax.jit(hmm.baum_welch, static_argnames="n_iter")
         ref, ll_ref = plain(p64, jnp.asarray(obs, jnp.float64), n_iter=3)
@@ -462,7 +463,7 @@ def test_devices_listed_twice_are_one_device(rng, monkeypatch):
     p0, obs = _chunk_problem(rng, b=3)
     monkeypatch.setattr(learning, "FIT_CHUNK", 1)  # 3 chunks of 1 model
     listed, ll_listed = hmm.baum_welch(p0, obs, n_iter=2, devices=jax.devices()[:1] * 2)
-    default, ll_default = hmm.baum_welch(p0, obs, n_iter=2)
+    default, ll_default = hmm.baum_welch(p0, obs, n_iter=2, devices="local")
     assert listed.chol.sharding.device_set == {jax.devices()[0]}
     np.testing.assert_array_equal(np.asarray(ll_listed), np.asarray(ll_default))
     np.testing.assert_array_equal(np.asarray(listed.chol), np.asarray(default.chol))

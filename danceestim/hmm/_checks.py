@@ -1,14 +1,20 @@
-"""Host-side input validation of the engine, run before anything is traced or compiled.
+"""Input validation of the engine, run before anything is traced or compiled.
 
 Every public entry point of ``danceestim.hmm`` calls these first, so bad input raises a
 ``ValueError`` (wrong values) or ``TypeError`` (wrong kind) that names the argument instead of
-producing NaN or a silently wrong number. Value checks (NaN/inf, normalisation, the band,
-the Cholesky factors) are skipped for abstract tracers (a caller's own ``jit``); shape and
-dtype checks never are.
+producing NaN or a silently wrong number. Shape and dtype checks always run (they read no
+data). Value checks (NaN/inf, magnitude, normalisation, the band, the Cholesky factors, finite
+scores) read the data, so the pure entry points run them only on what is on the host already
+(:func:`on_host`: NumPy arrays, Python lists), never on a ``jax.Array`` (no copy back, no
+wait); the boundaries (the estimator, the datasets and readers, the online estimator, the
+CLI, ``baum_welch(devices=...)``) call the public checks on whatever they hold. The public
+checks themselves check any concrete array, on the host or not, and skip abstract tracers (a
+caller's own ``jit``).
 """
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from danceestim.validation import (
@@ -31,6 +37,12 @@ def band_mask(n_states: int, max_jump: int) -> np.ndarray:
     i = np.arange(n_states)[:, None]
     j = np.arange(n_states)[None, :]
     return (j >= i) & (j <= i + max_jump)
+
+
+def on_host(tree) -> bool:
+    """Whether no leaf of ``tree`` is a ``jax.Array`` (nor a tracer): NumPy arrays, Python
+    numbers and lists, ``None``. Reading those costs no device transfer."""
+    return not any(isinstance(x, jax.Array) for x in jax.tree.leaves(tree))
 
 
 def magnitude_limit(dtype) -> float:
@@ -112,8 +124,10 @@ def _log_rows_normalised(name: str, x: np.ndarray) -> None:
         )
 
 
-def check_params(params, what: str = "params") -> None:
-    """Shapes, dtypes and (for concrete arrays) values of an ``HMMParams`` pytree."""
+def check_params(params, what: str = "params", *, values: bool = True) -> None:
+    """Shapes, dtypes and (for concrete arrays, unless ``values=False``) values of an
+    ``HMMParams`` pytree. The value checks copy ``jax.Array`` leaves to the host; the pure
+    entry points pass ``values=on_host(params)``."""
     if not all(hasattr(params, name) for name in EVENT_SHAPES + ("max_jump",)):
         raise TypeError(f"{what} must be danceestim.hmm.HMMParams, got {type(params).__name__}")
     max_jump = check_int(f"{what}.max_jump", params.max_jump, lo=0)
@@ -136,7 +150,7 @@ def check_params(params, what: str = "params") -> None:
         arr = getattr(params, name)
         if tuple(arr.shape) != bs + ev:
             raise ValueError(f"{what}.{name} must have shape {bs + ev}, got {tuple(arr.shape)}")
-    if not all(is_concrete(getattr(params, name)) for name in EVENT_SHAPES):
+    if not values or not all(is_concrete(getattr(params, name)) for name in EVENT_SHAPES):
         return
     h = {name: np.asarray(getattr(params, name)) for name in EVENT_SHAPES}
     _log_rows_normalised(f"{what}.log_init", h["log_init"])
@@ -171,8 +185,9 @@ def check_obs(obs, n_features: int, *, min_rank: int = 2, what: str = "obs") -> 
     check_float_dtype(what, obs)
 
 
-def check_lengths(lengths, obs_shape, *, what: str = "obs"):
-    """Validate the integer dtype, shape and range of ``lengths`` against ``obs``.
+def check_lengths(lengths, obs_shape, *, what: str = "obs", values: bool = True):
+    """Validate the integer dtype, shape and (unless ``values=False``) range of ``lengths``
+    against ``obs``.
 
     ``obs_shape`` is ``[*S, T, D]``; lengths broadcast against ``S``. Returns nothing; raises.
     """
@@ -187,13 +202,23 @@ def check_lengths(lengths, obs_shape, *, what: str = "obs"):
         raise ValueError(f"lengths of shape {ls} do not broadcast against the sequence axes {s} of {what}") from None
     if len(ls) > len(s) or full != s:
         raise ValueError(f"lengths of shape {ls} must broadcast to the sequence axes {s} of {what}")
+    if not values:  # the dtype only (read from the array, not its data)
+        if np.dtype(lengths.dtype).kind not in "iu":
+            raise TypeError(f"lengths must be integers, got array of {np.dtype(lengths.dtype)}")
+        return
     h = check_int_array("lengths", lengths)
     if h is not None and h.size and (np.any(h < 1) or np.any(h > t)):
         raise ValueError(f"lengths must lie in 1..T={t}, got min {h.min()} max {h.max()}")
 
 
 def check_obs_values(obs, lengths, work_dtype, what: str = "obs") -> None:
-    """Finite, and within what ``work_dtype`` scores reliably, on the frames ``lengths`` covers."""
+    """Finite, and within what ``work_dtype`` scores reliably, on the frames ``lengths`` covers.
+
+    Reads the values: a ``jax.Array`` is copied to the host (and waited for). The engine's pure
+    functions run it only on data that is on the host already (NumPy arrays, lists); the
+    boundaries (the estimator, the online estimator, the datasets) run it on what they are
+    given. Call it yourself to check device data before a pure function. Skipped for tracers.
+    """
     if not is_concrete(obs) or (lengths is not None and not is_concrete(lengths)):
         return
     h = np.asarray(obs)
@@ -217,7 +242,13 @@ def check_obs_values(obs, lengths, work_dtype, what: str = "obs") -> None:
 
 
 def check_scores_finite(log_lik, what: str = "obs") -> None:
-    """A finite log-likelihood is the only possible exact answer: a non-finite one is round-off."""
+    """A finite log-likelihood is the only possible exact answer: a non-finite one is round-off.
+
+    Reads the values (a blocking copy of a ``jax.Array`` to the host): the engine's pure
+    functions run it only on calls with host data (NumPy ``obs``), the boundaries (the
+    estimator, ``baum_welch(devices=...)``) always. Call it yourself on device scores where you
+    want the check and can afford the wait. Skipped for tracers.
+    """
     if not is_concrete(log_lik):
         return
     h = np.asarray(log_lik)

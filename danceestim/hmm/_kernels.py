@@ -2,9 +2,10 @@
 
 The per-model halves of scoring and training around the recursions of
 :mod:`~danceestim.hmm.filtering`: one model and one sequence in log space (:func:`filter_one`),
-many models and windows batch-minor (:func:`filter_many`, the Calculator's layout), the E-step
-(:func:`estep`); host-side validation of the public entry points and the batching prologue
-(nested ``vmap`` broadcasting, see ``_batch``). Padding frames (``t >= length``) are no-ops.
+many models and windows batch-minor (:func:`filter_many`, the Calculator's layout, public as
+:func:`~danceestim.hmm.score_final_states_many`), the E-step (:func:`estep`); the validation
+of the public entry points (values only of host data) and the batching prologue (nested
+``vmap`` broadcasting, see ``_batch``). Padding frames (``t >= length``) are no-ops.
 """
 
 from __future__ import annotations
@@ -106,12 +107,19 @@ def estep(params: HMMParams, obs: jax.Array, length):
     return ll, gamma, mixture, counts
 
 
-def validate(params: HMMParams, obs, lengths, seq_rank: int = 2) -> None:
-    _checks.check_params(params)
+def validate(params: HMMParams, obs, lengths, seq_rank: int = 2) -> bool:
+    """The checks of a public entry point: shapes and dtypes always; values only of what is on
+    the host already (``_checks.on_host``: NumPy arrays, lists), so ``jax.Array`` inputs are
+    never copied back. Returns whether ``obs`` (and ``lengths``) came from the host: then the
+    caller checks its scores too (``_checks.check_scores_finite``: a host-level call)."""
+    _checks.check_params(params, values=_checks.on_host(params))
     _checks.check_obs(obs, params.n_features, min_rank=seq_rank)
-    _checks.check_lengths(lengths, tuple(np.shape(obs)))
-    _checks.check_obs_values(obs, lengths, params.dtype)
+    host = _checks.on_host(obs) and _checks.on_host(lengths)
+    _checks.check_lengths(lengths, tuple(np.shape(obs)), values=_checks.on_host(lengths))
+    if host:
+        _checks.check_obs_values(obs, lengths, params.dtype)
     broadcast_shape(params.batch_shape, tuple(np.shape(obs))[: np.ndim(obs) - seq_rank])
+    return host
 
 
 def as_array(x):

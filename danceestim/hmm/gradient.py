@@ -148,13 +148,17 @@ def fit_gradient(
     Returns:
         ``(params, loglik [..., n_steps])``: final model(s) and the total log-likelihood before
         each step.
+
+    Given ``jax.Array`` inputs it copies nothing back to the host (the value checks run on host
+    data only, see :mod:`danceestim.hmm`); ``learning_rate`` and ``cov_floor`` are sent as data.
     """
     check_int("n_steps", n_steps, lo=1)
     check_real("learning_rate", learning_rate, lo=0.0, lo_open=True)
     check_real("cov_floor", cov_floor, lo=0.0, lo_open=True)
-    _kernels.validate(params, obs, lengths, seq_rank=3)
+    host = _kernels.validate(params, obs, lengths, seq_rank=3)
     if np.shape(obs)[-3] < 1:
         raise ValueError("obs has no training sequences (V=0): fit_gradient needs at least one per model")
-    new, trace = _fit_gradient_jit(params, jnp.asarray(obs), lengths, int(n_steps), learning_rate, cov_floor)
-    _checks.check_scores_finite(trace)
+    new, trace = _fit_gradient_jit(params, _kernels.as_array(obs), lengths, int(n_steps), learning_rate, cov_floor)
+    if host:
+        _checks.check_scores_finite(trace)
     return new, trace

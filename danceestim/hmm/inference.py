@@ -1,10 +1,14 @@
 """Inference for left-to-right GMM-HMMs (paper eqs. 4-13): the public, validated entry points.
 
-Each public function checks its inputs on the host (``_checks``), then runs one ``jit`` that
-broadcasts batch axes by nested ``vmap``; the kernels (one model, one sequence, log space, time
-in ``lax.scan``) live in the package-private ``_kernels``. :func:`score_final_states` is the
+Each public function checks its inputs (``_kernels.validate``: shapes and dtypes always, values
+only of data on the host, see :mod:`danceestim.hmm`), then runs one ``jit`` that broadcasts
+batch axes by nested ``vmap``; the kernels (one model, one sequence, log space, time in
+``lax.scan``) live in the package-private ``_kernels``. Given ``jax.Array`` inputs they copy
+nothing to the host and never wait for the result. :func:`score_final_states` is the
 Calculator's kernel itself, unvalidated and unjitted, for use inside a caller's own ``jit``,
-``vmap`` or ``lax.scan`` (the online estimator, the discriminative objective).
+``vmap`` or ``lax.scan`` (the online estimator, the discriminative objective);
+:func:`score_final_states_many` the same for many models and windows, batch-minor (the
+Calculator's batch path).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ __all__ = [
     "posteriors",
     "Posteriors",
     "score_final_states",
+    "score_final_states_many",
 ]
 
 
@@ -47,6 +52,20 @@ def score_final_states(
         The log-likelihood (scalar) and the final-state log posterior ``[N]`` (log space).
     """
     return _kernels.filter_one(params, obs, obs.shape[0] if length is None else length)
+
+
+def score_final_states_many(
+    params: HMMParams, obs: Float[Array, "G B T D"]
+) -> tuple[Float[Array, "G P B"], Float[Array, "N G P B"]]:
+    """:func:`score_final_states` for ``G`` groups of ``P`` models, each group scoring its own
+    ``B`` full-length sequences, laid out batch-minor (pure and traceable, like it).
+
+    ``params`` has batch shape ``[G, P]``, ``obs`` is ``[G, B, T, D]``; returns ``(log P(O)
+    [G, P, B], log P(q_T = i | O) [N, G, P, B])``, the sequences the minor axis of every
+    intermediate (the layout XLA:CPU vectorises: 3-5x faster than ``vmap`` of
+    :func:`score_final_states` for 10,000 windows x 12 models), with the same arithmetic.
+    """
+    return _kernels.filter_many(params, obs)
 
 
 class Posteriors(NamedTuple):
@@ -100,9 +119,10 @@ def log_likelihood(
     Returns:
         ``broadcast(P, S)`` array of log-likelihoods.
     """
-    _kernels.validate(params, obs, lengths)
+    host = _kernels.validate(params, obs, lengths)
     ll = _log_likelihood_jit(params, obs, lengths)
-    _checks.check_scores_finite(ll)
+    if host:
+        _checks.check_scores_finite(ll)
     return ll
 
 
@@ -115,9 +135,10 @@ def final_state_log_posterior(
         ``(log_lik [B], log_post [B, N])`` with ``B = broadcast(P, S)``; ``q(T)`` is the state at
         each sequence's own last frame.
     """
-    _kernels.validate(params, obs, lengths)
+    host = _kernels.validate(params, obs, lengths)
     ll, log_post = _final_log_post_jit(params, obs, lengths)
-    _checks.check_scores_finite(ll)
+    if host:
+        _checks.check_scores_finite(ll)
     return ll, log_post
 
 
@@ -136,7 +157,8 @@ def posteriors(
     params: HMMParams, obs: Shaped[ArrayLike, "*batch T D"], lengths: Shaped[ArrayLike, "*#batch"] | None = None
 ) -> Posteriors:
     """Forward-backward posteriors: state and mixture responsibilities, transition counts."""
-    _kernels.validate(params, obs, lengths)
+    host = _kernels.validate(params, obs, lengths)
     post = _posteriors_jit(params, obs, lengths)
-    _checks.check_scores_finite(post.log_likelihood)
+    if host:
+        _checks.check_scores_finite(post.log_likelihood)
     return post

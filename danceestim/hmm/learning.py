@@ -25,6 +25,7 @@ they stay exactly zero.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from functools import partial
 
@@ -32,17 +33,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.sharding import NamedSharding, PartitionSpec
 from jaxtyping import Array, Float, Shaped
 
-from danceestim.hmm import _checks, _devices, _kernels, _smallla
+from danceestim import parallel
+from danceestim.hmm import _checks, _kernels, _smallla
 from danceestim.hmm._batch import broadcast_shape
 from danceestim.hmm._stats import DEFAULT_COV_FLOOR, floor_covariance, safe_log
 from danceestim.hmm.params import EVENT_DIMS, HMMParams
+from danceestim.parallel import FIT_CHUNK, FIT_SPLIT, ROUND_CHUNKS
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int, check_real
 
-__all__ = ["baum_welch"]
+__all__ = ["baum_welch", "training_batch", "em_steps", "FIT_CHUNK", "FIT_SPLIT", "ROUND_CHUNKS"]
 
 CANCELLATION_BITS = 10
 """The M-step's covariances come from one contraction over the frames (centred one-pass, see
@@ -174,11 +176,12 @@ def _floored_cholesky(cov, scale, cov_floor, basis=None):
     return _smallla.from_minor(low, cov.shape[:-2]) * scale[:, None, None, :, None], basis
 
 
-def _em_frames(params: HMMParams, obs, lengths, mask, scale, n_iter: int, tol, cov_floor):
-    """EM on a flat batch: ``params`` batch ``[B]`` and each model's training frames
-    (``_kernels.training_frames``, vmapped): ``obs [B, V, T, D]`` with padding zeroed,
-    ``lengths [B, V]``, ``mask [B, V, T]``, the channel scale ``scale [B, D]``; returns
-    (params, loglik ``[B, n_iter]``).
+def em_steps(params: HMMParams, obs, lengths, mask, scale, n_iter: int, tol, cov_floor):
+    """``n_iter`` EM iterations on a flat batch (pure, traceable, unvalidated): ``params`` batch
+    ``[B]`` and each model's training frames (:func:`training_batch`): ``obs [B, V, T, D]``
+    with padding zeroed, ``lengths [B, V]``, ``mask [B, V, T]``, the channel scale
+    ``scale [B, D]``; ``tol`` (``None``: never stop) and ``cov_floor`` as in
+    :func:`baum_welch` (may be traced). Returns (params, loglik ``[B, n_iter]``).
 
     The E-step and the moments are per model (vmapped over B); the covariance floor and the
     factorisation run once over the whole batch (see :func:`_floored_cholesky`).
@@ -223,31 +226,16 @@ def _em_frames(params: HMMParams, obs, lengths, mask, scale, n_iter: int, tol, c
     return params, jnp.moveaxis(trace, 0, -1)
 
 
-FIT_CHUNK = 48
-"""Models per EM chunk: a larger batch is split into equal chunks of at most this many models
-(the last padded with copies), spread over the local devices (the host's cores under
-``--xla_force_host_platform_device_count``, as the CLI sets; a GPU) by one program for all of
-them (:func:`_em_on_mesh`).
-Measured on 2 cores, one device, per 12 models: 34, 25, 23, 21, 23, 22 ms at 12, 24, 48, 96,
-192, 384 models, so from ~24 models on the cost is the models', and 48 keeps 2-8 devices busy
-from 8-32 subjects up. The chunks depend on the batch size only, never on the number of
-devices: every machine runs the same chunks and gets the same numbers."""
-
-FIT_SPLIT = 12
-"""A batch of at least this many models (one subject's 12 transition models) runs as at least
-two chunks, so a 2-device host fits even one subject on both cores. Measured at the paper's
-scale (12 models, N = 10, M = 3, 20 iterations, the cores shared with other work): one
-12-model program 66-73 ms, two 6-model programs on one device 72-78 ms, on two devices
-37-38 ms."""
-
-
 @partial(jax.jit, static_argnames=("full",))
-def _flatten(params, obs, lengths, full):
-    """Broadcast the batch axes of params, obs and lengths to ``full``, flatten them, and
-    compute the training frames (``_kernels.training_frames``: padding zeroed, mask, channel
-    scale) of every model, in one program. The frames are computed here, not in the EM
-    program: fused into it, XLA rounds the channel scale differently in a one-device program
-    and in an SPMD one (measured), and the fit must give the same numbers on any devices."""
+def training_batch(params: HMMParams, obs, lengths, full: tuple[int, ...]):
+    """``(params, frames)`` of a fit, flat: the batch axes of params, obs and lengths
+    broadcast to ``full`` and flattened, and every model's training frames
+    (``_kernels.training_frames``: ``(obs, lengths, mask, scale)``, padding zeroed) for
+    :func:`em_steps`, in one program (pure, traceable, unvalidated; ``lengths`` may be None).
+    The host-level fit (``baum_welch(devices=...)``) computes the frames in this program of
+    their own, not in the EM program: fused into it, XLA rounds the channel scale differently
+    in a one-device program and in an SPMD one (measured), and the fit must give the same
+    numbers on any devices."""
     v, t, d = obs.shape[-3:]
     flat = int(np.prod(full, dtype=np.int64))
     p = jax.tree.map(
@@ -261,102 +249,31 @@ def _flatten(params, obs, lengths, full):
     return p, jax.vmap(_kernels.training_frames)(o.astype(p.means.dtype), lens)
 
 
-def _fit_chunks(p, frames, n_iter: int, tol, cov_floor, devices):
-    """EM on a flat batch in :data:`FIT_CHUNK`-sized chunks (a batch below :data:`FIT_SPLIT`:
-    one chunk, on the first device), as one program over the devices (``shard_map``,
-    :func:`_em_on_mesh`): each device runs its share of the chunks one after another, the
-    devices at the same time. The results are gathered on the first device. Inside a trace
-    (``baum_welch`` under ``jit``): one program on the tracing device."""
-    flat = p.means.shape[0]
-    if isinstance(p.means, jax.core.Tracer):
-        return _em_frames(p, *frames, n_iter, tol, cov_floor)
-    if flat == 0:  # an empty batch: empty results (no chunk to run)
-        shapes = jax.eval_shape(lambda p, frames: _em_frames(p, *frames, n_iter, tol, cov_floor), p, frames)
-        return jax.device_put(jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes), devices[0])
-    n = max(-(-flat // FIT_CHUNK), 2 if flat >= FIT_SPLIT else 1)
-    size = -(-flat // n)
-    # One chunk: the first device. More: every device (one with no chunk in a round gets a
-    # count of 0), so the program depends on the chunk size and the devices, not the chunk count.
-    use = tuple(_devices.distinct(devices)[: 1 if n == 1 else None])
-    nd = len(use)
-    mesh = _devices.mesh(use)
-    spread, rep = NamedSharding(mesh, PartitionSpec("d")), NamedSharding(mesh, PartitionSpec())
-    dtype = p.means.dtype
-    scalars = jax.device_put((jnp.asarray(-jnp.inf if tol is None else tol, dtype), jnp.asarray(cov_floor, dtype)), rep)
-    # Rounds of up to ROUND_CHUNKS chunks a device, dealt evenly: chunk j of a round to device
-    # j mod nd, slot j // nd of its buffer. Every round is sent before any EM is queued.
-    width = nd * ROUND_CHUNKS * size  # models a round's program takes
-    rounds, back = [], []
-    for first in range(0, n, nd * ROUND_CHUNKS):
-        j = np.arange(min(nd * ROUND_CHUNKS, n - first))
-        home = (j % nd) * ROUND_CHUNKS + j // nd  # the chunk's slot in the round's buffer
-        models = np.full((nd * ROUND_CHUNKS, size), flat - 1)  # free slots: copies, never run
-        models[home] = np.minimum((first + j)[:, None] * size + np.arange(size), flat - 1)
-        back.append(len(rounds) * width + home[:, None] * size + np.arange(size))
-        counts = np.bincount(j % nd, minlength=nd).astype(np.int32)
-        rounds.append(jax.device_put((_take((p, frames), models.reshape(-1)), counts), spread))
-    outs = [_em_on_mesh(*batch, counts, *scalars, mesh=mesh, n_iter=n_iter, size=size) for batch, counts in rounds]
-    return _join([jax.device_put(x, devices[0]) for x in outs], np.concatenate(back).reshape(-1)[:flat])
-
-
-ROUND_CHUNKS = 2
-"""Chunks a device per call of the fit's program (:func:`_em_on_mesh`): a batch of more runs
-as several calls of the same program. Two, not one: with a buffer of one chunk XLA folds the
-loop's indexing away and fuses, hence rounds, differently (measured), so a chunk's numbers
-would depend on how many devices share the batch."""
-
-
-@partial(jax.jit, static_argnames=("mesh", "n_iter", "size"))
-def _em_on_mesh(p, frames, count, tol, cov_floor, *, mesh, n_iter: int, size: int):
-    """:func:`_em_frames` on chunks of ``size`` models of the flat batch ``p``, ``frames``
-    (split evenly over ``mesh``: a buffer of :data:`ROUND_CHUNKS` chunks a device), one
-    program compiled once for all the devices (one program a device compiled once a device: a
-    default sweep's fits on 2 devices were 6 programs, 46 s of compiling).
-
-    Each device loops over the first ``count`` (``[devices]``, one each) chunks of its buffer.
-    ``count`` is data, so XLA keeps the loop and every chunk runs the same loop body on any
-    number of devices: the same numbers bit for bit on 1, 2 or 3 devices (tested). An SPMD
-    program does not always round like the same arithmetic compiled as a plain program (XLA
-    fuses it a little differently), so every host-level fit runs this program, even a single
-    chunk on one device."""
-
-    def local(p, frames, count, tol, cov_floor):
-        chunks = jax.tree.map(lambda x: x.reshape((-1, size) + x.shape[1:]), (p, frames))
-        k = chunks[0].means.shape[0]
-        shapes = jax.eval_shape(lambda c: _em_frames(c[0], *c[1], n_iter, tol, cov_floor),
-                                jax.tree.map(lambda x: x[0], chunks))
-        out = jax.tree.map(lambda s: jnp.zeros((k,) + s.shape, s.dtype), shapes)
-
-        def run(i, out):
-            p_i, frames_i = jax.tree.map(lambda x: lax.dynamic_index_in_dim(x, i, keepdims=False), chunks)
-            res = _em_frames(p_i, *frames_i, n_iter, tol, cov_floor)
-            return jax.tree.map(lambda buf, x: lax.dynamic_update_index_in_dim(buf, x, i, 0), out, res)
-
-        out = lax.fori_loop(0, count[0], run, out)
-        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
-
-    spec, rep = PartitionSpec("d"), PartitionSpec()
-    return jax.shard_map(local, mesh=mesh, in_specs=(spec, spec, spec, rep, rep), out_specs=spec,
-                         check_vma=False)(p, frames, count, tol, cov_floor)
-
-
-@jax.jit
-def _take(batch, index):
-    """The models ``index`` of a flat batch (every leaf's first axis), in one program."""
-    return jax.tree.map(lambda x: x[index], batch)
-
-
-@jax.jit
-def _join(outs, index):
-    """The rounds' results, concatenated, at ``index``: the flat batch in order."""
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[index], *outs)
-
-
 @partial(jax.jit, static_argnames=("full",))
 def _unflatten(tree, full: tuple[int, ...]):
     """The flat batch axis back to the broadcast batch shape ``full`` (one program, not one
     eager reshape per leaf)."""
     return jax.tree.map(lambda x: x.reshape(full + x.shape[1:]), tree)
+
+
+@partial(jax.jit, static_argnames=("full", "n_iter"))
+def _fit(params, obs, lengths, tol, cov_floor, *, full: tuple[int, ...], n_iter: int):
+    """The whole fit as one program: :func:`training_batch`, :func:`em_steps`, the batch
+    shape back (``baum_welch`` without ``devices``)."""
+    p, frames = training_batch(params, obs, lengths, full)
+    return _unflatten(em_steps(p, *frames, n_iter, tol, cov_floor), full)
+
+
+@functools.cache
+def _em_chunk(n_iter: int):
+    """``em_steps`` as :func:`danceestim.parallel.map_chunks`' ``fn`` (one object per
+    ``n_iter``, so its program is compiled once)."""
+
+    def fn(batch, tol, cov_floor):
+        p, frames = batch
+        return em_steps(p, *frames, n_iter, tol, cov_floor)
+
+    return fn
 
 
 def baum_welch(
@@ -367,7 +284,7 @@ def baum_welch(
     n_iter: int,
     tol: float | None = None,
     cov_floor: float = DEFAULT_COV_FLOOR,
-    devices: Sequence[jax.Device] | None = None,
+    devices: Sequence[jax.Device] | str | None = None,
 ) -> tuple[HMMParams, Float[Array, "... n_iter"]]:
     """Re-estimate all parameters by Baum-Welch from V training sequences.
 
@@ -380,13 +297,20 @@ def baum_welch(
             ``tol`` (absolute, like hmmlearn); its parameters and log-likelihood then stay put.
         cov_floor: eigenvalue floor of each covariance, relative to the per-channel variance of
             that model's training data.
-        devices: where the batch runs (default: every local device, e.g. the host's cores
-            as the CLI configures them; a device named twice counts once). A batch of more
-            than :data:`FIT_CHUNK` models (or of at least :data:`FIT_SPLIT`) is split into
-            chunks spread evenly over them by one program compiled once for all of them; a
-            smaller batch runs on the first. The results are the same bit for bit on any
-            devices of one platform and land on the first. Under an outer ``jit`` the batch
-            is one program on the tracing device (rounded a little differently).
+        devices: ``None`` (default): a pure function, one program on the default device (or
+            the caller's), the same numbers called directly as under a caller's ``jit``; it
+            composes with ``jit`` and ``vmap``, and given ``jax.Array`` inputs it copies
+            nothing back to the host (the value checks run on host data only, see
+            :mod:`danceestim.hmm`). A sequence of ``jax.Device``, or ``"local"`` for every
+            local device (the host's cores as the CLI configures them; a GPU): a host-level
+            call that splits the batch over them (:func:`danceestim.parallel.map_chunks`):
+            a batch of more than :data:`FIT_CHUNK` models (or of at least :data:`FIT_SPLIT`)
+            runs as equal chunks spread evenly over the devices by one program compiled once
+            for all of them (a device named twice counts once), a smaller batch on the first.
+            Its results are the same bit for bit on any devices of one platform, land on the
+            first, and are checked to be finite. The two placements round differently
+            (float32 round-off); the estimator and the sweep pass ``"local"``. Not under a
+            trace (``jit``, ``vmap``).
 
     Returns:
         ``(params, loglik)``: the re-estimated parameters (batch ``broadcast(P, S)``) and
@@ -397,14 +321,28 @@ def baum_welch(
     check_real("cov_floor", cov_floor, lo=0.0, lo_open=True)
     if tol is not None:
         check_real("tol", tol, lo=0.0)
-    _kernels.validate(params, obs, lengths, seq_rank=3)
+    host = _kernels.validate(params, obs, lengths, seq_rank=3)
     if np.shape(obs)[-3] < 1:
         raise ValueError("obs has no training sequences (V=0): Baum-Welch needs at least one per model")
-    devices = _devices.local(devices)
-    obs = jnp.asarray(obs)
+    if devices is not None:
+        devices = parallel.local_devices(devices)
+    obs = _kernels.as_array(obs)
+    lengths = None if lengths is None else _kernels.as_array(lengths)
     shapes = [params.batch_shape, obs.shape[:-3]] + ([] if lengths is None else [np.shape(lengths)[:-1]])
     full = tuple(int(x) for x in broadcast_shape(*shapes))
-    new, trace = _fit_chunks(*_flatten(params, obs, lengths, full), int(n_iter), tol, cov_floor, devices)
+    if devices is None:
+        new, trace = _fit(params, obs, lengths, tol, cov_floor, full=full, n_iter=int(n_iter))
+        if host:
+            _checks.check_scores_finite(trace)
+        return new, trace
+    if not all(_checks.is_concrete(x) for x in jax.tree.leaves((params, obs, lengths))):
+        raise ValueError("baum_welch(devices=...) is a host-level call; under jit or vmap leave devices=None")
+    p, frames = training_batch(params, obs, lengths, full)
+    dtype = p.means.dtype
+    scalars = (np.asarray(-np.inf if tol is None else tol, dtype), np.asarray(cov_floor, dtype))
+    # FIT_CHUNK and FIT_SPLIT as this module has them (danceestim.parallel's), read at each call
+    new, trace = parallel.map_chunks(_em_chunk(int(n_iter)), (p, frames), *scalars, devices=devices,
+                                     chunk=FIT_CHUNK, split=FIT_SPLIT)
     new, trace = _unflatten((new, trace), full)
     _checks.check_scores_finite(trace)
     return new, trace

@@ -103,7 +103,8 @@ def train_group(cfg: SweepConfig, train: Dataset, n_segments: int, *, n_states: 
         inits.append(hmm.pad_mixtures(p, m_max))
     p0 = _stack_mixtures(inits)  # [n_teff, n_M, S, 12]
     obs = np.broadcast_to(data[:, None], (data.shape[0], len(cfg.n_mix)) + data.shape[1:])
-    params, _ = hmm.baum_welch(p0, obs, n_iter=cfg.hmm.n_iter, cov_floor=cfg.hmm.cov_floor)
+    params, _ = hmm.baum_welch(p0, obs, n_iter=cfg.hmm.n_iter, cov_floor=cfg.hmm.cov_floor,
+                               devices="local")  # as the estimator fits: split over every local device
     return params, subs
 
 
