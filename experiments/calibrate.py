@@ -61,7 +61,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 import sys
 import time
@@ -587,19 +586,20 @@ def command(args) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, program: bool = False) -> int:
     """``python -m danceestim.experiments.calibrate ARGS`` (the same options and exit statuses
-    as ``danceestim calibrate``: :func:`command`)."""
+    as ``danceestim calibrate``: :func:`command`). ``program``: this call owns the process, which
+    it sets up once the options are parsed (``experiments.startup.set_up_process``, as the
+    ``danceestim`` script does)."""
     from danceestim.experiments.parser import calibrate_parser
 
-    return command(calibrate_parser().parse_args(argv))
+    args = calibrate_parser().parse_args(argv)
+    if program:
+        from danceestim.experiments.startup import set_up_process
+
+        set_up_process(compile_cache=not args.no_compile_cache)
+    return command(args)
 
 
 if __name__ == "__main__":
-    from danceestim.runtime import configure_xla
-
-    configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # before JAX starts: the worlds split over the cores
-    from danceestim.experiments.compile_cache import use_compile_cache
-
-    use_compile_cache()
-    sys.exit(main())
+    sys.exit(main(program=True))

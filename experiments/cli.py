@@ -13,9 +13,11 @@ option, with examples (:mod:`experiments.parser`).
 
 Run as a program (the ``danceestim`` script, ``python -m danceestim.experiments.cli``),
 :func:`main` sets the process up: the signal handlers first (:mod:`experiments.signals`), then,
-once the command line is parsed, JAX gets one host device per CPU core (XLA flags, set before
-JAX starts) so the simulator can split rollouts over the cores, and the compiled programs are
-kept between runs (:mod:`experiments.compile_cache`). Importing this module changes nothing;
+once the command line is parsed and for every command, :func:`experiments.startup.set_up_process`
+(the set-up of every experiment entry point: JAX gets one host device per CPU core, XLA flags
+set before JAX starts, so the simulator can split rollouts over the cores, and the compiled
+programs are kept between runs, :mod:`experiments.compile_cache`, unless ``--no-compile-cache``).
+Importing this module changes nothing;
 called in-process (the tests), ``main`` leaves the process's JAX set-up alone and installs the
 signal handlers for the run only.
 
@@ -36,7 +38,8 @@ file, an output name that does not fit its format: status 2) and start over when
 0..2**32 - 1 (the random key keeps its low 32 bits).
 
 Imports: the standard library and the light rooms of the command line (``experiments.parser``,
-``experiments.signals``, ``experiments.compile_cache``); the commands and JAX inside ``main``.
+``experiments.signals``, ``experiments.compile_cache``, ``experiments.startup``); the commands
+and JAX inside ``main``.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ import threading
 from danceestim.experiments.compile_cache import CACHE_ENV, cache_folder, private_folder, use_compile_cache
 from danceestim.experiments.parser import SWEEP_OUT, build_parser
 from danceestim.experiments.signals import INTERRUPTS, Terminated
+from danceestim.experiments.startup import set_up_process
 
 __all__ = ["main", "started_as_program", "DATA_COMMANDS", "SWEEP_OUT", "CACHE_ENV", "cache_folder", "private_folder",
            "use_compile_cache"]
@@ -65,18 +69,16 @@ def started_as_program() -> bool:
 
 
 def _start(argv: list[str], program: bool):
-    """Parse the command line; as a program, with the signal handlers in place and JAX's XLA
-    flags set (before JAX starts). Returns the parsed options, or the exit status of a Ctrl-C
-    (SIGTERM) that came while starting."""
+    """Parse the command line; as a program, with the signal handlers in place and the process
+    set up (``set_up_process``, before JAX starts). Returns the parsed options, or the exit
+    status of a Ctrl-C (SIGTERM) that came while starting."""
     if not program:
         return build_parser().parse_args(argv)
     INTERRUPTS.install()  # before anything slow imports: a Ctrl-C from here on is one line too
     try:
         with INTERRUPTS.deferred():
             args = build_parser().parse_args(argv)
-            from danceestim.runtime import configure_xla
-
-            configure_xla(host_devices=min(os.cpu_count() or 1, 8))
+            set_up_process(compile_cache=not args.no_compile_cache)
         return args
     except (KeyboardInterrupt, Terminated):
         print("interrupted while starting: nothing saved yet; resume with: danceestim " + shlex.join(argv),
@@ -146,7 +148,6 @@ def main(argv=None, *, program: bool | None = None) -> int:
         except ValueError as exc:
             _error("demo", exc)
             return 2
-        _compile_cache(args, program)
         from danceestim.experiments import demo
 
         demo.main(["--out", args.out, "--seed", str(args.seed)])
@@ -156,7 +157,7 @@ def main(argv=None, *, program: bool | None = None) -> int:
     installed = INTERRUPTS.install()  # in-process callers (tests) get the handlers for the run only
     cfg = None
     try:
-        return _main(args, resume, program)
+        return _main(args, resume)
     except (KeyboardInterrupt, Terminated) as exc:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C while reporting: no traceback
@@ -174,14 +175,8 @@ def main(argv=None, *, program: bool | None = None) -> int:
         INTERRUPTS.pending = None
 
 
-def _compile_cache(args, program: bool) -> None:
-    if program:  # the process is ours and JAX has compiled nothing yet (else left alone)
-        use_compile_cache(enabled=not args.no_compile_cache)
-
-
-def _main(args, resume: str, program: bool) -> int:
+def _main(args, resume: str) -> int:
     with INTERRUPTS.deferred():
-        _compile_cache(args, program)
         from danceestim.experiments import configs, settings
 
     if args.command in DATA_COMMANDS:

@@ -1,9 +1,10 @@
 """A small demo of the HMM engine on generated data: train 12 models at once, score windows.
 
-Run: ``python -m danceestim.experiments.demo [--out results/demo]`` (or ``danceestim demo``).
-Writes ``demo.json``.
+Run: ``python -m danceestim.experiments.demo [--out results/demo] [--no-compile-cache]`` (or
+``danceestim demo``). Writes ``demo.json``.
 
-Imports: JAX, NumPy and the library (``danceestim``).
+Imports: JAX, NumPy and the library (``danceestim``); ``experiments.startup`` in :func:`main`
+when run as a program.
 """
 
 from __future__ import annotations
@@ -25,11 +26,19 @@ def make_data(rng, *, n_models=12, v=15, t=10, d=6):
     return curve + rng.normal(size=(n_models, v, t, d)), curve
 
 
-def main(argv=None):
+def main(argv=None, *, program: bool = False):
+    """``python -m danceestim.experiments.demo ARGS``; ``program``: this call owns the process,
+    which it sets up once the options are parsed (``experiments.startup.set_up_process``, as the
+    ``danceestim`` script does)."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="results/demo")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-compile-cache", action="store_true", help="do not keep compiled programs between runs")
     args = ap.parse_args(argv)
+    if program:
+        from danceestim.experiments.startup import set_up_process
+
+        set_up_process(compile_cache=not args.no_compile_cache)
     rng = np.random.default_rng(args.seed)
     train, curve = make_data(rng)
     t0 = time.perf_counter()
@@ -55,4 +64,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    main(program=True)

@@ -291,6 +291,7 @@ def _calibrate_options(p) -> None:
                    "above) as JSON and exit")
     p.add_argument("--fresh", action="store_true", help="start over in --out")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--no-compile-cache", action="store_true", help=_CACHE_HELP)
 
 
 def calibrate_parser() -> argparse.ArgumentParser:
