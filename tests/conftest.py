@@ -1,3 +1,24 @@
+"""Test set-up shared by every test module (and inherited by every process a test starts).
+
+* XLA's scheduler flag (``configure_xla``), one host device, strict rank promotion.
+* One persistent JAX compilation cache for the whole test run, in a fresh temporary folder:
+  the pytest-xdist workers and the CLI processes the tests start load a program that another
+  of them compiled instead of compiling it again (programs are the same, so are results). It
+  never touches the user's own cache; the tests of the CLI's cache rules set their own
+  environment. The folder is removed when the run ends.
+* Compiled programs are released after each test module (memory).
+"""
+
+import os
+import shutil
+import tempfile
+
+# Before JAX is imported: JAX reads these at import, and processes started by a test inherit them.
+_CACHE = os.environ.get("DANCEESTIM_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="danceestim-test-jax-cache-")
+_CACHE_OWNER = "DANCEESTIM_TEST_JAX_CACHE" not in os.environ  # this process made it (pytest's main process)
+os.environ.update(DANCEESTIM_TEST_JAX_CACHE=_CACHE, JAX_COMPILATION_CACHE_DIR=_CACHE,
+                  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
+
 from danceestim.runtime import configure_xla  # noqa: E402
 
 configure_xla()  # the deadlock precaution; one host device (the tests' timings don't matter)
@@ -11,6 +32,7 @@ import pytest  # noqa: E402
 # scalars with float32/float64 arrays on purpose (weak types keep the input dtype).
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "standard")
+jax.config.update("jax_compilation_cache_dir", _CACHE)
 
 
 @pytest.fixture
@@ -35,3 +57,16 @@ def user_errors():
         yield
     finally:
         jaxtyping.config.update("jaxtyping_disable", before)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """Each module's compiled programs are dropped when it ends, so a worker's memory holds one
+    module's programs, not the run's (another module needing one loads it from the run's cache)."""
+    yield
+    jax.clear_caches()
+
+
+def pytest_unconfigure(config):
+    if _CACHE_OWNER and not hasattr(config, "workerinput"):
+        shutil.rmtree(_CACHE, ignore_errors=True)

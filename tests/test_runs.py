@@ -19,6 +19,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 from helpers import assert_parquet_copies
@@ -293,20 +294,48 @@ def test_cli_compile_cache_is_private_reused_and_optional(tmp_path):
     r = _run(_cache_env(off), ["sweep", "--out", tmp_path / "second", "--no-compile-cache"] + args)
     assert r.returncode == 0, r.stderr
     assert not (off / "danceestim").exists() and _compiles(tmp_path / "second")["loaded_from_cache"] == 0
-    # an explicit JAX_COMPILATION_CACHE_DIR wins over the default folder
-    explicit = tmp_path / "explicit"
-    r = _run(_cache_env(off, JAX_COMPILATION_CACHE_DIR=str(explicit)), ["sweep", "--out", tmp_path / "second"] + args)
-    assert r.returncode == 0, r.stderr
-    assert not (off / "danceestim").exists() and any(explicit.iterdir())
-    # a cache folder others can write to is refused: one warning line, the run goes on
+
+
+@pytest.fixture
+def jax_settings(monkeypatch):
+    """The JAX settings ``use_compile_cache`` makes, recorded instead of applied (this test
+    process keeps its own cache)."""
+    made = {}
+    monkeypatch.setattr(jax.config, "update", lambda name, value: made.__setitem__(name, value))
+    for name in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+                 "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"):
+        monkeypatch.delenv(name, raising=False)
+    return made
+
+
+def test_compile_cache_rules(jax_settings, monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    folder = tmp_path / "xdg" / "danceestim" / "jax"
+    # the default: the user's cache folder, every program stored
+    assert cli.use_compile_cache() == str(folder) and folder.is_dir()
+    assert jax_settings == {"jax_compilation_cache_dir": str(folder), "jax_persistent_cache_min_compile_time_secs": 0.0,
+                            "jax_persistent_cache_min_entry_size_bytes": -1}
+    # off: JAX's cache disabled, no folder made
+    jax_settings.clear()
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "off"))
+    assert cli.use_compile_cache(enabled=False) is None
+    assert jax_settings == {"jax_enable_compilation_cache": False} and not (tmp_path / "off").exists()
+    # an explicit JAX_COMPILATION_CACHE_DIR wins over the default folder (JAX reads it itself)
+    jax_settings.clear()
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "explicit"))
+    assert cli.use_compile_cache() == str(tmp_path / "explicit")
+    assert "jax_compilation_cache_dir" not in jax_settings and not (tmp_path / "off").exists()
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    # a cache folder others can write to is refused: one warning line, the cache stays off
+    jax_settings.clear()
     shared = tmp_path / "shared"
     (shared / "danceestim").mkdir(parents=True)
     (shared / "danceestim").chmod(0o777)
-    r = _run(_cache_env(shared), ["sweep", "--out", tmp_path / "second"] + args)
-    assert r.returncode == 0, r.stderr
-    warning = [line for line in r.stderr.splitlines() if "compilation cache" in line]
-    assert warning == [f"danceestim: warning: compilation cache off: {shared / 'danceestim'} can be written by "
-                       "others (mode 777)"]
+    monkeypatch.setenv("XDG_CACHE_HOME", str(shared))
+    capsys.readouterr()
+    assert cli.use_compile_cache() is None and jax_settings == {}
+    assert capsys.readouterr().err.splitlines() == [
+        f"danceestim: warning: compilation cache off: {shared / 'danceestim'} can be written by others (mode 777)"]
     assert not (shared / "danceestim" / "jax").exists()
 
 

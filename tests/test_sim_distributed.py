@@ -35,7 +35,9 @@ def _free_port() -> int:
 
 
 def _env(devices: int) -> dict:
-    e = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+    # JAX and XLA settings are the test's own; the run's compilation cache (conftest) is kept
+    e = {k: v for k, v in os.environ.items()
+         if not k.startswith(("JAX_", "XLA_")) or k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE"))}
     e.update(JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1",
              XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} "
                        "--xla_cpu_enable_concurrency_optimized_scheduler=false")
