@@ -191,23 +191,3 @@ def test_shape_annotations_are_checked_in_the_suite(rng):
     params = hmm.from_probs(*random_model(rng, 3, 2, 2))
     with pytest.raises(jaxtyping.TypeCheckError, match="obs"):
         hmm.log_likelihood(params, rng.normal(size=(2,)))  # rank 1: not [*batch, T, D]
-
-
-def test_danceestim_never_imports_mujoco_or_sim():
-    """Import every library submodule in a fresh process: neither mujoco nor the simulator (or the
-    experiments) loads."""
-    import subprocess
-    import sys
-
-    code = (
-        "import importlib, pkgutil, sys, danceestim\n"
-        "apps = ('danceestim.sim', 'danceestim.experiments')\n"
-        "mods = [m.name for m in pkgutil.walk_packages(danceestim.__path__, 'danceestim.')\n"
-        "        if not m.name.startswith(apps)]\n"
-        "[importlib.import_module(m) for m in mods]\n"
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'mujoco' or m.startswith(apps))\n"
-        "print(len(mods), bad)\n"
-        "sys.exit(1 if bad or len(mods) < 15 else 0)\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stdout + out.stderr

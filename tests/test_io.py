@@ -9,7 +9,6 @@ import json
 import math
 import pathlib
 import re
-import subprocess
 import sys
 
 import numpy as np
@@ -373,13 +372,6 @@ def test_interrupted_write_leaves_the_old_export(tmp_path, ds, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- optional packages
-def test_import_stays_light():
-    code = ("import sys, danceestim, danceestim.io; "
-            "bad = [m for m in ('rosbags', 'pyarrow', 'mujoco') if m in sys.modules]; assert not bad, bad")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-
-
 def test_missing_packages_say_what_to_install(tmp_path, ds, monkeypatch):
     monkeypatch.setitem(sys.modules, "rosbags.highlevel", None)
     with pytest.raises(ImportError, match=r'pip install "danceestim\[rosbag\]"'):

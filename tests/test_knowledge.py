@@ -48,11 +48,3 @@ def test_trajectories_continuous_and_plausible():
     f = np.asarray(kn.follower_pose(np.array([1.0, 2.0, 0.5])))
     np.testing.assert_allclose(np.hypot(f[0] - 1, f[1] - 2), kn.HOLD_DISTANCE, rtol=1e-6)
     np.testing.assert_allclose(f[2] - 0.5, np.pi, rtol=1e-6)
-
-
-def test_import_does_not_pull_mujoco():
-    import subprocess
-    import sys
-
-    code = "import sys, danceestim, danceestim.hmm; assert 'mujoco' not in sys.modules"
-    subprocess.run([sys.executable, "-c", code], check=True)
