@@ -151,9 +151,11 @@ def test_v_equal_m_and_empty_components(rng):
     np.testing.assert_allclose(new.means[:, 2], 1e4)
 
 
+# V from a few values (each training-set shape is one more EM program to compile): the
+# smallest, V = M + 1 and the paper's regime of V well above M
 @settings(max_examples=12, deadline=None)
 @given(
-    v=st.integers(2, 6),
+    v=st.sampled_from([2, 3, 6]),
     m=st.integers(1, 2),
     near_constant=st.booleans(),
     duplicate=st.booleans(),
