@@ -98,3 +98,11 @@ def assert_parquet_copies(folder, names):
                     assert not isinstance(got, str) and (str(got) == text or float(got) == float(text)), (
                         name, f, got, text)
         assert any(not isinstance(v, str) for f in cols for v in cols[f] if v is not None), f"{name}: no typed column"
+
+
+# Settings shared by the test modules that fit estimators. Every distinct shape, EM iteration
+# count or NN epoch count is a compiled program of its own; with the same settings (and the
+# datasets of ``test_estimator.canonical_datasets``) a program compiled by one module loads from
+# the test run's compilation cache in the others (tests/conftest.py).
+HMM_OPTIONS = dict(n_segments=6, n_mix=2, t_effective=0.6, kappa=1.5, n_last=2)  # EstimatorConfig fields
+NN_OPTIONS = dict(epochs=200, widths=(16,))  # NNConfig fields: one width, one training program per fit

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import HMM_OPTIONS, NN_OPTIONS
 
 from danceestim import PAPER_SEQUENCES, STOP, WALTZ, Step, hmm, transition_index
 from danceestim.baselines import NeuralNetwork, ThresholdRules
@@ -43,6 +44,17 @@ def synthetic_dataset(rng, n_trials=6, noise=1.0, n_subjects=1):
         subject=np.array([d[1] for d in dances], np.int32), trial=np.array([d[2] for d in dances], np.int32),
         rate_hz=RATE, subject_names=tuple(f"S{i}" for i in range(n_subjects)), seed=0,
     )
+
+
+def canonical_datasets(seed, noise=1.0, test_noise=None):
+    """``(train, test)``: the shapes every estimator test module fits and scores (2 leaders; 4
+    and 2 trials of each sequence per leader), so that with ``helpers.HMM_OPTIONS`` and
+    ``helpers.NN_OPTIONS`` their compiled programs are the same ones (pooled windows
+    ``[12, 8, T, D]``, per leader ``[2, 12, 4, T, D]``, 48 test transitions)."""
+    rng = np.random.default_rng(seed)
+    train = synthetic_dataset(rng, n_trials=4, noise=noise, n_subjects=2)
+    test = synthetic_dataset(rng, n_trials=2, noise=noise if test_noise is None else test_noise, n_subjects=2)
+    return train, test
 
 
 def test_evaluator_known_answers():
@@ -89,11 +101,21 @@ def test_feature_extractor_against_loop(rng):
 
 @pytest.fixture(scope="module")
 def trained():
-    rng = np.random.default_rng(1)
-    train = synthetic_dataset(rng, n_trials=8)
-    test = synthetic_dataset(rng, n_trials=4)
-    est = StepEstimator(EstimatorConfig(n_segments=6, n_mix=2, t_effective=0.6, kappa=1.5, n_last=2)).fit(train)
+    train, test = canonical_datasets(1)
+    est = StepEstimator(EstimatorConfig(**HMM_OPTIONS)).fit(train)
     return est, train, test
+
+
+@pytest.fixture(scope="module")
+def per_subject(trained):
+    """The estimator fitted per leader on ``trained``'s training set."""
+    return StepEstimator(EstimatorConfig(**HMM_OPTIONS)).fit(trained[1], by_subject=True)
+
+
+@pytest.fixture(scope="module")
+def network(trained):
+    """The NN baseline (its default K-fold committee) fitted on ``trained``'s training set."""
+    return NeuralNetwork(**NN_OPTIONS).fit(trained[1])
 
 
 def test_reference_probability_matches_direct(trained):
@@ -114,13 +136,13 @@ def test_reference_probability_matches_direct(trained):
 
 
 @pytest.mark.slow
-def test_end_to_end_all_methods_succeed(trained):
+def test_end_to_end_all_methods_succeed(trained, network):
     est, train, test = trained
     table = test.transitions()
-    methods = [est, ThresholdRules().fit(train), NeuralNetwork(epochs=200).fit(train)]
+    methods = [est, ThresholdRules().fit(train), network]
     for m in methods:
         s = summarize(m.predict(test), table)
-        assert s["transitions"] == len(table) == 4 * (8 + 4)
+        assert s["transitions"] == len(table) == 4 * (8 + 4)  # 4 dances (2 leaders x 2 trials) of each sequence
         assert s["success"] + s["stop"] + s["mistake"] == s["transitions"]
         assert s["rate_method1"] >= 90.0, (m.name, s)
     w = est.windows(test, table)
@@ -134,7 +156,7 @@ def test_end_to_end_all_methods_succeed(trained):
     assert np.all(np.diff(stops, axis=1) >= 0)  # a larger kappa never stops less
 
 
-def test_nn_committee_is_the_mean_of_its_members(trained):
+def test_nn_committee_is_the_mean_of_its_members(trained, network):
     """The NN's K-fold committee: K networks, each early-stopped on its own fold; its
     log-probabilities are the log of the mean of the members' probabilities (each member's a
     softmax over the candidates), and one member is the plain network (folds=1)."""
@@ -144,14 +166,15 @@ def test_nn_committee_is_the_mean_of_its_members(trained):
 
     _, train, test = trained
     table = test.transitions()
-    nn = NeuralNetwork(epochs=60, folds=3).fit(train)
-    assert jax.tree.leaves(nn.params)[0].shape[0] == 3
+    nn = network
+    k = nn.config.folds
+    assert k > 1 and jax.tree.leaves(nn.params)[0].shape[0] == k
     inst = np.asarray(extract_instant(test, table, t_instant=nn.config.t_instant))
     x = np.concatenate([inst, np.eye(5, dtype=np.float32)[table.prev]], -1)
     xs = (x - np.asarray(nn.state.mean)) / np.asarray(nn.state.std)
     _, next_step, valid = candidate_table()
     probs = []
-    for f in range(3):
+    for f in range(k):
         logits = np.asarray(_mlp(jax.tree.map(lambda a: a[f], nn.params), jnp.asarray(xs)), np.float64)
         cand = np.take_along_axis(logits, next_step[table.prev], -1)
         cand = np.where(valid[table.prev], cand, -np.inf)
@@ -163,10 +186,10 @@ def test_nn_committee_is_the_mean_of_its_members(trained):
     fin = np.isfinite(want)
     assert np.array_equal(fin, np.isfinite(got))
     np.testing.assert_allclose(got[fin], want[fin], rtol=1e-5, atol=1e-5)
-    # the members differ (each saw other samples), so the committee is not one network thrice
+    # the members differ (each saw other samples), so the committee is not one network K times
     assert not np.allclose(probs[0], probs[1])
     # folds=1: one member, and nn_log_probs is that network's log-softmax
-    one = NeuralNetwork(epochs=60, folds=1).fit(train)
+    one = NeuralNetwork(**NN_OPTIONS, folds=1).fit(train)
     assert jax.tree.leaves(one.params)[0].shape[0] == 1
     lp = np.asarray(nn_log_probs(one.state, inst, table.prev))
     np.testing.assert_array_equal(lp, one.log_probs(test, table))
@@ -175,10 +198,8 @@ def test_nn_committee_is_the_mean_of_its_members(trained):
 
 @pytest.mark.slow
 @pytest.mark.usefixtures("user_errors")
-def test_per_subject_fit_and_save_load(tmp_path):
-    rng = np.random.default_rng(2)
-    data = synthetic_dataset(rng, n_trials=5, n_subjects=2)
-    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5).fit(data, by_subject=True)
+def test_per_subject_fit_and_save_load(trained, per_subject, tmp_path):
+    data, est = trained[1], per_subject
     assert est.params.batch_shape == (2, 12)
     table = data.transitions()
     dec = est.predict(data)
@@ -235,31 +256,27 @@ def test_metrics_and_bad_inputs(trained):
 
 @pytest.mark.slow
 def test_discriminative_fine_tuning_improves_its_objective(tmp_path):
-    rng = np.random.default_rng(3)
-    train = synthetic_dataset(rng, n_trials=6, noise=6.0)  # overlapping leads
-    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, discriminative_steps=60).fit(train)
+    train, _ = canonical_datasets(3, noise=6.0)  # overlapping leads
+    est = StepEstimator(**HMM_OPTIONS, discriminative_steps=60).fit(train)
     loss = est.discriminative_loss
     assert loss.shape == (60,) and np.all(np.isfinite(loss))
     est.save(tmp_path / "mmi.npz")  # the MMI trace is part of the state and survives a round trip
     np.testing.assert_array_equal(StepEstimator.load(tmp_path / "mmi.npz").discriminative_loss, loss)
     assert loss[-1] < loss[0]
     a = np.asarray(hmm.to_probs(est.params)[1])
-    assert np.all(a[:, ~hmm.band_mask(5, 2)] == 0)
+    assert np.all(a[:, ~hmm.band_mask(HMM_OPTIONS["n_segments"], 2)] == 0)
     assert np.all(np.isfinite(
         est.reference_log_probs(train.transitions().prev, est.windows(train, train.transitions()))[:, :2]))
 
 
 @pytest.mark.slow
-def test_methods_by_name_share_the_interface():
+def test_methods_by_name_share_the_interface(trained):
     from danceestim.methods import METHODS
 
-    rng = np.random.default_rng(4)
-    train = synthetic_dataset(rng, n_trials=5)
-    test = synthetic_dataset(rng, n_trials=2)
+    _, train, test = trained
     table = test.transitions()
     for name, cls in METHODS.items():
-        kw = ({"n_segments": 5, "n_mix": 1, "t_effective": 0.5} if name == "hmm"
-              else ({"epochs": 50} if name == "nn" else {}))
+        kw = HMM_OPTIONS if name == "hmm" else (NN_OPTIONS if name == "nn" else {})
         m = cls(**kw).fit(train)
         assert m.name == name
         dec = m.predict(test, table)
@@ -304,9 +321,8 @@ def test_summarize_closed_loop_counts_never_reached():
         summarize_closed_loop(decisions[:1], table)
 
 
-def test_per_subject_models_are_matched_to_leaders_by_name(tmp_path):
-    ds = synthetic_dataset(np.random.default_rng(11), n_trials=3, n_subjects=2)  # leaders S0, S1
-    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, n_iter=2).fit(ds, by_subject=True)
+def test_per_subject_models_are_matched_to_leaders_by_name(trained, per_subject, tmp_path):
+    ds, est = trained[1], per_subject  # leaders S0, S1
     assert est.subject_names == ("S0", "S1")
     est.save(tmp_path / "m.npz")
     back = StepEstimator.load(tmp_path / "m.npz")
@@ -319,5 +335,5 @@ def test_per_subject_models_are_matched_to_leaders_by_name(tmp_path):
         back.predict(dataclasses.replace(ds, subject_names=("S0", "X")))
     assert np.array_equal(back.model_subjects(dataclasses.replace(ds, subject_names=("X", "S0"))), [-1, 0])
     with pytest.raises(ValueError, match="subject_names"):
-        StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, n_iter=2).fit_windows(
+        StepEstimator(**HMM_OPTIONS).fit_windows(
             back.training_set(ds)[None].repeat(2, 0), subjects=(0, 1), subject_names=["S0"])

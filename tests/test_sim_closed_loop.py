@@ -6,6 +6,7 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from helpers import NN_OPTIONS
 
 from danceestim import PAPER_SEQUENCES, Step, sim
 from danceestim.baselines import NeuralNetwork
@@ -27,7 +28,9 @@ pytestmark = pytest.mark.xdist_group("test_sim_closed_loop")
 
 @pytest.fixture(scope="module")
 def setup():
-    train = sim.simulate(SUBJECTS, SEQS, 4, key=jax.random.key(0))
+    # the training dances run four worlds per compiled call, the width of ``opened`` below: one
+    # compiled open-loop program serves both
+    train = sim.simulate(SUBJECTS, SEQS, 4, key=jax.random.key(0), chunk_size=4, progress=False)
     est = StepEstimator().fit(train)
     key = jax.random.key(1)
     opened = sim.simulate(SUBJECTS, SEQS, 1, key=key)
@@ -132,7 +135,7 @@ def test_recover_detects_a_forced_mistake_and_rejoins(setup):
 @pytest.mark.slow
 def test_neural_network_in_the_loop(setup):
     train, _, key, opened, _ = setup
-    nn = NeuralNetwork(epochs=200).fit(train)
+    nn = NeuralNetwork(**NN_OPTIONS).fit(train)
     closed = sim.simulate(SUBJECTS, SEQS, 1, key=key, estimator=nn)
     assert closed.meta["closed_loop"]["method"] == "nn"
     _check_consistent(opened, closed, nn.predict(opened))
@@ -148,7 +151,12 @@ def test_closed_loop_bad_inputs_and_files(setup, tmp_path):
         sim.simulate(["A"], [["CCL", "NT"]], 1, key=key, estimator=object())
     with pytest.raises(ValueError, match="Hz"):
         sim.simulate(["A"], [["CCL", "NT"]], 1, key=key, estimator=est.online_core(50.0))
-    per = StepEstimator(est.config).fit(train.select(train.subject == 0), by_subject=True)
+    # a per-subject estimator with models for subject 0 only: the pooled models filed under it
+    one = lambda x: None if x is None else x[None]  # noqa: E731
+    per = StepEstimator.from_state(dataclasses.replace(
+        est.state, params=jax.tree.map(one, est.state.params), train_loglik=one(est.state.train_loglik),
+        subjects=jax.numpy.asarray([0], jax.numpy.int32)))
+    assert per.subjects == (0,)
     with pytest.raises(ValueError, match="no models for subject"):
         sim.simulate(["A", "C"], [["CCL", "NT"]], 1, key=key, estimator=per)
     # files: a closed-loop dataset round-trips (format 2); a version-1 file still loads
