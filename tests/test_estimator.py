@@ -47,13 +47,13 @@ def synthetic_dataset(rng, n_trials=6, noise=1.0, n_subjects=1):
 
 
 def canonical_datasets(seed, noise=1.0, test_noise=None):
-    """``(train, test)``: the shapes every estimator test module fits and scores (2 leaders; 4
-    and 2 trials of each sequence per leader), so that with ``helpers.HMM_OPTIONS`` and
+    """``(train, test)``: the shapes every estimator test module fits and scores (2 leaders; 8
+    and 4 trials of each sequence per leader), so that with ``helpers.HMM_OPTIONS`` and
     ``helpers.NN_OPTIONS`` their compiled programs are the same ones (pooled windows
-    ``[12, 8, T, D]``, per leader ``[2, 12, 4, T, D]``, 48 test transitions)."""
+    ``[12, 16, T, D]``, per leader ``[2, 12, 8, T, D]``, 96 test transitions)."""
     rng = np.random.default_rng(seed)
-    train = synthetic_dataset(rng, n_trials=4, noise=noise, n_subjects=2)
-    test = synthetic_dataset(rng, n_trials=2, noise=noise if test_noise is None else test_noise, n_subjects=2)
+    train = synthetic_dataset(rng, n_trials=8, noise=noise, n_subjects=2)
+    test = synthetic_dataset(rng, n_trials=4, noise=noise if test_noise is None else test_noise, n_subjects=2)
     return train, test
 
 
@@ -126,9 +126,8 @@ def test_reference_probability_matches_direct(trained):
     for b in range(0, len(table), 7):
         for k, nxt in enumerate(__import__("danceestim").successors(int(table.prev[b]))):
             p = est.params[transition_index(int(table.prev[b]), nxt)]
-            ll = float(hmm.log_likelihood(p, w[b]))
-            post = np.asarray(hmm.final_state_posterior(p, w[b]), np.float64)
-            direct = ll + np.log(post[-2:].sum())
+            ll, log_post = hmm.final_state_log_posterior(p, w[b])  # in logs: the posterior can underflow
+            direct = float(ll) + np.logaddexp.reduce(np.asarray(log_post, np.float64)[-2:])
             np.testing.assert_allclose(lp[b, k], direct, rtol=1e-5, atol=1e-4)
     # many L at once equals one at a time
     many = est.reference_log_probs(table.prev, w, n_last=[1, 2, 3])
@@ -142,7 +141,7 @@ def test_end_to_end_all_methods_succeed(trained, network):
     methods = [est, ThresholdRules().fit(train), network]
     for m in methods:
         s = summarize(m.predict(test), table)
-        assert s["transitions"] == len(table) == 4 * (8 + 4)  # 4 dances (2 leaders x 2 trials) of each sequence
+        assert s["transitions"] == len(table) == 8 * (8 + 4)  # 8 dances (2 leaders x 4 trials) of each sequence
         assert s["success"] + s["stop"] + s["mistake"] == s["transitions"]
         assert s["rate_method1"] >= 90.0, (m.name, s)
     w = est.windows(test, table)

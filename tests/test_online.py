@@ -11,7 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_estimator import synthetic_dataset
+from helpers import HMM_OPTIONS, NN_OPTIONS
+from test_estimator import canonical_datasets
 
 from danceestim import STOP, online
 from danceestim.baselines import NeuralNetwork
@@ -25,13 +26,11 @@ pytestmark = pytest.mark.xdist_group("test_online")
 
 @pytest.fixture(scope="module")
 def fitted():
-    rng = np.random.default_rng(7)
-    train = synthetic_dataset(rng, n_trials=8, noise=12.0, n_subjects=2)
-    test = synthetic_dataset(rng, n_trials=4, noise=20.0, n_subjects=2)  # noisy: margins of a few nats
-    cfg = EstimatorConfig(n_segments=6, n_mix=2, t_effective=0.6, kappa=1.5, n_last=2)
+    train, test = canonical_datasets(7, noise=12.0, test_noise=20.0)  # noisy: margins of a few nats
+    cfg = EstimatorConfig(**HMM_OPTIONS)
     pooled = StepEstimator(cfg).fit(train)
     per_subject = StepEstimator(cfg).fit(train, by_subject=True)
-    nn = NeuralNetwork(epochs=200).fit(train)
+    nn = NeuralNetwork(**NN_OPTIONS).fit(train)
     return pooled, per_subject, nn, test
 
 
