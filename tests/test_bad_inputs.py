@@ -10,10 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_model
+from helpers import HMM_OPTIONS, random_model
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_estimator import synthetic_dataset
+from test_estimator import canonical_datasets, synthetic_dataset
 
 from danceestim import Step, hmm
 from danceestim.data import FormatError, save_npz
@@ -228,11 +228,15 @@ def test_inside_a_users_jit_shapes_are_still_checked():
 # ----------------------------------------------------------------------------- estimator
 
 @pytest.fixture(scope="module")
-def fitted():
-    ds = synthetic_dataset(np.random.default_rng(5), n_trials=3, n_subjects=2)
-    est = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, n_iter=3).fit(ds, by_subject=True)
-    table = ds.transitions()
-    return est, est.windows(ds, table), table
+def dataset():
+    return canonical_datasets(5)[0]
+
+
+@pytest.fixture(scope="module")
+def fitted(dataset):
+    est = StepEstimator(**HMM_OPTIONS).fit(dataset, by_subject=True)
+    table = dataset.transitions()
+    return est, est.windows(dataset, table), table
 
 
 BAD_CONFIG = {
@@ -303,7 +307,7 @@ def test_bad_estimate_inputs(fitted, kind, i):
         kw["kappa"] = {"kappa_low": 0.5, "kappa_nan": np.nan, "kappa_str": "2", "kappa_empty": []}[kind]
     else:
         name = "L"
-        kw["n_last"] = {"l_zero": 0, "l_big": 6 + i, "l_float": 1.5}[kind]
+        kw["n_last"] = {"l_zero": 0, "l_big": est.config.states + 1 + i, "l_float": 1.5}[kind]
     _raises_naming(lambda: est.estimate(prev, win, subject=subject, **kw), [name, "step" if name == "prev" else name])
 
 
@@ -379,7 +383,7 @@ def test_library_entry_points_name_their_bad_arguments(fitted):
     from danceestim.methods import METHODS
 
     est, windows, table = fitted
-    pooled = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5)
+    pooled = StepEstimator(**HMM_OPTIONS)
     pooled.state, pooled.subject_names = est.state, None
     _raises_naming(lambda: StepEstimator(bogus=1), ["unknown EstimatorConfig field(s) bogus"])
     _raises_naming(lambda: StepEstimator(config="hmm"), ["config must be an EstimatorConfig"])
@@ -400,9 +404,9 @@ def test_library_entry_points_name_their_bad_arguments(fitted):
     assert ds.select([]).n_rollouts == 0 and ds.select([-1]).n_rollouts == 1
 
 
-def test_subject_on_a_pooled_estimator_is_an_error():
-    ds = synthetic_dataset(np.random.default_rng(3), n_trials=2)
-    pooled = StepEstimator(n_segments=5, n_mix=1, t_effective=0.5, n_iter=2).fit(ds)
+def test_subject_on_a_pooled_estimator_is_an_error(dataset):
+    ds = dataset
+    pooled = StepEstimator(**HMM_OPTIONS).fit(ds)
     table = ds.transitions()
     w = pooled.windows(ds, table)
     _raises_naming(lambda: pooled.estimate(table.prev, w, subject=5), ["pooled", "subject="])
