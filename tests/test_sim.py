@@ -35,6 +35,12 @@ STEP_TOL = 1e-5
 
 SHORT = [["CCL", "NT"]]
 
+# Worlds per compiled MJX call in every simulation here that has four or more (the width of the
+# other tests' small simulations and of tests/test_sim_closed_loop.py's): with equal sequence
+# lengths and recorded lengths they run one compiled program (the results depend on the width
+# only through float32 round-off).
+WIDTH = 4
+
 
 def test_one_mjx_step_matches_mj_step():
     """``physics.mjx_step`` (MJX's stages, on the rollout's model) is ``mujoco.mj_step``: qpos,
@@ -128,7 +134,7 @@ def _windows(ds, prev, nxt, t_effective=0.4, n_segments=4):
 @pytest.mark.slow
 def test_leads_differ_and_novice_varies_more():
     seqs = [["CCL", "CCR", "CCL"], ["CCL", "CCR", "RT"]]
-    ds = sim.simulate(["A", "C"], seqs, 8, key=jax.random.key(11))
+    ds = sim.simulate(["A", "C"], seqs, 8, key=jax.random.key(11), chunk_size=WIDTH, progress=False)
     spread, apart = {}, {}
     for s, name in enumerate(ds.subject_names):
         sub = ds.select(ds.subject == s)
@@ -155,7 +161,8 @@ def test_lead_forces_have_the_papers_magnitudes():
     30-60 N for both CCR transitions, the two overlapping; the experienced A's two are apart.
     (Measured, seeds 21 and 22, 12 trials, the calibrated C: C CCR->CCL median 40-46 N, 5-95 %
     30-58 N; CCR->RT median 37-39 N, 30-50 N; A CCR->CCL 30-49 N, CCR->RT 12-20 N.)"""
-    ds = sim.simulate(["A", "C"], [PAPER_SEQUENCES["sequence1"]], 12, key=jax.random.key(21))
+    ds = sim.simulate(["A", "C"], [PAPER_SEQUENCES["sequence1"]], 12, key=jax.random.key(21), chunk_size=WIDTH,
+                      progress=False)
     lf = lead_forces(ds)
     ccl, rt = lf["C"]["CCR->CCL"], lf["C"]["CCR->RT"]
     assert ccl["n"] == rt["n"] == 12
@@ -198,11 +205,12 @@ def test_every_dance_starts_with_a_lead_in():
     transition is steps[0] -> steps[1], and the robot enters steps[0] already dancing (moving,
     led), not from rest as it stands at t = 0."""
     seqs = [["CCL", "NT"], ["NT", "NT", "ST"]]
-    plan = sim.plan_worlds(["A"], seqs, 1, key=jax.random.key(4))
-    ds = sim.simulate(["A"], seqs, 1, key=jax.random.key(4))
+    plan = sim.plan_worlds(["A"], seqs, 2, key=jax.random.key(4))
+    ds = sim.simulate(["A"], seqs, 2, key=jax.random.key(4))  # WIDTH worlds, the sequences of the leads test
+    assert ds.n_rollouts == WIDTH
     assert ds.meta["lead_in"] == {"measures": 1, "steps": [int(Step.CCR), int(Step.CCL)]}
     assert ds.meta["sim_version"] == sim.SIM_VERSION
-    for w in range(2):
+    for w in range(ds.n_rollouts):
         lead_in, first = Step(int(plan.trials.lead_in[w])), Step(int(ds.steps[w, 0]))
         assert first in successors(lead_in)
         measure = float(plan.trials.start_times[w, 1] - plan.trials.start_times[w, 0])
@@ -215,17 +223,17 @@ def test_every_dance_starts_with_a_lead_in():
         b0 = int(ds.boundaries[w, 0])
         assert np.hypot(ds.forces[w, b0 - 40: b0, 0], ds.forces[w, b0 - 40: b0, 1]).max() > 20.0
     tab = ds.transitions()
-    assert len(tab) == (2 - 1) + (3 - 1)  # no lead-in transition in the table
+    assert len(tab) == 2 * ((2 - 1) + (3 - 1))  # no lead-in transition in the table (2 trials)
     first_rows = tab.index == 0
     np.testing.assert_array_equal(tab.prev[first_rows], ds.steps[:, 0])
     np.testing.assert_array_equal(tab.boundary[first_rows], ds.boundaries[:, 1])
     # steady dancing: the robot's speed entering steps[0] is like entering steps[1], not zero
     tp = jax.tree.map(lambda x: x[0], plan.trials)
-    n_blocks = ds.forces.shape[1]
+    t0, t1 = (int(round(float(tp.start_times[k]) * 1000)) for k in (0, 1))
+    n_blocks = t1 // 10 + 1  # recorded samples up to just past t1 (the rollout's later steps are not read)
     qvel = np.zeros((n_blocks * 10, 3))  # every 1 kHz physics step
     physics.rollout_native(tp, plan.noise_keys[0], n_blocks=n_blocks, decimate=10, qvel_out=qvel)
     speed = np.hypot(qvel[:, 0], qvel[:, 1])
-    t0, t1 = (int(round(float(tp.start_times[k]) * 1000)) for k in (0, 1))
     assert speed[0] < 1e-3  # it starts from rest, one measure before the dance
     assert speed[t0] > 0.01 and 1 / 3 < speed[t0] / speed[t1] < 3, (speed[0], speed[t0], speed[t1])
 
@@ -248,13 +256,13 @@ def test_bad_inputs():
 
 @pytest.mark.slow
 def test_dataset_save_load_round_trip(tmp_path):
-    ds = sim.simulate(["A"], SHORT, 2, key=jax.random.key(5))
+    ds = sim.simulate(["A", "C"], SHORT, 2, key=jax.random.key(5))  # the determinism test's program
     ds.save(tmp_path / "d.npz")
     back = Dataset.load(tmp_path / "d.npz")
     np.testing.assert_array_equal(back.forces, ds.forces)
     np.testing.assert_array_equal(back.boundaries, ds.boundaries)
     assert back.subject_names == ds.subject_names and back.rate_hz == ds.rate_hz and back.meta == ds.meta
-    assert len(back.transitions()) == 2
+    assert len(back.transitions()) == 4
 
 
 def _edited_mjcf(**edits: tuple[str, str]) -> str:
