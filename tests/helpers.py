@@ -106,3 +106,16 @@ def assert_parquet_copies(folder, names):
 # the test run's compilation cache in the others (tests/conftest.py).
 HMM_OPTIONS = dict(n_segments=6, n_mix=2, t_effective=0.6, kappa=1.5, n_last=2)  # EstimatorConfig fields
 NN_OPTIONS = dict(epochs=200, widths=(16,))  # NNConfig fields: one width, one training program per fit
+
+
+# The minimal sweep of the end-to-end sweep tests (tests/test_runs.py, tests/test_sweep_shards.py):
+# two subjects (so a shard may hold one subject's NN), two groups (T = 4, 5), two kappa and two L.
+# Every such test runs these shapes, so the programs one of them compiles are loaded by the
+# others from the test run's compilation cache (tests/conftest.py) instead of compiled again.
+MINI_SWEEP = ["--set", "sim.subjects=A,C", "--set", "sim.train_trials=2", "--set", "sim.test_trials=1",
+              "--set", "sim.chunk_size=2", "--set", "hmm.n_iter=2", "--set", "kappa=1,2", "--set", "n_last=1,2",
+              "--set", "n_mix=1", "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--set", "nn.epochs=40",
+              "--set", "nn.widths=8", "--set", "nn.learning_rates=0.01", "--no-progress"]
+MINI_SWEEP_GROUP = "mini_sweep"
+"""The pytest-xdist group (``--dist loadgroup``, pyproject) of the tests that run :data:`MINI_SWEEP`:
+one worker runs them one after another, so only the first compiles its programs."""

@@ -1,9 +1,12 @@
 """Runs that never mix old and new work, reject bad input before working, survive faults.
 
-The end-to-end tests run the CLI in subprocesses (``python -m danceestim.experiments.cli``) on a minimal
-sweep, with a persistent JAX compilation cache (in pytest's cache folder) so that only the
-first process of a session pays the compiles. Every result is compared with one
-uninterrupted reference run (module fixture).
+The end-to-end tests run a minimal sweep (``helpers.MINI_SWEEP``) and compare every result
+with one uninterrupted reference run (module fixture, in this process). The CLI runs in a
+subprocess (``python -m danceestim.experiments.cli``) where the process is the point: a SIGKILL,
+a Ctrl-C, a lock held by another process, a fresh process's compilation cache; everything else
+(resuming, refusals, ``--fresh``, a changed grid) calls ``cli.main`` in this process. The
+subprocesses share this process's compilation cache and its one host device
+(tests/conftest.py), so they load the programs the reference run compiled.
 """
 
 import csv
@@ -22,34 +25,27 @@ import time
 import jax
 import numpy as np
 import pytest
-from helpers import assert_parquet_copies
+from helpers import MINI_SWEEP, MINI_SWEEP_GROUP, assert_parquet_copies
 
+from danceestim.data import Dataset
 from danceestim.experiments import cli, configs, paper, runs, sweep
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
-MINI = ["--set", "sim.subjects=A", "--set", "sim.train_trials=2", "--set", "sim.test_trials=1",
-        "--set", "sim.chunk_size=2", "--set", "hmm.n_iter=2", "--set", "kappa=1,2", "--set", "n_last=1,2",
-        "--set", "n_mix=1", "--set", "n_segments=4,5", "--set", "t_effective=0.3", "--set", "nn.epochs=40",
-        "--set", "nn.widths=8", "--set", "nn.learning_rates=0.01", "--no-progress"]
+MINI = MINI_SWEEP
 TIMEOUT = 600
 # The tests of the module-scoped reference run go to one pytest-xdist worker (``--dist
-# loadgroup``, pyproject), which then runs it once, not once per worker (~70 s each).
-SHARES_REFERENCE = pytest.mark.xdist_group("test_runs_reference")
+# loadgroup``, pyproject), which then runs it once, not once per worker; the sharded sweeps of
+# tests/test_sweep_shards.py join them there and load the programs it compiled.
+SHARES_REFERENCE = pytest.mark.xdist_group(MINI_SWEEP_GROUP)
+ONE_DEVICE = "--xla_force_host_platform_device_count=1 --xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 
 @pytest.fixture(scope="module")
-def env(request, tmp_path_factory):
-    try:
-        cache = request.config.cache.mkdir("jax_compilation_cache")
-    except AttributeError:  # cache provider disabled
-        cache = tmp_path_factory.mktemp("jax_compilation_cache")
-    e = dict(os.environ)
-    e["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=2 "
-                      "--xla_cpu_enable_concurrency_optimized_scheduler=false")  # what the CLI and danceestim set
-    e.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-             JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONUNBUFFERED="1")
-    return e
+def env():
+    """The environment of the CLI processes: this process's (the test run's compilation cache)
+    with its one host device, so they build the programs this process built and load them."""
+    return dict(os.environ, XLA_FLAGS=ONE_DEVICE, PYTHONUNBUFFERED="1")
 
 
 def _cmd(args):
@@ -101,12 +97,19 @@ def _one_line(text: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def reference(env, tmp_path_factory) -> pathlib.Path:
+def reference(tmp_path_factory) -> pathlib.Path:
     out = tmp_path_factory.mktemp("reference") / "sweep"
-    r = _run(env, ["sweep", "--out", out] + MINI)
-    assert r.returncode == 0, r.stderr
-    assert len(_lines(out / "cells.csv")) == 2 * 2 * 2  # kappa x L x T, one subject, M, T_eff
+    assert cli.main(["sweep", "--out", str(out)] + MINI) == 0
+    assert len(_lines(out / "cells.csv")) == 2 * 2 * 2 * 2  # subject x kappa x L x T, one M, one T_eff
     return out
+
+
+def _copy_dances(ref: pathlib.Path, out: pathlib.Path) -> None:
+    """The reference's dances copied into ``out`` (recognised by the fingerprint they carry):
+    a run there starts at the grid."""
+    out.mkdir(parents=True)
+    for name in ("train.npz", "test.npz"):
+        shutil.copy(ref / name, out / name)
 
 
 def _assert_same_results(out: pathlib.Path, ref: pathlib.Path) -> None:
@@ -134,22 +137,25 @@ def _n_cells(out: pathlib.Path) -> int:
 @pytest.mark.slow
 def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(env, reference, tmp_path):
     """Three SIGKILLs (no cleanup at all: a power cut for the files), each a seeded random delay
-    after this process reached a later stage, so they land in different stages whatever the
-    machine's speed: simulating, scoring the groups, the NN trade-off and the figures."""
+    after the run reached a later stage, so they land in different stages whatever the machine's
+    speed: simulating the dances, fitting the first group, and once a group's rows are written
+    (the next group, the NN trade-off, the figures). A run in this process resumes."""
     out = tmp_path / "sweep"
     rng = np.random.default_rng(20240611)
-    stages = (lambda n0: (out / "run.json").exists(), lambda n0: (out / "train.npz").exists(),
-              lambda n0: _n_cells(out) > n0)
+    stages = (lambda n0: (out / "run.json").exists(), lambda n0: (out / "cells.csv").exists(),
+              lambda n0: _n_cells(out) > max(n0, 1))
     for reached in stages:
         n0 = _n_cells(out)
         proc = _start(env, ["sweep", "--out", out] + MINI)
         while not reached(n0) and proc.poll() is None:
             time.sleep(0.02)
+        assert proc.poll() is None, f"the run ended before the stage: {proc.communicate()}"
         time.sleep(rng.uniform(0.0, 1.5))
         proc.send_signal(signal.SIGKILL)
         proc.communicate(timeout=TIMEOUT)
-    r = _run(env, ["sweep", "--out", out] + MINI)  # resumes: takes over the dead run's lock
-    assert r.returncode == 0, r.stderr
+        assert proc.returncode == -signal.SIGKILL
+    assert (out / runs.LOCK_NAME).exists()  # the dead run's lock
+    assert cli.main(["sweep", "--out", str(out)] + MINI) == 0  # resumes: takes over the dead run's lock
     _assert_same_results(out, reference)
 
 
@@ -158,13 +164,15 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(env, referen
 def test_ctrl_c_one_line_exit_130_and_resume(env, reference, tmp_path, capsys):
     out = tmp_path / "sweep"
     args = ["sweep", "--out", out] + MINI
+    _copy_dances(reference, out)  # the run starts at the grid
     proc = _start(env, args)
     try:
-        _wait_for(out / "train.npz", proc)
+        _wait_for(out / "run.json", proc)  # written once the run holds the folder's lock
         # a second run into the folder in use is refused, before any work
         assert cli.main(["sweep", "--out", str(out)] + MINI) == 2
         err = _one_line(capsys.readouterr().err)
         assert "in use by another run" in err and f"pid {proc.pid}" in err
+        _wait_for(out / "cells.csv", proc)  # fitting the first group
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=TIMEOUT)
     finally:
@@ -176,8 +184,7 @@ def test_ctrl_c_one_line_exit_130_and_resume(env, reference, tmp_path, capsys):
     assert line.startswith("interrupted: ") and f"saved in {out}" in line
     assert line.endswith("resume with: danceestim " + " ".join(map(str, args)))
     assert not (out / runs.LOCK_NAME).exists()  # released on Ctrl-C
-    r = _run(env, args)
-    assert r.returncode == 0, r.stderr
+    assert cli.main([str(a) for a in args]) == 0
     _assert_same_results(out, reference)
 
 
@@ -198,14 +205,20 @@ def test_interrupt_while_starting_is_one_line_too(env, tmp_path):
 
 @SHARES_REFERENCE
 @pytest.mark.slow
-def test_stale_run_refused_then_fresh(env, reference, tmp_path, capsys):
-    # the reported case: a run that died half-way (seed 7, 3 trials) left a dance cache behind
+def test_stale_run_refused_then_fresh(reference, tmp_path, capsys):
+    # the reported case: a run that died half-way (seed 7, 3 trials) left a dance cache behind:
+    # its run record (as its start writes it), its training dances (carrying its fingerprint)
+    # and its lock (a dead pid)
     out = tmp_path / "sweep"
-    other = ["sweep", "--out", out, "--seed", "7"] + MINI + ["--set", "sim.train_trials=3"]
-    proc = _start(env, other)
-    _wait_for(out / "train.npz", proc)
-    proc.send_signal(signal.SIGKILL)
-    proc.communicate(timeout=TIMEOUT)
+    out.mkdir()
+    other = configs.apply_overrides(configs.default_sweep_config(),
+                                    [MINI[i + 1] for i, a in enumerate(MINI) if a == "--set"]
+                                    + ["seed=7", "sim.train_trials=3"])
+    arts = sweep.prepare(other, out, str(out), fresh=False)
+    ds = Dataset.load(reference / "train.npz")
+    dataclasses.replace(ds, meta={**ds.meta, "fingerprint": arts["train.npz"].fingerprint}).save(out / "train.npz")
+    (out / runs.LOCK_NAME).write_text(json.dumps({"pid": _dead_pid(), "host": socket.gethostname(), "start": None,
+                                                  "token": "dead", "since": "2024-01-01T00:00:00"}))
     before = _snapshot(out)
     assert cli.main(["sweep", "--out", str(out)] + MINI) == 2
     err = _one_line(capsys.readouterr().err)
@@ -222,29 +235,29 @@ def test_stale_run_refused_then_fresh(env, reference, tmp_path, capsys):
         assert cli.main(["sweep", "--out", str(done)] + MINI + extra) == 2
         assert differs in _one_line(capsys.readouterr().err)
         assert _snapshot(done) == before
-    # --fresh starts over; the result is the same as in a fresh folder
-    r = _run(env, ["sweep", "--out", out, "--fresh"] + MINI)
-    assert r.returncode == 0, r.stderr
+    # --fresh starts over (the dead run's dances would be refused: their fingerprint differs);
+    # the result is the same as in a fresh folder
+    assert cli.main(["sweep", "--out", str(out), "--fresh"] + MINI) == 0
     _assert_same_results(out, reference)
 
 
 @SHARES_REFERENCE
 @pytest.mark.slow
-def test_changed_grid_keeps_shared_cells(env, reference, tmp_path):
+def test_changed_grid_keeps_shared_cells(reference, tmp_path):
     out = tmp_path / "sweep"
     shutil.copytree(reference, out)
     grid = MINI + ["--set", "kappa=1,3", "--set", "n_segments=4"]  # kappa 2 and T = 5 gone, kappa 3 new
-    r = _run(env, ["sweep", "--out", out] + grid)
-    assert r.returncode == 0, r.stderr
+    assert cli.main(["sweep", "--out", str(out)] + grid) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["cells"] == summary["cells_done"] == 4 and summary["cells_reused"] == 2
+    assert summary["cells"] == summary["cells_done"] == 8 and summary["cells_reused"] == 4
     rows = list(csv.DictReader((out / "cells.csv").read_text().splitlines()))
-    assert ({(r["kappa"], r["n_last"], r["n_segments"]) for r in rows}
-            == {(k, l_, "4") for k in ("1.0", "3.0") for l_ in "12"})
-    shared = {line for line in _lines(reference / "cells.csv") if line.startswith("A,1.0,") and ",4,4,0.3," in line}
-    assert len(shared) == 2 and shared <= set(_lines(out / "cells.csv"))  # kept as they were
+    assert sorted((r["subject"], r["kappa"], r["n_last"], r["n_segments"]) for r in rows) == sorted(
+        (s, k, l_, "4") for s in "AC" for k in ("1.0", "3.0") for l_ in "12")
+    shared = {line for line in _lines(reference / "cells.csv")
+              if line.split(",")[1] == "1.0" and ",4,4,0.3," in line}
+    assert len(shared) == 4 and shared <= set(_lines(out / "cells.csv"))  # kept as they were
     nn = list(csv.DictReader((out / "nn_tradeoff.csv").read_text().splitlines()))
-    assert [r["kappa"] for r in nn] == ["1.0", "3.0"]
+    assert [(r["subject"], r["kappa"]) for r in nn] == [("A", "1.0"), ("A", "3.0"), ("C", "1.0"), ("C", "3.0")]
     assert json.loads((out / "config.json").read_text())["kappa"] == [1.0, 3.0]
     for f in ("heat_kappa_L_A.png", "heat_M_N_A.png", "tradeoff_stop_mistake.png"):
         assert (out / f).stat().st_size > 0
@@ -274,11 +287,13 @@ def _compiles(out: pathlib.Path) -> dict:
     return json.loads((out / "summary.json").read_text())["compiles"]
 
 
+@SHARES_REFERENCE
 @pytest.mark.slow
-def test_cli_compile_cache_is_private_reused_and_optional(tmp_path):
+def test_cli_compile_cache_is_private_reused_and_optional(reference, tmp_path):
     args = MINI + ["--set", "n_segments=4"]
     xdg = tmp_path / "xdg"
-    for name in ("first", "second"):  # the same work in a new process and folder
+    for name in ("first", "second"):  # the same work (the grid, the NN, the figures) in a new process and folder
+        _copy_dances(reference, tmp_path / name)
         r = _run(_cache_env(xdg), ["sweep", "--out", tmp_path / name] + args)
         assert r.returncode == 0, r.stderr
     cache = xdg / "danceestim" / "jax"
