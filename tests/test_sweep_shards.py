@@ -4,9 +4,10 @@ The quick tests check the shard spec, the assignment of the work and every refus
 merge on shard folders made without any computation (``sweep.prepare`` records them as a
 shard run does; their rows are made up but carry the right fingerprints and digests): shards
 missing, overlapping, disagreeing, incomplete, edited, without digests or still being written,
-and an output that is a shard's folder. The end-to-end test
-runs a tiny sweep unsharded and in 2 shards and compares the merged files with the unsharded
-ones exactly (about 30 s on 2 cores); the one with a population (3 shards) is marked ``slow``.
+and an output that is a shard's folder. The end-to-end tests run the minimal sweep of
+tests/test_runs.py (``helpers.MINI_SWEEP``, in its pytest-xdist group: the programs it compiled
+are loaded, not compiled again) unsharded and in 2 shards, and with a population in 3 shards,
+and compare the merged files with the unsharded ones exactly.
 """
 
 import csv
@@ -14,6 +15,7 @@ import json
 import shutil
 
 import pytest
+from helpers import MINI_SWEEP, MINI_SWEEP_GROUP
 
 from danceestim import files
 from danceestim.experiments import cli, configs, runs, sweep
@@ -331,12 +333,14 @@ def _sharded_equals_unsharded(tmp_path, monkeypatch, args, n):
     _same_outputs(merged, full)
 
 
+@pytest.mark.xdist_group(MINI_SWEEP_GROUP)
 @pytest.mark.slow
 def test_two_shards_merged_equal_one_unsharded_run(tmp_path, monkeypatch):
-    _sharded_equals_unsharded(tmp_path, monkeypatch, TINY, 2)
+    _sharded_equals_unsharded(tmp_path, monkeypatch, MINI_SWEEP, 2)
 
 
+@pytest.mark.xdist_group(MINI_SWEEP_GROUP)
 @pytest.mark.slow
 def test_three_shards_with_population_merged_equal_one_unsharded_run(tmp_path, monkeypatch):
-    args = TINY + ["--set", "population=2", "--set", "population_trials=1", "--set", "hmm.n_mix=1"]
+    args = MINI_SWEEP + ["--set", "population=2", "--set", "population_trials=1", "--set", "hmm.n_mix=1"]
     _sharded_equals_unsharded(tmp_path, monkeypatch, args, 3)  # shard 2/3: group (5, 5) and the population
