@@ -12,9 +12,13 @@ import pytest
 
 from danceestim.experiments import calibrate as cal
 
-TINY = cal.CalibrationConfig(coarse=3, refine=(2,), refine_sigma=(0.1,), parents=2, loop_train_trials=2,
-                             loop_test_trials=1, final=1, final_seeds=1, final_replicates=2, train_trials=2,
-                             test_trials=1, chunk_size=8)
+# Every simulation of the tiny calibration has 3 leaders (3 candidates a round, 2 finalists and
+# the incumbent, the report's A, B, C; the replicates test: 3 copies) and 2 + 2 trials: its
+# programs compile once (the HMMs' shapes follow the leaders, the simulation's width the worlds,
+# 3 x 2 sequences x 2 trials = 12 in chunks of 8).
+TINY = cal.CalibrationConfig(coarse=3, refine=(3,), refine_sigma=(0.1,), parents=2, loop_train_trials=2,
+                             loop_test_trials=2, final=2, final_seeds=2, final_replicates=1, train_trials=2,
+                             test_trials=2, chunk_size=8)
 
 
 def test_score_is_the_scaled_squared_residuals():
@@ -174,18 +178,21 @@ def cal_c(res):
 def test_replicates_are_independent_paper_runs():
     """A candidate's replicates are copies with their own draws (and NN seeds): the row is
     their mean, the counts their sum. (One replicate, the plain run, is the loop's default:
-    the end-to-end test below; one call here keeps this test to one set of programs.)"""
+    the end-to-end test below; three copies here are three leaders, as in every simulation of
+    that test, so both run one set of programs.)"""
     import jax
 
     from danceestim import sim
 
     c = sim.SUBJECTS["C"]
     key = jax.random.key(5)
-    two = cal.evaluate_candidates([c], key, train_trials=2, test_trials=1, chunk_size=8, progress=False, replicates=2)
-    assert len(two) == 1 and two[0]["subject"] == "C" and two[0]["replicates"] == 2
-    assert two[0]["hmm_success"] + two[0]["hmm_stop"] + two[0]["hmm_mistake"] == 2 * 12  # 8 + 4 transitions per run
-    assert two[0]["nn_rate_method1_sd"] >= 0.0
-    assert two[0]["fy_gap_median"] == pytest.approx(two[0]["fy_ccl_median"] - two[0]["fy_rt_median"])
+    three = cal.evaluate_candidates([c], key, train_trials=TINY.train_trials, test_trials=TINY.test_trials,
+                                    chunk_size=TINY.chunk_size, progress=False, replicates=3)
+    assert len(three) == 1 and three[0]["subject"] == "C" and three[0]["replicates"] == 3
+    # 2 trials x (8 + 4) transitions per run
+    assert three[0]["hmm_success"] + three[0]["hmm_stop"] + three[0]["hmm_mistake"] == 3 * 2 * 12
+    assert three[0]["nn_rate_method1_sd"] >= 0.0
+    assert three[0]["fy_gap_median"] == pytest.approx(three[0]["fy_ccl_median"] - three[0]["fy_rt_median"])
 
 
 @pytest.mark.slow
