@@ -6,7 +6,8 @@
   of them compiled instead of compiling it again (programs are the same, so are results). It
   never touches the user's own cache; the tests of the CLI's cache rules set their own
   environment. The folder is removed when the run ends.
-* Compiled programs are released after each test module (memory).
+* Each test file runs on one pytest-xdist worker (its own group); compiled programs are
+  released after each module (memory).
 """
 
 import os
@@ -57,6 +58,14 @@ def user_errors():
         yield
     finally:
         jaxtyping.config.update("jaxtyping_disable", before)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test file is one pytest-xdist group (``--dist loadgroup``) unless its tests name a
+    group themselves (files that share a module's compiled programs)."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
 
 
 @pytest.fixture(scope="module", autouse=True)

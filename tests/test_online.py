@@ -19,10 +19,6 @@ from danceestim.baselines import NeuralNetwork
 from danceestim.errors import FormatError
 from danceestim.estimator import EstimatorConfig, StepEstimator
 
-# every test shares the module fixture: one pytest-xdist worker runs them all and the fixture once
-# (``--dist loadgroup``, pyproject)
-pytestmark = pytest.mark.xdist_group("test_online")
-
 
 @pytest.fixture(scope="module")
 def fitted():

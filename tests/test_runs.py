@@ -34,9 +34,9 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 
 MINI = MINI_SWEEP
 TIMEOUT = 600
-# The tests of the module-scoped reference run go to one pytest-xdist worker (``--dist
-# loadgroup``, pyproject), which then runs it once, not once per worker; the sharded sweeps of
-# tests/test_sweep_shards.py join them there and load the programs it compiled.
+# The tests of the module-scoped reference run and the sharded sweeps of
+# tests/test_sweep_shards.py are one pytest-xdist group (``--dist loadgroup``, pyproject): one
+# worker runs the reference once, and the shards load the programs it compiled.
 SHARES_REFERENCE = pytest.mark.xdist_group(MINI_SWEEP_GROUP)
 ONE_DEVICE = "--xla_force_host_platform_device_count=1 --xla_cpu_enable_concurrency_optimized_scheduler=false"
 

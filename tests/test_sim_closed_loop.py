@@ -21,10 +21,6 @@ SEQS = list(PAPER_SEQUENCES.values())  # all 12 transitions: what the estimators
 SUBJECTS = ["A", "C"]
 FORCE_ATOL = 1e-2  # N: closed loop against open loop until the first error
 
-# every test shares the module fixture: one pytest-xdist worker runs them all and the fixture once
-# (``--dist loadgroup``, pyproject)
-pytestmark = pytest.mark.xdist_group("test_sim_closed_loop")
-
 
 @pytest.fixture(scope="module")
 def setup():
