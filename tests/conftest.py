@@ -60,12 +60,25 @@ def user_errors():
         jaxtyping.config.update("jaxtyping_disable", before)
 
 
+def _group(item) -> str:
+    mark = item.get_closest_marker("xdist_group")
+    return mark.args[0] if mark.args else mark.kwargs.get("name", "default")
+
+
 def pytest_collection_modifyitems(config, items):
     """Every test file is one pytest-xdist group (``--dist loadgroup``) unless its tests name a
-    group themselves (files that share a module's compiled programs)."""
+    group themselves (files that share a module's compiled programs). The groups with the most
+    ``slow`` tests come first (``--no-loadscope-reorder``, pyproject): the workers take the
+    long groups first and fill in with the short ones, so no long group starts last."""
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.path.stem))
+    slow, first = {}, {}
+    for i, item in enumerate(items):
+        g = _group(item)
+        first.setdefault(g, i)
+        slow[g] = slow.get(g, 0) + (item.get_closest_marker("slow") is not None)
+    items.sort(key=lambda item: (-slow[_group(item)], first[_group(item)]))  # stable: a file keeps its order
 
 
 @pytest.fixture(scope="module", autouse=True)
