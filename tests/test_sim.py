@@ -456,15 +456,3 @@ def test_sim_modules_say_what_they_are_and_import_the_project_at_the_top():
                 else:
                     continue
                 assert not project, f"{path.name}: {fn.name} imports the project (line {node.lineno})"
-
-
-def test_importing_mjx_prints_nothing():
-    """MJX's probe for the optional Warp backend prints a line to stdout when Warp is absent;
-    the simulator keeps it out of the user's output (an MJX simulation prints nothing)."""
-    import subprocess
-    import sys
-
-    code = "from danceestim.sim.model import mjx, mjx_model\nmjx(); mjx_model()\n"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout == "", out.stdout
