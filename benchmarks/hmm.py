@@ -23,14 +23,15 @@ from __future__ import annotations
 
 import argparse
 import functools
-import os
 import platform
 import time
 import warnings
 
-from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
+import danceestim  # noqa: E402  (set up before JAX computes anything)
 
-configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # as the CLI; the jitted programs run on the first
+# As a script calls it (one host device per core, the scheduler flag), with the persistent
+# compilation cache off: the compile times measured are real compiles.
+danceestim.setup(compile_cache=False)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -31,9 +31,11 @@ import platform
 import time
 from functools import partial
 
-from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
+import danceestim  # noqa: E402  (set up before JAX computes anything)
 
-configure_xla(host_devices=os.cpu_count())
+# As a script calls it (one host device per core, the scheduler flag), with the persistent
+# compilation cache off: the compile times measured are real compiles.
+danceestim.setup(compile_cache=False)
 
 import _common  # noqa: E402  (from this folder)
 import jax  # noqa: E402

@@ -15,15 +15,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import pathlib
 import shutil
 import tempfile
 import time
 
-from danceestim.runtime import configure_xla  # noqa: E402  (before JAX computes anything)
+import danceestim  # noqa: E402  (set up before JAX computes anything)
 
-configure_xla(host_devices=min(os.cpu_count() or 1, 8))  # as the CLI
+# As a script calls it (one host device per core, the scheduler flag), with the persistent
+# compilation cache off: the compile times measured are real compiles.
+danceestim.setup(compile_cache=False)
 
 import _common  # noqa: E402  (from this folder, before it leaves the path)
 

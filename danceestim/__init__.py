@@ -8,20 +8,21 @@ The library never imports mujoco: the simulator, ``danceestim.sim`` (the ``sim/`
 the experiments, ``danceestim.experiments`` (``experiments/``), are subpackages that
 ``import danceestim`` does not load.
 
-Importing it changes no global state (no environment variables, no JAX flags). Applications
-set XLA flags before JAX starts; the CLI, the benchmarks and the tests set two:
-``--xla_force_host_platform_device_count=<cores>`` (the simulator splits worlds over host
-devices) and ``--xla_cpu_enable_concurrency_optimized_scheduler=false``, a precaution against
-a deadlock (all threads idle in futex) seen with jax 0.10 on small CPU machines when EM is
-vmapped over many models. Library users on small CPU machines may set the latter too::
+Importing it changes no global state (no environment variables, no JAX flags). A script or
+notebook calls :func:`setup` first, before anything runs JAX, as the CLI does: one host device
+per core, XLA's scheduler flag and the persistent compilation cache
+(:mod:`danceestim.runtime`)::
 
-    XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false python my_study.py
+    import danceestim
+    danceestim.setup()
 """
 
 from __future__ import annotations
 
 import importlib
 from typing import TYPE_CHECKING
+
+from danceestim.runtime import Setup, setup
 
 # Names are imported on first use: ``import danceestim`` (and so the ``danceestim`` command and
 # ``python -m danceestim.experiments.cli``) loads no JAX, so the CLI installs its Ctrl-C /
@@ -66,6 +67,8 @@ def __dir__() -> list[str]:
 __version__ = "0.1.2"
 
 __all__ = [
+    "setup",
+    "Setup",
     "hmm",
     "Step",
     "STOP",

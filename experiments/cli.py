@@ -14,9 +14,9 @@ option, with examples (:mod:`experiments.parser`).
 Run as a program (the ``danceestim`` script, ``python -m danceestim.experiments.cli``),
 :func:`main` sets the process up: the signal handlers first (:mod:`experiments.signals`), then,
 once the command line is parsed and for every command, :func:`experiments.startup.set_up_process`
-(the set-up of every experiment entry point: JAX gets one host device per CPU core, XLA flags
-set before JAX starts, so the simulator can split rollouts over the cores, and the compiled
-programs are kept between runs, :mod:`experiments.compile_cache`, unless ``--no-compile-cache``).
+(:func:`danceestim.setup`, the call a script or notebook makes: one host device per CPU core and
+the scheduler flag, set before JAX starts, and the compiled programs kept between runs in the
+user's cache folder unless ``--no-compile-cache``).
 Importing this module changes nothing;
 called in-process (the tests), ``main`` leaves the process's JAX set-up alone and installs the
 signal handlers for the run only.
@@ -38,7 +38,7 @@ file, an output name that does not fit its format: status 2) and start over when
 0..2**32 - 1 (the random key keeps its low 32 bits).
 
 Imports: the standard library and the light rooms of the command line (``experiments.parser``,
-``experiments.signals``, ``experiments.compile_cache``, ``experiments.startup``); the commands
+``experiments.signals``, ``experiments.startup``, ``danceestim.runtime``); the commands
 and JAX inside ``main``.
 """
 
@@ -51,10 +51,10 @@ import signal
 import sys
 import threading
 
-from danceestim.experiments.compile_cache import CACHE_ENV, cache_folder, private_folder, use_compile_cache
 from danceestim.experiments.parser import SWEEP_OUT, build_parser
 from danceestim.experiments.signals import INTERRUPTS, Terminated
 from danceestim.experiments.startup import set_up_process
+from danceestim.runtime import CACHE_ENV, cache_folder, private_folder, use_compile_cache
 
 __all__ = ["main", "started_as_program", "DATA_COMMANDS", "SWEEP_OUT", "CACHE_ENV", "cache_folder", "private_folder",
            "use_compile_cache"]

@@ -6,32 +6,30 @@ of each experiment module with a ``__main__`` block (``experiments.cli``,
 ``experiments.demo``, ``experiments.calibrate``). Called in-process (the tests, a notebook),
 the commands leave the process's JAX set-up alone.
 
-1. XLA flags (:func:`danceestim.runtime.configure_xla`): one host device per CPU core, at most
-   :data:`MAX_HOST_DEVICES`, so the simulator splits worlds over the cores, and the scheduler
-   deadlock precaution;
-2. JAX's persistent compilation cache (:func:`experiments.compile_cache.use_compile_cache`),
-   off with ``--no-compile-cache``.
+It is :func:`danceestim.setup` (one host device per core, the scheduler flag, the persistent
+compilation cache; ``--no-compile-cache`` turns the cache off), the call a script or notebook
+makes, with its warnings printed as the command line's one-line ``danceestim: warning:``.
 
-Imports: the standard library, ``danceestim.runtime`` and ``experiments.compile_cache`` (JAX
-only inside :func:`set_up_process`, through ``use_compile_cache``).
+Imports: the standard library and ``danceestim.runtime``.
 """
 
 from __future__ import annotations
 
-import os
+import sys
+import warnings
 
-from danceestim.experiments.compile_cache import use_compile_cache
-from danceestim.runtime import configure_xla
+from danceestim import runtime
 
-__all__ = ["MAX_HOST_DEVICES", "set_up_process"]
-
-MAX_HOST_DEVICES = 8
-"""The most host devices an experiment process asks for (one per CPU core up to this)."""
+__all__ = ["set_up_process"]
 
 
 def set_up_process(*, compile_cache: bool = True) -> str | None:
-    """Set this process up for an experiment (before JAX starts): the XLA flags, then the
-    compilation cache (``compile_cache`` False: off). Returns the cache folder, or None where
-    the cache stays off."""
-    configure_xla(host_devices=min(os.cpu_count() or 1, MAX_HOST_DEVICES))
-    return use_compile_cache(enabled=compile_cache)
+    """Set this process up for an experiment (before JAX starts): :func:`danceestim.setup`
+    with every core a host device (``compile_cache`` False: the cache off). Returns the cache
+    folder, or None where the cache stays off."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        done = runtime.setup(host_devices="auto", compile_cache=compile_cache)
+    for w in caught:
+        print(f"danceestim: warning: {w.message}", file=sys.stderr, flush=True)
+    return done.compile_cache

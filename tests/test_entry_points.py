@@ -8,6 +8,7 @@ import json
 import pathlib
 import subprocess
 import sys
+import warnings
 
 import jax.numpy as jnp
 
@@ -64,10 +65,12 @@ def test_every_main_block_goes_through_the_one_set_up():
             todo.extend(_called_names(functions[fn]))
         assert any(SETUP in _called_names(functions[f]) for f in seen), f"{name}: main never calls {SETUP}"
     for path in sorted(EXPERIMENTS.rglob("*.py")):
-        if path.name in ("startup.py", "compile_cache.py"):
+        if path.name == "startup.py":
             continue
-        calls = _called_names(ast.parse(path.read_text()))
-        assert not calls & {"configure_xla", "use_compile_cache"}, f"{path.name}: a set-up of its own"
+        tree = ast.parse(path.read_text())
+        calls = _called_names(tree) | {n.func.attr for n in ast.walk(tree)
+                                       if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)}
+        assert not calls & {"configure_xla", "use_compile_cache", "setup"}, f"{path.name}: a set-up of its own"
 
 
 def test_every_command_takes_no_compile_cache():
@@ -134,14 +137,19 @@ def test_each_entry_point_sets_up_once_with_its_cache_option():
         assert calls == [not entry.endswith("--no-compile-cache")], (entry, calls)
 
 
-def test_set_up_process_is_configure_xla_then_the_cache(monkeypatch):
+def test_set_up_process_is_the_library_setup(monkeypatch, capsys):
+    """The CLI's set-up is ``danceestim.setup`` (one code path), its warnings one line each."""
     done = []
-    monkeypatch.setattr(startup, "configure_xla", lambda **kw: done.append(("xla", kw)))
-    monkeypatch.setattr(startup, "use_compile_cache", lambda **kw: done.append(("cache", kw)) or "folder")
+
+    def fake(**kw):
+        done.append(kw)
+        warnings.warn("compilation cache off: because", RuntimeWarning, stacklevel=2)
+        return runtime.Setup(host_devices=2, xla_flags="", compile_cache="folder", flags_in_effect=True)
+
+    monkeypatch.setattr(runtime, "setup", fake)
     assert startup.set_up_process(compile_cache=False) == "folder"
-    n = done[0][1]["host_devices"]
-    assert done == [("xla", {"host_devices": n}), ("cache", {"enabled": False})]
-    assert 1 <= n <= startup.MAX_HOST_DEVICES
+    assert done == [{"host_devices": "auto", "compile_cache": False}]
+    assert capsys.readouterr().err == "danceestim: warning: compilation cache off: because\n"
 
 
 def test_backends_started_after_a_computation():

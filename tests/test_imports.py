@@ -1,6 +1,7 @@
 """What importing the project loads, checked in one fresh process (a test process has loaded
-everything already): the library and ``danceestim.io`` stay light, no library module pulls in
-MuJoCo, the simulator or the experiments, and importing MJX prints nothing."""
+everything already): ``import danceestim`` changes nothing, the library and ``danceestim.io``
+stay light, no library module pulls in MuJoCo, the simulator or the experiments, and importing
+MJX prints nothing."""
 
 import json
 import subprocess
@@ -9,9 +10,12 @@ import sys
 import pytest
 
 _PROBE = """
-import importlib, json, pkgutil, sys
+import importlib, json, os, pkgutil, sys
 out = {}
-import danceestim, danceestim.hmm, danceestim.io
+before = dict(os.environ)
+import danceestim
+out["plain_import"] = {"environ_changed": dict(os.environ) != before, "jax": "jax" in sys.modules}
+import danceestim.hmm, danceestim.io
 out["light"] = sorted(m for m in ("rosbags", "pyarrow", "mujoco") if m in sys.modules)
 apps = ("danceestim.sim", "danceestim.experiments")
 mods = [m.name for m in pkgutil.walk_packages(danceestim.__path__, "danceestim.") if not m.name.startswith(apps)]
@@ -32,6 +36,12 @@ def probe(tmp_path_factory):
     res = subprocess.run([sys.executable, "-c", _PROBE, str(path)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     return json.loads(path.read_text()), res.stdout
+
+
+def test_import_danceestim_changes_nothing(probe):
+    """``import danceestim`` alone sets no environment variable (no XLA flag) and loads no JAX:
+    a script's ``danceestim.setup()`` that follows still comes before JAX starts."""
+    assert probe[0]["plain_import"] == {"environ_changed": False, "jax": False}
 
 
 def test_import_stays_light(probe):

@@ -345,10 +345,10 @@ def test_compile_cache_rules(jax_settings, monkeypatch, tmp_path, capsys):
     (shared / "danceestim").mkdir(parents=True)
     (shared / "danceestim").chmod(0o777)
     monkeypatch.setenv("XDG_CACHE_HOME", str(shared))
-    capsys.readouterr()
-    assert cli.use_compile_cache() is None and jax_settings == {}
-    assert capsys.readouterr().err.splitlines() == [
-        f"danceestim: warning: compilation cache off: {shared / 'danceestim'} can be written by others (mode 777)"]
+    with pytest.warns(RuntimeWarning) as caught:
+        assert cli.use_compile_cache() is None and jax_settings == {}
+    assert [str(w.message) for w in caught] == [
+        f"compilation cache off: {shared / 'danceestim'} can be written by others (mode 777)"]
     assert not (shared / "danceestim" / "jax").exists()
 
 
