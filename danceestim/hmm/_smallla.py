@@ -20,13 +20,14 @@ matrices at once.
   the floor is returned bit for bit. Given the eigenvectors of nearby matrices (``v0``, as
   Baum-Welch has them from its previous iteration) the sweeps start in that basis: 9-16
   rounds instead of 22-23 for the fit's covariances (measured), the basis re-orthonormalised
-  by one Newton-Schulz step per call so round-off never accumulates. The basis change is
-  written entry by entry like the rounds: a fit program of 48 models ran ~8 % faster than
-  with whole-stack broadcast products (81.5 vs 88.2 ms, medians of 3 alternating runs in one
-  process), for ~1 s more compile (5.4 vs 4.4 s; 3.9 s without the warm start, 90.0 ms).
+  by one Newton-Schulz step per call so round-off never accumulates.
+
+The matrices of a round, the basis change and the convergence test are stacks ``[n, n, K]``:
+each step is one elementwise op (or a static gather) over all pairs and matrices, so the
+program stays a few dozen ops whatever D, quick to compile.
 
 All functions work for any static D >= 1 and float32 or float64; D is meant to be small (the
-unrolled code grows as D^3): the callers use them for D <= :data:`MAX_D`.
+unrolled Cholesky grows as D^3): the callers use them for D <= :data:`MAX_D`.
 """
 
 from __future__ import annotations
@@ -111,57 +112,63 @@ def _next_round(n: int) -> np.ndarray:
     return perm
 
 
+def _interleave(even, odd, axis: int):
+    """The stack whose entries ``0, 2, 4, ...`` along ``axis`` are ``even``'s and ``1, 3, ...``
+    are ``odd``'s."""
+    shape = list(even.shape)
+    shape[axis] *= 2
+    return jnp.stack([even, odd], axis=axis + 1).reshape(shape)
+
+
 def _rotate_pairs(a, v):
-    """One parallel Jacobi round on entry lists (``a[i][j]``, ``v[i][j]`` are ``[K]``):
-    annihilate ``a[2k][2k+1]`` for every k at once (disjoint pairs commute). Elementwise code,
-    which XLA fuses across the round."""
-    n = len(a)
-    rows = [list(r) for r in a]
-    cs = []
-    for i in range(0, n, 2):
-        j = i + 1
-        app, aqq, apq = a[i][i], a[j][j], a[i][j]
-        zero = apq == 0
-        tau = (aqq - app) / (2.0 * jnp.where(zero, 1.0, apq))
-        t = jnp.where(tau >= 0, 1.0, -1.0) / (jnp.abs(tau) + jnp.hypot(1.0, tau))
-        t = jnp.where(zero, 0.0, t)  # also t -> 0 for tau -> inf (apq below round-off)
-        c = lax.rsqrt(1.0 + t * t)
-        s = t * c
-        cs.append((i, j, c, s))
-        for k in range(n):  # rows: R = J^T A
-            rows[i][k] = c * a[i][k] - s * a[j][k]
-            rows[j][k] = s * a[i][k] + c * a[j][k]
-    out = [list(r) for r in rows]
-    vec = [list(r) for r in v]
-    for i, j, c, s in cs:  # columns: A' = R J, V' = V J
-        for k in range(n):
-            out[k][i] = c * rows[k][i] - s * rows[k][j]
-            out[k][j] = s * rows[k][i] + c * rows[k][j]
-            vec[k][i] = c * v[k][i] - s * v[k][j]
-            vec[k][j] = s * v[k][i] + c * v[k][j]
-        out[i][j] = out[j][i] = jnp.zeros_like(c)  # annihilated (exactly, by construction)
-    return out, vec
+    """One parallel Jacobi round on stacked ``[n, n, K]`` matrices: annihilate ``a[2k, 2k+1]``
+    for every k at once (the disjoint rotations commute), rows then columns of ``a``, columns
+    of the eigenvectors ``v``. Each step is one elementwise op over all pairs and matrices."""
+    n = a.shape[0]
+    ev, od = np.arange(0, n, 2), np.arange(1, n, 2)
+    app, aqq, apq = a[ev, ev], a[od, od], a[ev, od]  # [n / 2, K]
+    zero = apq == 0
+    tau = (aqq - app) / (2.0 * jnp.where(zero, 1.0, apq))
+    t = jnp.where(tau >= 0, 1.0, -1.0) / (jnp.abs(tau) + jnp.hypot(1.0, tau))
+    t = jnp.where(zero, 0.0, t)  # also t -> 0 for tau -> inf (apq below round-off)
+    c = lax.rsqrt(1.0 + t * t)
+    s = t * c
+    top, bottom = a[0::2], a[1::2]  # rows: R = J^T A
+    rows = _interleave(c[:, None] * top - s[:, None] * bottom, s[:, None] * top + c[:, None] * bottom, 0)
+    left, right = rows[:, 0::2], rows[:, 1::2]  # columns: A' = R J
+    out = _interleave(c[None] * left - s[None] * right, s[None] * left + c[None] * right, 1)
+    left, right = v[:, 0::2], v[:, 1::2]  # V' = V J
+    vec = _interleave(c[None] * left - s[None] * right, s[None] * left + c[None] * right, 1)
+    pairs = np.zeros((n, n, 1), bool)
+    pairs[ev, od] = pairs[od, ev] = True
+    return jnp.where(pairs, jnp.zeros((), a.dtype), out), vec  # annihilated (exactly, by construction)
 
 
-def _entries(x):
-    return [[x[i, j] for j in range(x.shape[1])] for i in range(x.shape[0])]
+def _contract(terms):
+    """``terms[0] + terms[1] + ...``, left to right."""
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
 
 
 def _basis(a, v0):
-    """``v0^T a v0`` for ``[n, n, K]`` entry lists: ``a`` in the orthonormal basis ``v0``."""
-    n = len(a)
-    av = [[sum(a[i][k] * v0[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
-    return [[sum(v0[k][i] * av[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+    """``v0^T a v0`` for stacked ``[n, n, K]`` matrices: ``a`` in the orthonormal basis ``v0``,
+    as n broadcast multiply-adds of outer products over whole stacks."""
+    n = a.shape[0]
+    av = _contract([a[:, k][:, None] * v0[k][None, :] for k in range(n)])
+    return _contract([v0[k][:, None] * av[k][None, :] for k in range(n)])
 
 
 def _reorthonormalise(v):
-    """One Newton-Schulz step towards the nearest orthogonal matrix, ``v (3 I - v^T v) / 2``
-    on entry lists: a basis ``eps``-close to orthonormal comes back ``eps^2``-close, so the
-    round-off of warm-started sweeps never accumulates over EM iterations."""
-    n = len(v)
-    g = [[sum(v[k][i] * v[k][j] for k in range(n)) for j in range(n)] for i in range(n)]  # v^T v
-    h = [[(3.0 if i == j else 0.0) - g[i][j] for j in range(n)] for i in range(n)]
-    return [[0.5 * sum(v[i][k] * h[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+    """One Newton-Schulz step towards the nearest orthogonal matrix, ``v (3 I - v^T v) / 2``,
+    on stacked ``[n, n, K]`` matrices: a basis ``eps``-close to orthonormal comes back
+    ``eps^2``-close, so the round-off of warm-started sweeps never accumulates over EM
+    iterations."""
+    n = v.shape[0]
+    g = _contract([v[k][:, None] * v[k][None, :] for k in range(n)])  # v^T v
+    h = jnp.where(np.eye(n, dtype=bool)[:, :, None], jnp.asarray(3.0, v.dtype), jnp.zeros((), v.dtype)) - g
+    return 0.5 * _contract([v[:, k][:, None] * h[k][None, :] for k in range(n)])
 
 
 def _jacobi(a, max_sweeps: int, v0=None):
@@ -184,34 +191,30 @@ def _jacobi(a, max_sweeps: int, v0=None):
             raise ValueError(f"v0 must have shape {a.shape} (the padded matrices'), got {v0.shape}")
         # A basis gone non-finite (from a NaN matrix) restarts cold, not poisoning later calls.
         v = jnp.where(jnp.all(jnp.isfinite(v0), axis=(0, 1)), v0.astype(dtype), v)
+        v = _reorthonormalise(v)
+        a = _basis(a, v)
+        a = 0.5 * (a + jnp.swapaxes(a, 0, 1))
     tol = n * jnp.finfo(dtype).eps
-    perm = _next_round(n) if n > 1 else None
+    off_diagonal = ~np.eye(n, dtype=bool)[:, :, None]
 
-    def unconverged(x):  # x: entry lists
-        sq = [[e * e for e in row] for row in x]
-        off = sum(sq[i][j] for i in range(n) for j in range(n) if i != j)
-        tot = off + sum(sq[i][i] for i in range(n))
+    def unconverged(x):
+        sq = x * x
+        off = jnp.sum(jnp.where(off_diagonal, sq, 0.0), axis=(0, 1))
+        tot = off + jnp.sum(jnp.where(off_diagonal, 0.0, sq), axis=(0, 1))
         return jnp.any(off > (tol * tol) * tot)
 
     def cond(carry):
         k, x, _ = carry
         return (k < max_sweeps * (n - 1)) & unconverged(x)
 
-    def one_round(carry):  # the carry holds entry lists: no stacking inside the loop
+    def one_round(carry):
         k, x, vec = carry
         x, vec = _rotate_pairs(x, vec)
-        x = [[x[int(i)][int(j)] for j in perm] for i in perm]  # relabel rows and columns
-        vec = [[row[int(j)] for j in perm] for row in vec]  # relabel the columns only
-        return k + 1, x, vec
+        perm = _next_round(n)
+        return k + 1, x[perm][:, perm], vec[:, perm]  # relabel rows and columns; the vectors' columns
 
-    x, vec = _entries(a), _entries(v)
-    if v0 is not None:
-        vec = _reorthonormalise(vec)
-        x = _basis(x, vec)
-        x = [[0.5 * (x[i][j] + x[j][i]) for j in range(n)] for i in range(n)]
     if n > 1:
-        _, x, vec = lax.while_loop(cond, one_round, (jnp.asarray(0), x, vec))
-    a, v = _stack(x), _stack(vec)
+        _, a, v = lax.while_loop(cond, one_round, (jnp.asarray(0), a, v))
     evals = jnp.stack([a[i, i] for i in range(n)])
     real = None if n == d else jnp.abs(v[d]) != 1  # [n, K]: the dummy's column stays +-e_n exactly
     return evals, v, real
