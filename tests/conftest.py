@@ -1,6 +1,7 @@
 """Test set-up shared by every test module (and inherited by every process a test starts).
 
-* XLA's scheduler flag (``configure_xla``), one host device, strict rank promotion.
+* XLA's scheduler flag (``configure_xla``), one host device, strict rank promotion, and the
+  suite's code generation flag (``helpers.TEST_XLA_CODEGEN``: compiles in half the time).
 * One persistent JAX compilation cache for the whole test run, in a fresh temporary folder:
   the pytest-xdist workers and the CLI processes the tests start load a program that another
   of them compiled instead of compiling it again (programs are the same, so are results). It
@@ -19,6 +20,11 @@ _CACHE = os.environ.get("DANCEESTIM_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix=
 _CACHE_OWNER = "DANCEESTIM_TEST_JAX_CACHE" not in os.environ  # this process made it (pytest's main process)
 os.environ.update(DANCEESTIM_TEST_JAX_CACHE=_CACHE, JAX_COMPILATION_CACHE_DIR=_CACHE,
                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
+
+from helpers import TEST_XLA_CODEGEN  # noqa: E402  (tests/ is on the path: pytest's rootdir conftest)
+
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_CODEGEN}".strip()
 
 from danceestim.runtime import configure_xla  # noqa: E402
 
@@ -92,3 +98,4 @@ def _release_compiled_programs():
 def pytest_unconfigure(config):
     if _CACHE_OWNER and not hasattr(config, "workerinput"):
         shutil.rmtree(_CACHE, ignore_errors=True)
+

@@ -11,6 +11,15 @@ POST_ATOL = 1e-4  # posteriors (probabilities), absolute
 PARAM_ATOL = 2e-4  # re-estimated parameters after one EM step, float32 sums over ~100 frames
 X64_ATOL = 1e-9  # the engine under jax_enable_x64 vs the float64 reference
 
+# The suite's XLA:CPU code generation (set by tests/conftest.py, passed on to every process a
+# test starts): the legacy elemental emitters instead of the fusion emitters. The programs (the
+# HLO) are the same; LLVM gets simpler code to compile, which halves the compile time of the
+# EM and scoring programs (benchmarks/hmm.py, paper scale: fit 3.6 -> 2.2 s, scoring 1.2 ->
+# 0.6 s) while their steady time grows 10-160 %; compiling is most of the suite's time, running
+# is most of a user's, so only the suite uses it (the simulator's programs always do, see
+# sim.parallel.XLA_CPU_OPTIONS). Float32 round-off differs from a default process by a few ulps.
+TEST_XLA_CODEGEN = "--xla_cpu_use_fusion_emitters=false"
+
 
 def random_model(rng, n, m, d, max_jump=2, spread=2.0):
     """Random left-to-right GMM-HMM as probability arrays (hmmlearn layout, float64)."""

@@ -25,7 +25,7 @@ import time
 import jax
 import numpy as np
 import pytest
-from helpers import MINI_SWEEP, MINI_SWEEP_GROUP, assert_parquet_copies
+from helpers import MINI_SWEEP, MINI_SWEEP_GROUP, TEST_XLA_CODEGEN, assert_parquet_copies
 
 from danceestim.data import Dataset
 from danceestim.experiments import cli, configs, paper, runs, sweep
@@ -38,7 +38,8 @@ TIMEOUT = 600
 # tests/test_sweep_shards.py are one pytest-xdist group (``--dist loadgroup``, pyproject): one
 # worker runs the reference once, and the shards load the programs it compiled.
 SHARES_REFERENCE = pytest.mark.xdist_group(MINI_SWEEP_GROUP)
-ONE_DEVICE = "--xla_force_host_platform_device_count=1 --xla_cpu_enable_concurrency_optimized_scheduler=false"
+ONE_DEVICE = ("--xla_force_host_platform_device_count=1 --xla_cpu_enable_concurrency_optimized_scheduler=false "
+              + TEST_XLA_CODEGEN)
 
 
 @pytest.fixture(scope="module")
@@ -277,7 +278,8 @@ def _cache_env(xdg: pathlib.Path, **extra) -> dict:
     """The CLI's own environment: no explicit JAX cache settings, the user cache in ``xdg``."""
     e = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE"))}
     e.update(XDG_CACHE_HOME=str(xdg), PYTHONUNBUFFERED="1", **extra)
-    e["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 --xla_cpu_enable_concurrency_optimized_scheduler=false"
+    e["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=2 --xla_cpu_enable_concurrency_optimized_scheduler=false "
+                      + TEST_XLA_CODEGEN)
     return e
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from helpers import TEST_XLA_CODEGEN
 
 from danceestim import sim
 from danceestim.data import Dataset
@@ -40,7 +41,7 @@ def _env(devices: int) -> dict:
          if not k.startswith(("JAX_", "XLA_")) or k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE"))}
     e.update(JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1",
              XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} "
-                       "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+                       f"--xla_cpu_enable_concurrency_optimized_scheduler=false {TEST_XLA_CODEGEN}")
     return e
 
 
