@@ -153,6 +153,9 @@ def map_chunks(fn: Callable, batch, *replicated, devices: Sequence[jax.Device] |
     # j mod nd, slot j // nd of its buffer. Every round is sent before any chunk is queued.
     width = nd * ROUND_CHUNKS * size  # entries a round's program takes
     rounds, back = [], []
+    # The batch copied to every device of the mesh (no program), and each round's entries taken
+    # from it on the devices: one gather program a round, its result already spread.
+    on_mesh = jax.device_put(batch, rep)
     for first in range(0, n, nd * ROUND_CHUNKS):
         j = np.arange(min(nd * ROUND_CHUNKS, n - first))
         home = (j % nd) * ROUND_CHUNKS + j // nd  # the chunk's slot in the round's buffer
@@ -160,7 +163,7 @@ def map_chunks(fn: Callable, batch, *replicated, devices: Sequence[jax.Device] |
         entries[home] = np.minimum((first + j)[:, None] * size + np.arange(size), flat - 1)
         back.append(len(rounds) * width + home[:, None] * size + np.arange(size))
         counts = np.bincount(j % nd, minlength=nd).astype(np.int32)
-        rounds.append(jax.device_put((_take(batch, entries.reshape(-1)), counts), spread))
+        rounds.append((_taker(spread)(on_mesh, entries.reshape(-1)), jax.device_put(counts, spread)))
     outs = [_chunks_on_mesh(part, counts, *replicated, fn=fn, mesh=on, size=size) for part, counts in rounds]
     return _join([jax.device_put(x, devices[0]) for x in outs], np.concatenate(back).reshape(-1)[:flat])
 
@@ -182,12 +185,13 @@ def _chunks_on_mesh(batch, count, *replicated, fn, mesh, size: int):
     def local(batch, count, *replicated):
         chunks = jax.tree.map(lambda x: x.reshape((-1, size) + x.shape[1:]), batch)
         k = _leading(chunks)
-        shapes = jax.eval_shape(lambda c: fn(c, *replicated), jax.tree.map(lambda x: x[0], chunks))
+        step = _jitted(fn)
+        shapes = jax.eval_shape(step, jax.tree.map(lambda x: x[0], chunks), *replicated)
         out = jax.tree.map(lambda s: jnp.zeros((k,) + s.shape, s.dtype), shapes)
 
         def run(i, out):
             part = jax.tree.map(lambda x: lax.dynamic_index_in_dim(x, i, keepdims=False), chunks)
-            res = fn(part, *replicated)
+            res = step(part, *replicated)
             return jax.tree.map(lambda buf, x: lax.dynamic_update_index_in_dim(buf, x, i, 0), out, res)
 
         out = lax.fori_loop(0, count[0], run, out)
@@ -198,10 +202,23 @@ def _chunks_on_mesh(batch, count, *replicated, fn, mesh, size: int):
                          check_vma=False)(batch, count, *replicated)
 
 
-@jax.jit
+@functools.cache
+def _taker(sharding: NamedSharding) -> Callable:
+    """``(batch, index) -> the entries index of the batch`` (every leaf's first axis) as one
+    program whose result lands on ``sharding``. The batch on its one device put straight onto
+    several would be cut by one small program a leaf."""
+    return jax.jit(_take, out_shardings=sharding)
+
+
 def _take(batch, index):
-    """The entries ``index`` of a batch (every leaf's first axis), in one program."""
     return jax.tree.map(lambda x: x[index], batch)
+
+
+@functools.cache
+def _jitted(fn: Callable) -> Callable:
+    """``fn`` under ``jax.jit``: traced once for its output shapes and once more in the chunk
+    loop, the second trace is JAX's cache hit, not a second trace of the whole algorithm."""
+    return jax.jit(fn)
 
 
 @jax.jit
