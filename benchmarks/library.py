@@ -19,9 +19,12 @@ Three measurements, each against the peer a user would otherwise reach for, in t
   empty cache folder) and warm (the folder the cold run filled); hmmlearn's ``GMMHMM`` with
   BLAS on one thread (``OMP_NUM_THREADS=1``), from the same left-to-right start.
 
+* ``notebook``: the parameter-study notebook in small mode run twice, each in a fresh kernel,
+  sharing a fresh cache folder.
+
 Prints a table and writes JSON (``--out``, default ``results/bench_library.json``).
 
-Run: ``python benchmarks/library.py [--repeats 5] [--skip-dynamax] [--skip-processes]``.
+Run: ``python benchmarks/library.py [--repeats 5] [--skip-dynamax] [--skip-processes] [--skip-notebook]``.
 """
 
 from __future__ import annotations
@@ -216,11 +219,38 @@ def bench_processes() -> dict:
     return res
 
 
+def bench_notebook() -> dict:
+    """The parameter-study notebook (small mode) run twice, each in a fresh kernel, sharing a
+    fresh cache folder: the second run loads what the first compiled."""
+    import nbformat
+    from nbclient import NotebookClient
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "experiments", "notebooks",
+                        "parameter_study.ipynb")
+    res, saved = {}, os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    with tempfile.TemporaryDirectory(prefix="bench-library-cache-") as cache:
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = cache  # the kernels inherit it; setup() lets it win
+        try:
+            for run in ("notebook_first_run", "notebook_second_run"):
+                nb = nbformat.read(path, as_version=4)
+                t0 = time.perf_counter()
+                NotebookClient(nb, timeout=900, kernel_name="python3").execute()
+                res[run] = dict(wall_s=time.perf_counter() - t0)
+        finally:
+            if saved is None:
+                os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+            else:
+                os.environ["JAX_COMPILATION_CACHE_DIR"] = saved
+    res["second_over_first"] = res["notebook_second_run"]["wall_s"] / res["notebook_first_run"]["wall_s"]
+    return res
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-dynamax", action="store_true")
     ap.add_argument("--skip-processes", action="store_true")
+    ap.add_argument("--skip-notebook", action="store_true")
     ap.add_argument("--out", default="results/bench_library.json")
     args = ap.parse_args(argv)
     res = {"workload": dict(S=S, K=K, N=N, M=M, D=D, T=T, V=V, iters=ITERS),
@@ -256,6 +286,11 @@ def main(argv=None):
         peer = p["small_hmmlearn"]["task_s"]
         res["ratios"] = dict(small_cold_vs_hmmlearn=p["small_danceestim_cold"]["task_s"] / peer,
                              small_warm_vs_hmmlearn=p["small_danceestim_warm"]["task_s"] / peer)
+    if not args.skip_notebook:
+        res["notebook"] = nb = bench_notebook()
+        first, second = nb["notebook_first_run"]["wall_s"], nb["notebook_second_run"]["wall_s"]
+        print(f"\nparameter-study notebook (small mode), fresh kernels: first run {first:.1f} s, "
+              f"second {second:.1f} s ({nb['second_over_first']:.2f} of the first)")
     write_json(args.out, res)
 
 
