@@ -344,3 +344,8 @@ def test_two_shards_merged_equal_one_unsharded_run(tmp_path, monkeypatch):
 def test_three_shards_with_population_merged_equal_one_unsharded_run(tmp_path, monkeypatch):
     args = MINI_SWEEP + ["--set", "population=2", "--set", "population_trials=1", "--set", "hmm.n_mix=1"]
     _sharded_equals_unsharded(tmp_path, monkeypatch, args, 3)  # shard 2/3: group (5, 5) and the population
+    # the population's phases, timed where it was computed (the merge reuses its rows)
+    phases = json.loads((tmp_path / "full" / "summary.json").read_text())["population"]["phases"]
+    assert list(phases) == ["sample", "simulate_train", "simulate_test", "fit", "predict", "summarize"]
+    assert all(p["s"] >= 0.0 and p["compiled"] >= 0 and 0.0 <= p["compile_s"] <= p["s"] + 1e-3 for p in phases.values())
+    assert phases["fit"]["s"] > 0.0 and phases["simulate_train"]["s"] > 0.0
