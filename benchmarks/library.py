@@ -61,19 +61,15 @@ def fit_data(seed: int = 0) -> np.ndarray:
     return (curve + rng.normal(size=(S, K, V, T, D))).astype(np.float32)
 
 
-# The child processes: each prints one JSON line. ``{root}`` is this folder's parent (the repo).
+# The child processes: each prints one JSON line. ``{here}`` is this folder (for ``import library``).
 _FIT_CHILD = """
 import json, sys, time
 t0 = time.perf_counter()
 import danceestim
 danceestim.setup()  # the cache folder is JAX_COMPILATION_CACHE_DIR, set by the parent
-import jax, jax.monitoring
-# every program built reports a backend compile, a load from the cache included; hits count loads
-programs, hits = [], []
-jax.monitoring.register_event_duration_secs_listener(
-    lambda e, d, **kw: programs.append(d) if e == "/jax/core/compile/backend_compile_duration" else None)
-jax.monitoring.register_event_listener(
-    lambda e, **kw: hits.append(1) if e == "/jax/compilation_cache/cache_hits" else None)
+import jax
+from danceestim.experiments.runs import CompileCount
+count = CompileCount()  # programs compiled and loaded from the cache, as the CLI counts them
 sys.path.insert(0, {here!r})
 from library import fit_data, ITERS, M
 from danceestim import hmm
@@ -83,8 +79,9 @@ p0 = jax.block_until_ready(hmm.init_paper(x, M))
 t2 = time.perf_counter()
 jax.block_until_ready(hmm.baum_welch(p0, x, n_iter=ITERS, devices="local"))
 t3 = time.perf_counter()
+c = count.so_far()
 print(json.dumps(dict(first_call_s=t3 - t2, init_s=t2 - t1, import_s=t1 - t0,
-                      backend_compiles=len(programs) - len(hits), loaded_from_cache=len(hits))))
+                      backend_compiles=c["compiled"], loaded_from_cache=c["loaded_from_cache"])))
 """
 
 _SMALL_DATA = """
@@ -106,13 +103,9 @@ import json, time
 t0 = time.perf_counter()
 import danceestim
 danceestim.setup()
-import jax, jax.monitoring
-# every program built reports a backend compile, a load from the cache included; hits count loads
-programs, hits = [], []
-jax.monitoring.register_event_duration_secs_listener(
-    lambda e, d, **kw: programs.append(d) if e == "/jax/core/compile/backend_compile_duration" else None)
-jax.monitoring.register_event_listener(
-    lambda e, **kw: hits.append(1) if e == "/jax/compilation_cache/cache_hits" else None)
+import jax
+from danceestim.experiments.runs import CompileCount
+count = CompileCount()  # programs compiled and loaded from the cache, as the CLI counts them
 from danceestim import hmm
 t1 = time.perf_counter()
 train = np.stack([xtr[ytr == c] for c in range(C)])   # [C, 10, F, D]: one model a class
@@ -121,8 +114,9 @@ fitted, _ = hmm.baum_welch(p0, train, n_iter=IT)
 ll = np.asarray(hmm.log_likelihood(fitted, xte[:, None]))  # [N_TEST, C]
 acc = float((ll.argmax(-1) == yte).mean())
 t2 = time.perf_counter()
-print(json.dumps(dict(task_s=t2 - t1, import_s=t1 - t0, accuracy=acc, backend_compiles=len(programs) - len(hits),
-                      loaded_from_cache=len(hits))))
+c = count.so_far()
+print(json.dumps(dict(task_s=t2 - t1, import_s=t1 - t0, accuracy=acc, backend_compiles=c["compiled"],
+                      loaded_from_cache=c["loaded_from_cache"])))
 """
 
 _SMALL_HMMLEARN = _SMALL_DATA + """

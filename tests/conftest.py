@@ -98,4 +98,3 @@ def _release_compiled_programs():
 def pytest_unconfigure(config):
     if _CACHE_OWNER and not hasattr(config, "workerinput"):
         shutil.rmtree(_CACHE, ignore_errors=True)
-

@@ -196,6 +196,7 @@ def _jacobi(a, max_sweeps: int, v0=None):
         a = 0.5 * (a + jnp.swapaxes(a, 0, 1))
     tol = n * jnp.finfo(dtype).eps
     off_diagonal = ~np.eye(n, dtype=bool)[:, :, None]
+    perm = _next_round(n) if n > 1 else None
 
     def unconverged(x):
         sq = x * x
@@ -210,7 +211,6 @@ def _jacobi(a, max_sweeps: int, v0=None):
     def one_round(carry):
         k, x, vec = carry
         x, vec = _rotate_pairs(x, vec)
-        perm = _next_round(n)
         return k + 1, x[perm][:, perm], vec[:, perm]  # relabel rows and columns; the vectors' columns
 
     if n > 1:
