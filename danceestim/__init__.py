@@ -64,7 +64,7 @@ def __dir__() -> list[str]:
 # Every saved result carries this version (experiments.runs), so a rerun never mixes results of
 # another engine or another file format. Bump it when the numbers or a file format change, even
 # by round-off.
-__version__ = "0.1.3"
+__version__ = "0.1.4"
 
 __all__ = [
     "setup",

@@ -29,11 +29,13 @@ from typing import TYPE_CHECKING
 
 __all__ = ["SIM_VERSION", "SUBJECTS", "Subject", "WorldPlan", "plan_worlds", "sample_subjects", "simulate"]
 
-SIM_VERSION = 2
+SIM_VERSION = 3
 """Version of what the simulator computes from a key (the dances, not the file layout): 2 = each
 dance starts with a lead-in measure before ``boundaries[0]``, the leader turns his frame about
 his own axis, vague leads are the mean of the candidates' leads, the stiffer Motion Generator
-and the calibrated subjects. Stored in ``Dataset.meta["sim_version"]``."""
+and the calibrated subjects; 3 = a batch smaller than ``chunk_size`` runs padded to a bucket
+width (:func:`sim.simulation.chunk_width`), which moves its forces by float32 round-off.
+Stored in ``Dataset.meta["sim_version"]``."""
 
 _HOME = {"simulate": "danceestim.sim.simulation", "plan_worlds": "danceestim.sim.plan",
          "WorldPlan": "danceestim.sim.plan", "SUBJECTS": "danceestim.sim.human", "Subject": "danceestim.sim.human",

@@ -41,10 +41,16 @@ from danceestim.sim.physics import rollout_native, run_worlds
 from danceestim.sim.plan import Sequences, Subjects, WorldPlan, boundary_samples, plan_worlds
 from danceestim.validation import check_int
 
-__all__ = ["BACKENDS", "BUCKET_S", "TAIL_S", "closed_loop_summary", "simulate"]
+__all__ = ["BACKENDS", "BUCKET_S", "MIN_CHUNK_WIDTH", "TAIL_S", "chunk_width", "closed_loop_summary", "simulate"]
 
 TAIL_S = 0.5  # seconds simulated after the last step ends
 BUCKET_S = 2.0  # padded dance length is rounded up to a multiple of this (fewer compiles)
+# The fewest worlds a compiled MJX call runs: a smaller batch is padded up to it, so every
+# simulation of 1-8 dances (tests, notebooks, a robot builder's check) shares one program.
+# Measured on a 2-core host (``python benchmarks/sim.py --batches 1 8 --steps 2000
+# --plan-worlds --closed-batch 0``): 2,000 physics steps of 8 worlds take 0.045 s against
+# 0.019 s for one, while compiling the rollout takes 8-12 s.
+MIN_CHUNK_WIDTH = 8
 BACKENDS = ("mjx", "native")
 _NOT_REACHED = int(Decision.NOT_REACHED)
 
@@ -61,7 +67,8 @@ def simulate(subjects: Subjects, sequences: Sequences, n_trials: int, *, key: PR
         key: PRNG key (every world folds in its subject, sequence and trial).
         backend: "mjx" (batched, jit) or "native" (``mujoco.mj_step`` loop, for parity checks).
         decimate: physics steps per recorded sample (10 -> 100 Hz; 1 -> raw 1 kHz).
-        chunk_size: worlds per compiled MJX call.
+        chunk_size: worlds per compiled MJX call (a smaller simulation runs padded to a bucket
+            width, :func:`chunk_width`).
         progress: show a progress bar (default: when more than one chunk).
         estimator: None (open loop: the robot always executes the leader's next step), or a
             fitted method with ``.online_core(rate_hz)`` (``StepEstimator``, ``NeuralNetwork``)
@@ -141,10 +148,23 @@ def _recorded_length(plan: WorldPlan, rate: float) -> int:
     return round(total_s * rate)
 
 
+def chunk_width(n_worlds: int, chunk_size: int, n_devices: int = 1) -> int:
+    """Worlds per compiled MJX call for a batch of ``n_worlds``: ``chunk_size`` when the batch
+    fills it; otherwise ``n_worlds`` rounded up to a bucket (:data:`MIN_CHUNK_WIDTH`, then
+    quarter octaves: 8, 10, 12, 14, 16, 20, 24, ...; at most 25 % padding above 8 worlds), so
+    batches of nearby sizes share one compiled program. Then rounded up to a multiple of
+    ``n_devices`` (the batch is split evenly over them)."""
+    width = MIN_CHUNK_WIDTH
+    while width < n_worlds:
+        width += 1 << max(width.bit_length() - 3, 0)  # a quarter of the octave's start
+    width = min(width, chunk_size)
+    return width + (-width) % n_devices
+
+
 def _run_chunks(plan: WorldPlan, n_blocks: int, decimate: int, *, backend: str, chunk_size: int,
                 progress: bool | None, closed=None):
-    """Every world's F/T: ``chunk_size`` worlds per compiled MJX call (padded to one width, so
-    one compile), or one native rollout at a time; a progress bar over the chunks. With
+    """Every world's F/T: ``chunk_size`` worlds per compiled MJX call (padded to one width,
+    :func:`chunk_width`, so one compile), or one native rollout at a time; a progress bar over the chunks. With
     ``closed = (core, on_error, bounds)``: every world's :class:`sim.closed_loop.ClosedOut`
     (host arrays)."""
     r = plan.subject.shape[0]
@@ -152,8 +172,7 @@ def _run_chunks(plan: WorldPlan, n_blocks: int, decimate: int, *, backend: str, 
     outs = []
     size = chunk_size if backend == "mjx" else 1
     chunks = [list(range(a, min(a + size, r))) for a in range(0, r, size)]
-    width = min(chunk_size, r)
-    width += (-width) % jax.device_count()  # split evenly over the devices (of every process)
+    width = chunk_width(r, chunk_size, jax.device_count())  # every process's devices (jax.distributed)
     show = ((len(chunks) > 1) if progress is None else progress) and jax.process_index() == 0
     with tqdm(total=r, desc=f"simulate ({backend})", unit="dance", disable=not show) as bar:
         for idx in chunks:

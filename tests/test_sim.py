@@ -35,11 +35,10 @@ STEP_TOL = 1e-5
 
 SHORT = [["CCL", "NT"]]
 
-# Worlds per compiled MJX call in every simulation here that has four or more (the width of the
-# other tests' small simulations and of tests/test_sim_closed_loop.py's): with equal sequence
-# lengths and recorded lengths they run one compiled program (the results depend on the width
-# only through float32 round-off).
-WIDTH = 4
+# Worlds per compiled MJX call in the larger simulations here: the width every smaller
+# simulation is padded to (sim.simulation.chunk_width), so with equal recorded lengths they all
+# run one compiled program (the results depend on the width only through float32 round-off).
+WIDTH = simulation.MIN_CHUNK_WIDTH
 
 
 def test_one_mjx_step_matches_mj_step():
@@ -92,6 +91,33 @@ def test_mjx_matches_native_mj_step():
     n = int(a.n_samples[0])
     np.testing.assert_allclose(a.forces[0, :n], b.forces[0, :n], atol=PARITY_ATOL)
     assert np.abs(a.forces[0, :n, :2]).max() > 5.0  # the lead is really there
+
+
+_ROLLOUT_PROGRAMS: list[str] = []  # open-loop rollout programs built (compiled or loaded) in this process
+
+
+def _on_compile(event: str, duration: float, **kw) -> None:
+    if "backend_compile" in event and "_rollout_batch_impl" in str(kw.get("fun_name")):
+        _ROLLOUT_PROGRAMS.append(str(kw.get("fun_name")))
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_compile)  # (JAX has no public way to remove one)
+
+
+def test_small_simulations_share_one_compiled_program():
+    widths = {r: simulation.chunk_width(r, 256) for r in (1, 8, 9, 11, 16, 17, 33, 90, 256, 300)}
+    assert widths == {1: 8, 8: 8, 9: 10, 11: 12, 16: 16, 17: 20, 33: 40, 90: 96, 256: 256, 300: 256}
+    assert simulation.chunk_width(6, 4) == 4 and simulation.chunk_width(3, 256, n_devices=3) == 9
+    for r in range(1, 300):
+        w = simulation.chunk_width(r, 1000)
+        assert r <= w and (w == simulation.MIN_CHUNK_WIDTH or w < 1.25 * r), (r, w)
+    key = jax.random.key(5)
+    one = sim.simulate(["A"], SHORT, 1, key=key)
+    built = len(_ROLLOUT_PROGRAMS)
+    five = sim.simulate(["A"], SHORT, 5, key=key)
+    assert one.forces.shape[1] == five.forces.shape[1]  # the same recorded length
+    assert len(_ROLLOUT_PROGRAMS) == built  # and the same padded width: no program built for the second
+    np.testing.assert_array_equal(one.forces[0], five.forces[0])  # trial 0 is the same world, in the same program
 
 
 @pytest.mark.slow
@@ -206,8 +232,8 @@ def test_every_dance_starts_with_a_lead_in():
     led), not from rest as it stands at t = 0."""
     seqs = [["CCL", "NT"], ["NT", "NT", "ST"]]
     plan = sim.plan_worlds(["A"], seqs, 2, key=jax.random.key(4))
-    ds = sim.simulate(["A"], seqs, 2, key=jax.random.key(4))  # WIDTH worlds, the sequences of the leads test
-    assert ds.n_rollouts == WIDTH
+    ds = sim.simulate(["A"], seqs, 2, key=jax.random.key(4))  # padded to WIDTH, the sequences of the leads test
+    assert ds.n_rollouts == 2 * len(seqs) == 4
     assert ds.meta["lead_in"] == {"measures": 1, "steps": [int(Step.CCR), int(Step.CCL)]}
     assert ds.meta["sim_version"] == sim.SIM_VERSION
     for w in range(ds.n_rollouts):

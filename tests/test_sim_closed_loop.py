@@ -14,6 +14,7 @@ from danceestim.data import Dataset
 from danceestim.errors import FormatError
 from danceestim.estimator import StepEstimator
 from danceestim.knowledge import candidate_table, transition_index
+from danceestim.sim import simulation
 from danceestim.sim.closed_loop import DETECT_ARM_S
 from danceestim.sim.simulation import closed_loop_summary
 
@@ -24,9 +25,10 @@ FORCE_ATOL = 1e-2  # N: closed loop against open loop until the first error
 
 @pytest.fixture(scope="module")
 def setup():
-    # the training dances run four worlds per compiled call, the width of ``opened`` below: one
-    # compiled open-loop program serves both
-    train = sim.simulate(SUBJECTS, SEQS, 4, key=jax.random.key(0), chunk_size=4, progress=False)
+    # the training dances run in calls of the width ``opened`` below is padded to
+    # (sim.simulation.chunk_width): one compiled open-loop program serves both
+    train = sim.simulate(SUBJECTS, SEQS, 4, key=jax.random.key(0), chunk_size=simulation.MIN_CHUNK_WIDTH,
+                         progress=False)
     est = StepEstimator().fit(train)
     key = jax.random.key(1)
     opened = sim.simulate(SUBJECTS, SEQS, 1, key=key)
