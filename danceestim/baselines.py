@@ -27,6 +27,7 @@ Both share :class:`~danceestim.estimator.StepEstimator`'s ``fit(dataset)`` / ``p
 from __future__ import annotations
 
 import dataclasses
+import functools
 from functools import partial
 from typing import Any
 
@@ -41,6 +42,7 @@ from danceestim.data import Dataset, Transitions, check_table
 from danceestim.evaluator import check_kappa, decide
 from danceestim.features import extract_instant, segment_edges
 from danceestim.knowledge import Step, candidate_table, successors
+from danceestim.parallel import cpu_compiler_options
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int, check_real
 
@@ -192,13 +194,27 @@ def _train_one(key, x, y, mask, w, xv, yv, maskv, wv, lr, epochs, width):
     return best, best_loss
 
 
-@partial(jax.jit, static_argnames=("epochs", "width"))
-def _train(keys, x, y, mask, w, xv, yv, maskv, wv, lr, epochs, width):
+# The training program's XLA:CPU code generation, whatever the process's XLA_FLAGS say: the
+# fusion emitters (XLA's default). Measured on a 2-core host for a committee of 2 learning rates
+# x 4 folds, 300 samples, 200 epochs: compiled in 3.5 s and run in 0.13 s, against 6.5 s and
+# 0.16 s with ``--xla_cpu_use_fusion_emitters=false`` (which suits the EM program's compile).
+TRAIN_XLA_CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
+
+
+def _train_impl(keys, x, y, mask, w, xv, yv, maskv, wv, lr, epochs, width):
     """:func:`_train_one` for every learning rate and fold at once: ``lr [G]``, ``keys [G, F]``,
     the data ``[F, ...]``; returns params and losses with leading axes ``[G, F]``."""
     fn = partial(_train_one, epochs=epochs, width=width)
     per_fold = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
     return jax.vmap(per_fold, in_axes=(0,) + (None,) * 8 + (0,))(keys, x, y, mask, w, xv, yv, maskv, wv, lr)
+
+
+@functools.cache
+def _train():
+    """The training program (:func:`_train_impl`, jitted with :data:`TRAIN_XLA_CPU_OPTIONS`;
+    built on first use: the options are checked against the backend)."""
+    return jax.jit(_train_impl, static_argnames=("epochs", "width"),
+                   compiler_options=cpu_compiler_options(TRAIN_XLA_CPU_OPTIONS))
 
 
 def _folds(n: int, folds: int, val_fraction: float, seed: int) -> list[np.ndarray]:
@@ -347,7 +363,7 @@ class NeuralNetwork:
         for width in c.widths:  # every learning rate and fold of a width in one call
             key, sub = jax.random.split(key)
             keys = jax.random.split(sub, (len(lrs), len(folds)))
-            p, vl = _train(keys, tr[1], tr[2], tr[3], tr[0], va[1], va[2], va[3], va[0], lrs, c.epochs, width)
+            p, vl = _train()(keys, tr[1], tr[2], tr[3], tr[0], va[1], va[2], va[3], va[0], lrs, c.epochs, width)
             scores = np.asarray(vl) @ pooled  # [G]: the out-of-fold loss per sample
             for g, lr in enumerate(c.learning_rates):
                 if best is None or float(scores[g]) < best[0]:

@@ -15,7 +15,10 @@ module runs such a function host-level over a list of devices (the host's cores 
 * :func:`local_devices`, :func:`distinct`, :func:`mesh`: the device-list argument and the
   one-axis mesh over it;
 * :data:`LOCAL_BATCH`: worlds vmapped at a time inside a device by the simulator
-  (:mod:`sim.parallel`).
+  (:mod:`sim.parallel`);
+* :func:`cpu_compiler_options`: XLA:CPU options a program is compiled with whatever the
+  process's ``XLA_FLAGS`` say (the simulator's rollouts, the NN baseline's training), those
+  this XLA knows.
 
 How the constants are chosen. The chunks of :func:`map_chunks` depend on the batch size only,
 never on the number of devices: a batch of ``B`` entries runs as ``max(ceil(B / FIT_CHUNK),
@@ -43,7 +46,7 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 __all__ = ["FIT_CHUNK", "FIT_SPLIT", "ROUND_CHUNKS", "SCORE_SPLIT", "LOCAL_BATCH", "local_devices", "distinct", "mesh",
-           "map_chunks", "map_slices"]
+           "map_chunks", "map_slices", "cpu_compiler_options"]
 
 FIT_CHUNK = 48
 """Models per EM chunk: a larger batch is split into equal chunks of at most this many models
@@ -276,3 +279,23 @@ def _slices_on_mesh(replicated, batch, *, fn, mesh, axis: int, out_axis: int):
 def _first(tree, width: int, axis: int):
     """The first ``width`` entries of axis ``axis`` of every leaf (the padding dropped)."""
     return jax.tree.map(lambda x: lax.slice_in_dim(x, 0, width, axis=axis % x.ndim), tree)
+
+
+@functools.cache
+def _known_cpu_option(name: str, value) -> bool:
+    try:
+        jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(jnp.zeros(1)).compile()
+    except Exception:  # noqa: BLE001 -- an XLA without the option: its default
+        return False
+    return True
+
+
+def cpu_compiler_options(options: dict) -> dict:
+    """Those of ``options`` (XLA:CPU compile options, e.g. ``{"xla_cpu_use_fusion_emitters":
+    True}``) that this XLA knows, where the default backend is the CPU (``{}`` elsewhere): for
+    ``jax.jit(..., compiler_options=...)``, which applies them to that program only, over the
+    process's ``XLA_FLAGS``. Each option is tried once per process on a one-op program."""
+    if jax.default_backend() != "cpu":
+        return {}
+    return {name: value for name, value in options.items() if _known_cpu_option(name, value)}
+

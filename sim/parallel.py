@@ -28,7 +28,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from danceestim.parallel import LOCAL_BATCH, mesh
+from danceestim.parallel import LOCAL_BATCH, cpu_compiler_options, mesh
 from danceestim.sim.model import for_mjx, mj_model, mjx_model
 from danceestim.sim.model import mjx as load_mjx
 
@@ -43,17 +43,9 @@ XLA_CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusi
 
 @functools.cache
 def compiler_options() -> dict:
-    """Those of :data:`XLA_CPU_OPTIONS` that this XLA knows, where the backend is the CPU."""
-    if jax.default_backend() != "cpu":
-        return {}
-    known = {}
-    for name, value in XLA_CPU_OPTIONS.items():
-        try:
-            jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(jnp.zeros(1)).compile()
-        except Exception:  # noqa: BLE001, S112 -- an XLA without the option: its default
-            continue
-        known[name] = value
-    return known
+    """Those of :data:`XLA_CPU_OPTIONS` that this XLA knows, where the backend is the CPU
+    (:func:`danceestim.parallel.cpu_compiler_options`)."""
+    return cpu_compiler_options(XLA_CPU_OPTIONS)
 
 
 def splits(n_worlds: int) -> bool:

@@ -55,6 +55,14 @@ def test_devices_argument():
             parallel.local_devices(bad)
 
 
+def test_cpu_compiler_options_keep_what_this_xla_knows():
+    got = parallel.cpu_compiler_options({"xla_cpu_use_fusion_emitters": True, "xla_cpu_no_such_option_here": 1})
+    assert got == {"xla_cpu_use_fusion_emitters": True}  # the unknown option is dropped, not an error
+    assert parallel.cpu_compiler_options({}) == {}
+    f = jax.jit(lambda x: 2 * x, compiler_options=got)
+    np.testing.assert_array_equal(np.asarray(f(jnp.arange(3.0))), [0.0, 2.0, 4.0])
+
+
 def test_the_layer_imports_no_engine():
     """The device layer knows nothing of the algorithms it places."""
     import ast
