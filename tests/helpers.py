@@ -17,7 +17,8 @@ X64_ATOL = 1e-9  # the engine under jax_enable_x64 vs the float64 reference
 # EM and scoring programs (benchmarks/hmm.py, paper scale: fit 3.6 -> 2.2 s, scoring 1.2 ->
 # 0.6 s) while their steady time grows 10-160 %; compiling is most of the suite's time, running
 # is most of a user's, so only the suite uses it (the simulator's programs always do, see
-# sim.parallel.XLA_CPU_OPTIONS). Float32 round-off differs from a default process by a few ulps.
+# sim.parallel.XLA_CPU_OPTIONS; the NN's training program never does, see
+# baselines.TRAIN_XLA_CPU_OPTIONS). Float32 round-off differs from a default process by a few ulps.
 TEST_XLA_CODEGEN = "--xla_cpu_use_fusion_emitters=false"
 
 
