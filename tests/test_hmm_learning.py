@@ -255,8 +255,16 @@ def test_baum_welch_no_recompile(rng):
     before = learning._fit._cache_size(), parallel._chunks_on_mesh._cache_size()
     p1 = hmm.init_paper(obs + 1.0, 2)
     hmm.baum_welch(p1, obs + 1.0, n_iter=3, cov_floor=0.01)
-    hmm.baum_welch(p1, obs + 1.0, n_iter=3, cov_floor=0.01, devices="local")
+    _, ll3 = hmm.baum_welch(p1, obs + 1.0, n_iter=3, cov_floor=0.01, devices="local")
     assert (learning._fit._cache_size(), parallel._chunks_on_mesh._cache_size()) == before
+    # n_iter is data: 3 and 4 iterations run one program (a trace of iteration_rounds = 4 rows)
+    assert learning.iteration_rounds(3) == learning.iteration_rounds(4) == 4 != learning.iteration_rounds(5)
+    _, ll4 = hmm.baum_welch(p1, obs + 1.0, n_iter=4, cov_floor=0.01, devices="local")
+    hmm.baum_welch(p1, obs + 1.0, n_iter=4, cov_floor=0.01)
+    assert (learning._fit._cache_size(), parallel._chunks_on_mesh._cache_size()) == before
+    assert ll3.shape == (4, 3) and ll4.shape == (4, 4)
+    np.testing.assert_array_equal(np.asarray(ll4)[:, :3], np.asarray(ll3))  # the same first three iterations
+    assert [learning.iteration_rounds(n) for n in (1, 2, 5, 8, 9, 20, 64, 65)] == [1, 2, 8, 8, 16, 32, 64, 128]
 
 
 def test_tol_freezes_converged_models(rng):

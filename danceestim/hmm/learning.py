@@ -44,7 +44,7 @@ from danceestim.parallel import FIT_CHUNK, FIT_SPLIT, ROUND_CHUNKS
 from danceestim.shapes import ArrayLike
 from danceestim.validation import check_int, check_real
 
-__all__ = ["baum_welch", "training_batch", "em_steps", "FIT_CHUNK", "FIT_SPLIT", "ROUND_CHUNKS"]
+__all__ = ["baum_welch", "training_batch", "em_steps", "iteration_rounds", "FIT_CHUNK", "FIT_SPLIT", "ROUND_CHUNKS"]
 
 CANCELLATION_BITS = 10
 """The M-step's covariances come from one contraction over the frames (centred one-pass, see
@@ -176,12 +176,22 @@ def _floored_cholesky(cov, scale, cov_floor, basis=None):
     return _smallla.from_minor(low, cov.shape[:-2]) * scale[:, None, None, :, None], basis
 
 
-def em_steps(params: HMMParams, obs, lengths, mask, scale, n_iter: int, tol, cov_floor):
+def iteration_rounds(n_iter: int) -> int:
+    """Rows of the log-likelihood trace of a fit of ``n_iter`` iterations: the next power of two
+    (1, 2, 4, 8, 16, 32, ...). ``n_iter`` itself is data in the program (:func:`em_steps`'s
+    loop count), so every ``n_iter`` up to the same power of two runs one compiled program."""
+    return 1 << (int(n_iter) - 1).bit_length()
+
+
+def em_steps(params: HMMParams, obs, lengths, mask, scale, n_iter, tol, cov_floor, rounds: int | None = None):
     """``n_iter`` EM iterations on a flat batch (pure, traceable, unvalidated): ``params`` batch
     ``[B]`` and each model's training frames (:func:`training_batch`): ``obs [B, V, T, D]``
     with padding zeroed, ``lengths [B, V]``, ``mask [B, V, T]``, the channel scale
     ``scale [B, D]``; ``tol`` (``None``: never stop) and ``cov_floor`` as in
-    :func:`baum_welch` (may be traced). Returns (params, loglik ``[B, n_iter]``).
+    :func:`baum_welch` (may be traced). ``n_iter`` may be traced too (at most ``rounds``,
+    static; default ``n_iter``, which must then be a Python int): the loop runs ``n_iter``
+    iterations. Returns (params, loglik ``[B, rounds]``), whose entries from ``n_iter`` on
+    repeat the last iteration's.
 
     The E-step and the moments are per model (vmapped over B); the covariance floor and the
     factorisation run once over the whole batch (see :func:`_floored_cholesky`).
@@ -194,7 +204,11 @@ def em_steps(params: HMMParams, obs, lengths, mask, scale, n_iter: int, tol, cov
     cov_floor = jnp.asarray(cov_floor, dtype)
     tol = jnp.asarray(-jnp.inf if tol is None else tol, dtype)
 
-    def body(carry, _):
+    if rounds is None:
+        rounds = int(n_iter)
+    n_iter = jnp.asarray(n_iter, jnp.int32)
+
+    def iteration(carry):
         p, prev_ll, done, basis = carry
         with jax.named_scope("estep"):  # named scopes: the profile's phases (benchmarks/population.py --profile)
             ll, gamma, mixture, counts = estep(p, obs, lengths)
@@ -218,11 +232,19 @@ def em_steps(params: HMMParams, obs, lengths, mask, scale, n_iter: int, tol, cov
         total = jnp.where(done, prev_ll, total)
         return (p_next, total, converged, basis), total
 
+    def body(i, state):
+        carry, trace = state
+        carry, total = iteration(carry)
+        return carry, trace.at[i].set(total)
+
     b = obs.shape[0]
     n, m, d = params.means.shape[-3:]
     basis = None if d > _smallla.MAX_D else _smallla.start_basis(d, b * n * m, dtype)
     init = (params, jnp.full((b,), -jnp.inf, dtype), jnp.zeros((b,), bool), basis)
-    (params, _, _, _), trace = lax.scan(body, init, None, length=n_iter)
+    # A loop of n_iter iterations (a while loop when n_iter is traced) writing into a trace of
+    # `rounds` rows; the rows from n_iter on repeat the last iteration's log-likelihood.
+    (params, _, _, _), trace = lax.fori_loop(0, n_iter, body, (init, jnp.zeros((rounds, b), dtype)))
+    trace = jnp.where(jnp.arange(rounds)[:, None] < n_iter, trace, trace[jnp.clip(n_iter - 1, 0, rounds - 1)])
     return params, jnp.moveaxis(trace, 0, -1)
 
 
@@ -256,22 +278,22 @@ def _unflatten(tree, full: tuple[int, ...]):
     return jax.tree.map(lambda x: x.reshape(full + x.shape[1:]), tree)
 
 
-@partial(jax.jit, static_argnames=("full", "n_iter"))
-def _fit(params, obs, lengths, tol, cov_floor, *, full: tuple[int, ...], n_iter: int):
-    """The whole fit as one program: :func:`training_batch`, :func:`em_steps`, the batch
-    shape back (``baum_welch`` without ``devices``)."""
+@partial(jax.jit, static_argnames=("full", "rounds"))
+def _fit(params, obs, lengths, n_iter, tol, cov_floor, *, full: tuple[int, ...], rounds: int):
+    """The whole fit as one program: :func:`training_batch`, :func:`em_steps` (``n_iter`` as
+    data, ``rounds`` rounds), the batch shape back (``baum_welch`` without ``devices``)."""
     p, frames = training_batch(params, obs, lengths, full)
-    return _unflatten(em_steps(p, *frames, n_iter, tol, cov_floor), full)
+    return _unflatten(em_steps(p, *frames, n_iter, tol, cov_floor, rounds), full)
 
 
 @functools.cache
-def _em_chunk(n_iter: int):
-    """``em_steps`` as :func:`danceestim.parallel.map_chunks`' ``fn`` (one object per
-    ``n_iter``, so its program is compiled once)."""
+def _em_chunk(rounds: int):
+    """``em_steps`` as :func:`danceestim.parallel.map_chunks`' ``fn`` (one object per loop
+    length, so its program is compiled once for every ``n_iter`` it serves)."""
 
-    def fn(batch, tol, cov_floor):
+    def fn(batch, n_iter, tol, cov_floor):
         p, frames = batch
-        return em_steps(p, *frames, n_iter, tol, cov_floor)
+        return em_steps(p, *frames, n_iter, tol, cov_floor, rounds)
 
     return fn
 
@@ -292,7 +314,8 @@ def baum_welch(
         params: starting model(s), batch shape ``P``.
         obs: ``[*S, V, T, D]``: for each batch entry a training set of V sequences.
         lengths: optional ``[*S, V]`` true lengths (sequences padded to ``T``).
-        n_iter: number of EM iterations (static: one compile per value).
+        n_iter: number of EM iterations (data: every ``n_iter`` up to the same power of two
+            runs one compiled program, :func:`iteration_rounds`).
         tol: stop a model once an iteration improves its total log-likelihood by less than
             ``tol`` (absolute, like hmmlearn); its parameters and log-likelihood then stay put.
         cov_floor: eigenvalue floor of each covariance, relative to the per-channel variance of
@@ -330,8 +353,10 @@ def baum_welch(
     lengths = None if lengths is None else _kernels.as_array(lengths)
     shapes = [params.batch_shape, obs.shape[:-3]] + ([] if lengths is None else [np.shape(lengths)[:-1]])
     full = tuple(int(x) for x in broadcast_shape(*shapes))
+    n_iter, rounds = int(n_iter), iteration_rounds(n_iter)
     if devices is None:
-        new, trace = _fit(params, obs, lengths, tol, cov_floor, full=full, n_iter=int(n_iter))
+        new, trace = _fit(params, obs, lengths, np.int32(n_iter), tol, cov_floor, full=full, rounds=rounds)
+        trace = trace[..., :n_iter]
         if host:
             _checks.check_scores_finite(trace)
         return new, trace
@@ -339,10 +364,10 @@ def baum_welch(
         raise ValueError("baum_welch(devices=...) is a host-level call; under jit or vmap leave devices=None")
     p, frames = training_batch(params, obs, lengths, full)
     dtype = p.means.dtype
-    scalars = (np.asarray(-np.inf if tol is None else tol, dtype), np.asarray(cov_floor, dtype))
+    scalars = (np.int32(n_iter), np.asarray(-np.inf if tol is None else tol, dtype), np.asarray(cov_floor, dtype))
     # FIT_CHUNK and FIT_SPLIT as this module has them (danceestim.parallel's), read at each call
-    new, trace = parallel.map_chunks(_em_chunk(int(n_iter)), (p, frames), *scalars, devices=devices,
+    new, trace = parallel.map_chunks(_em_chunk(rounds), (p, frames), *scalars, devices=devices,
                                      chunk=FIT_CHUNK, split=FIT_SPLIT)
-    new, trace = _unflatten((new, trace), full)
+    new, trace = _unflatten((new, trace[..., :n_iter]), full)
     _checks.check_scores_finite(trace)
     return new, trace
