@@ -70,14 +70,16 @@ class _Phases:
 
     def __init__(self):
         self.phases: dict[str, dict] = {}
-        self._t, self._count = time.perf_counter(), runs.CompileCount()
-        self._seen = self._count.so_far()
+        self._start()
+
+    def _start(self) -> None:
+        self._t, self._count = time.perf_counter(), runs.CompileCount()  # a count from here
 
     def done(self, name: str) -> None:
-        now, seen = time.perf_counter(), self._count.so_far()
-        self.phases[name] = {"s": round(now - self._t, 3), "compiled": seen["compiled"] - self._seen["compiled"],
-                             "compile_s": round(seen["compile_s"] - self._seen["compile_s"], 3)}
-        self._t, self._seen = now, seen
+        c = self._count.so_far()
+        self.phases[name] = {"s": round(time.perf_counter() - self._t, 3), "compiled": c["compiled"],
+                             "compile_s": c["compile_s"]}
+        self._start()
 
 
 def skill_figure(out: pathlib.Path, rows: list[dict]) -> dict:
