@@ -14,6 +14,7 @@ from mujoco import mjx
 
 from danceestim import PAPER_SEQUENCES, Step, sim
 from danceestim.data import Dataset
+from danceestim.experiments import runs
 from danceestim.features import extract_windows
 from danceestim.knowledge import STEP_GEOMETRY, measure_duration, sequence_start_poses, step_pose, successors
 from danceestim.metrics import lead_forces
@@ -97,7 +98,7 @@ _ROLLOUT_PROGRAMS: list[str] = []  # open-loop rollout programs built (compiled 
 
 
 def _on_compile(event: str, duration: float, **kw) -> None:
-    if "backend_compile" in event and "_rollout_batch_impl" in str(kw.get("fun_name")):
+    if runs.BACKEND_COMPILE in event and "_rollout_batch_impl" in str(kw.get("fun_name")):
         _ROLLOUT_PROGRAMS.append(str(kw.get("fun_name")))
 
 
